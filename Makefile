@@ -1,0 +1,39 @@
+# Every target sets itself up: a fresh clone needs nothing but python3.11.
+PY      := .venv/bin/python
+PIP     := .venv/bin/pip
+STAMP   := .venv/.installed
+SHARED  ?= ../shared
+
+.PHONY: setup test lint demo weights bench clean
+
+$(PY):
+	python3.11 -m venv .venv || python3 -m venv .venv
+	$(PIP) install -q --upgrade pip
+
+# torch first and exactly 2.13.0: that spelling takes the CPU build on this machine's disk.
+$(STAMP): $(PY) pyproject.toml
+	$(PIP) install -q torch==2.13.0
+	$(PIP) install -q -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+lint: $(STAMP)
+	.venv/bin/ruff check .
+	.venv/bin/ruff format --check .
+	.venv/bin/mypy models app clients
+
+test: lint
+	$(PY) -m pytest -q
+
+demo: $(STAMP)
+	$(PY) -m app.demo --shared $(SHARED)
+
+weights: $(STAMP)
+	$(PY) -m models.train.default_weights --shared $(SHARED)
+
+bench: $(STAMP)
+	$(PY) -m bench.run_all
+
+clean:
+	rm -rf .venv .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""Service-wide foundations: the one settings object and the service's exception tree."""

@@ -1,0 +1,79 @@
+"""The service's one settings object, read from ``ATDN_*`` environment variables.
+
+``get_settings()`` reads the environment once per process. Code that wants settings that do
+not depend on the environment (tests, library callers) builds them with ``Settings.explicit``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Everything the service can be configured with. Each field is ``ATDN_<FIELD>`` in the env."""
+
+    model_config = SettingsConfigDict(env_prefix="ATDN_", extra="ignore", frozen=True)
+
+    data_dir: Path = Field(default=Path("./data"), description="Root of the SQLite file and FAISS indexes.")
+    database_url: str | None = Field(
+        default=None,
+        description="SQLAlchemy URL, e.g. postgresql+psycopg://user@host/db; None: SQLite under data_dir.",
+    )
+    sqlite_busy_timeout_ms: int = Field(default=5_000, ge=0, description="How long a SQLite writer waits.")
+    require_postgres: bool = Field(
+        default=False,
+        description="A missing Postgres server is an error, not a skipped test or a SQLite fallback (CI).",
+    )
+
+    # FAISS (see app/index for why these defaults): exact search up to this many keyframes.
+    index_flat_max: int = Field(default=20_000, ge=1, description="Above this many vectors a map uses HNSW.")
+    hnsw_m: int = Field(default=32, ge=4, le=64, description="HNSW graph degree M (faiss: 4 to 64).")
+    hnsw_ef_search: int = Field(default=128, ge=1, description="HNSW search breadth efSearch.")
+
+    max_upload_mb: int = Field(default=64, ge=1, description="Largest request body accepted, in MiB.")
+    max_batch_frames: int = Field(default=64, ge=1, description="Most frames in one ingest batch.")
+
+    @property
+    def effective_database_url(self) -> str:
+        """``database_url``, or the SQLite file ``<data_dir>/atdn.sqlite3`` when it is unset."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{self.data_dir / 'atdn.sqlite3'}"
+
+    @property
+    def index_dir(self) -> Path:
+        """Where the per-map FAISS index files live."""
+        return self.data_dir / "indexes"
+
+    @property
+    def max_upload_bytes(self) -> int:
+        return self.max_upload_mb * 1024 * 1024
+
+    @classmethod
+    def explicit(cls, **values: Any) -> Settings:
+        """Settings from ``values`` and the defaults only: ``ATDN_*`` variables are ignored."""
+        return _ExplicitSettings(**values)
+
+
+class _ExplicitSettings(Settings):
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return (init_settings,)
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process's settings, read from the environment on first call (``cache_clear()`` to reread)."""
+    return Settings()

@@ -1,0 +1,171 @@
+"""The tables of the keyframe map database.
+
+    maps ─┬─< sessions ─┬─< frames >─┐ (frames.keyframe_id, nullable)
+          │             └─< keyframes ┘
+          └─< keyframes
+    idempotency_records   (stand-alone: the stored responses of Idempotency-Key requests)
+
+Deleting a map deletes its sessions, frames and keyframes in the database (ON DELETE CASCADE;
+SQLite enforces it because every connection sets ``foreign_keys=ON``).
+
+Ids are autoincrementing integers that are never reused (``AUTOINCREMENT`` on SQLite,
+sequences on Postgres). Keyframe ids of one map grow in commit order (ingest locks the map row,
+see ``repositories.lock_map_for_ingest``), which is what lets a FAISS index catch up from the
+keyframes table by a high-water mark.
+
+Poses are float64 (3, 4) arrays (``T`` in KITTI's 3x4 row-major convention, see ``types``);
+``Frame.pose`` is in the session's frame, ``Keyframe.pose`` in the map's frame, and
+``DriveSession.T_map_session`` maps the first into the second.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from sqlalchemy import (
+    CheckConstraint,
+    Double,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import Mapped, mapped_column
+
+from app.db.base import Base
+from app.db.types import IdType, PoseArray, PoseType, UTCDateTime, identity_pose, utcnow
+
+# Column lengths: names and keys come from HTTP clients, so they are bounded.
+NAME_LEN = 200
+VERSION_LEN = 100
+KEY_LEN = 255
+_AUTOINCREMENT = {"sqlite_autoincrement": True}
+
+IDEMPOTENCY_IN_FLIGHT = "in_flight"
+IDEMPOTENCY_COMPLETED = "completed"
+
+
+class Map(Base):
+    """A keyframe map: the keyframes of every session driven in it, under one encoder version."""
+
+    __tablename__ = "maps"
+    __table_args__ = (_AUTOINCREMENT,)
+
+    id: Mapped[int] = mapped_column(IdType, primary_key=True)
+    name: Mapped[str] = mapped_column(String(NAME_LEN), unique=True)
+    description: Mapped[str] = mapped_column(Text, default="")
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # The mapping-encoder weights whose embeddings this map's index holds (swapped atomically later).
+    encoder_version: Mapped[str] = mapped_column(String(VERSION_LEN))
+
+
+class DriveSession(Base):
+    """One drive of one vehicle with one camera, appended to a map batch by batch."""
+
+    __tablename__ = "sessions"
+    __table_args__ = (
+        CheckConstraint("width > 0 AND height > 0", name="image_size_positive"),
+        CheckConstraint("next_index >= 0", name="next_index_non_negative"),
+        CheckConstraint("length(t_map_session) = 96", name="t_map_session_is_3x4_f64"),
+        CheckConstraint("tail_pose IS NULL OR length(tail_pose) = 96", name="tail_pose_is_3x4_f64"),
+        _AUTOINCREMENT,
+    )
+
+    id: Mapped[int] = mapped_column(IdType, primary_key=True)
+    map_id: Mapped[int] = mapped_column(IdType, ForeignKey("maps.id", ondelete="CASCADE"), index=True)
+    vehicle_id: Mapped[str] = mapped_column(String(NAME_LEN))
+    # Pinhole intrinsics of the uploaded images, in pixels.
+    fx: Mapped[float] = mapped_column(Double)
+    fy: Mapped[float] = mapped_column(Double)
+    cx: Mapped[float] = mapped_column(Double)
+    cy: Mapped[float] = mapped_column(Double)
+    width: Mapped[int] = mapped_column(Integer)
+    height: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # Alignment of this session into the map frame (multi-session alignment); identity for now.
+    T_map_session: Mapped[PoseArray] = mapped_column("t_map_session", PoseType, default=identity_pose)
+    next_index: Mapped[int] = mapped_column(Integer, default=0)
+    # The last frame at network resolution and its session-frame pose, so that VO continues
+    # across batches and across restarts.
+    tail_image: Mapped[bytes | None] = mapped_column(LargeBinary, deferred=True)
+    tail_pose: Mapped[PoseArray | None] = mapped_column(PoseType)
+
+
+class Keyframe(Base):
+    """A frame kept in the map: its map-frame pose, embedding and image."""
+
+    __tablename__ = "keyframes"
+    __table_args__ = (
+        # Index catch-up reads "keyframes of map m with id > hwm, by id".
+        Index("ix_keyframes_map_id_id", "map_id", "id"),
+        UniqueConstraint("session_id", "frame_index"),
+        CheckConstraint("embedding_dim > 0", name="embedding_dim_positive"),
+        CheckConstraint("length(embedding) = 4 * embedding_dim", name="embedding_is_f32_of_dim"),
+        CheckConstraint("length(pose) = 96", name="pose_is_3x4_f64"),
+        _AUTOINCREMENT,
+    )
+
+    id: Mapped[int] = mapped_column(IdType, primary_key=True)
+    map_id: Mapped[int] = mapped_column(IdType, ForeignKey("maps.id", ondelete="CASCADE"))
+    session_id: Mapped[int] = mapped_column(IdType, ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
+    frame_index: Mapped[int] = mapped_column(Integer)
+    timestamp: Mapped[float] = mapped_column(Double)
+    pose: Mapped[PoseArray] = mapped_column(PoseType)
+    embedding: Mapped[bytes] = mapped_column(LargeBinary)
+    embedding_dim: Mapped[int] = mapped_column(Integer)
+    image_jpeg: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)
+    encoder_version: Mapped[str] = mapped_column(String(VERSION_LEN))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Frame(Base):
+    """Every uploaded frame of a session, with its VO pose; a keyframe links to its map entry."""
+
+    __tablename__ = "frames"
+    __table_args__ = (
+        # Also the index that trajectory reads and cascades from sessions use.
+        UniqueConstraint("session_id", "index"),
+        CheckConstraint('"index" >= 0', name="index_non_negative"),
+        CheckConstraint("length(pose) = 96", name="pose_is_3x4_f64"),
+        _AUTOINCREMENT,
+    )
+
+    id: Mapped[int] = mapped_column(IdType, primary_key=True)
+    session_id: Mapped[int] = mapped_column(IdType, ForeignKey("sessions.id", ondelete="CASCADE"))
+    index: Mapped[int] = mapped_column(Integer)
+    timestamp: Mapped[float] = mapped_column(Double)
+    pose: Mapped[PoseArray] = mapped_column(PoseType)
+    keyframe_id: Mapped[int | None] = mapped_column(IdType, ForeignKey("keyframes.id", ondelete="SET NULL"), index=True)
+
+
+class IdempotencyRecord(Base):
+    """The stored outcome of one Idempotency-Key request, unique per (scope, key).
+
+    ``scope`` names the endpoint and resource (e.g. ``session:12:frames``) so that one key may
+    be reused across resources; ``request_hash`` fingerprints the payload to detect a key
+    reused with another body.
+    """
+
+    __tablename__ = "idempotency_records"
+    __table_args__ = (
+        UniqueConstraint("scope", "key"),
+        CheckConstraint(f"status IN ('{IDEMPOTENCY_IN_FLIGHT}', '{IDEMPOTENCY_COMPLETED}')", name="status_known"),
+        CheckConstraint(
+            f"status <> '{IDEMPOTENCY_COMPLETED}' OR (status_code IS NOT NULL AND completed_at IS NOT NULL)",
+            name="completed_has_response",
+        ),
+        _AUTOINCREMENT,
+    )
+
+    id: Mapped[int] = mapped_column(IdType, primary_key=True)
+    scope: Mapped[str] = mapped_column(String(KEY_LEN))
+    key: Mapped[str] = mapped_column(String(KEY_LEN))
+    request_hash: Mapped[str] = mapped_column(String(128))
+    status: Mapped[str] = mapped_column(String(16), default=IDEMPOTENCY_IN_FLIGHT)
+    response_json: Mapped[str | None] = mapped_column(Text)
+    status_code: Mapped[int | None] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime)

@@ -1,0 +1,145 @@
+"""Command groups of the vision core: ``atdn synth``, ``atdn eval ...``.
+
+Each command is a thin shell over a library function that the tests call directly; heavy
+imports happen inside the commands so that ``atdn --help`` stays instant.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+eval_app = typer.Typer(help="Evaluate trajectories.", no_args_is_help=True)
+train_app = typer.Typer(help="Train the networks.", no_args_is_help=True)
+vo_app = typer.Typer(help="Run visual odometry.", no_args_is_help=True)
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights"
+
+
+def _csv(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def synth(
+    out: Annotated[Path, typer.Option(help="Root of the KITTI-format output (sequences/, poses/).")],
+    sequence: Annotated[str, typer.Option(help="Sequence name, e.g. 00.")] = "00",
+    route: Annotated[
+        Path | None, typer.Option(help="Drive exactly along this KITTI pose file instead of a procedural route.")
+    ] = None,
+    frames: Annotated[int | None, typer.Option(help="Number of frames (default: the whole route, or 600).")] = None,
+    width: Annotated[int, typer.Option(help="Image width in pixels.")] = 416,
+    height: Annotated[int, typer.Option(help="Image height in pixels.")] = 128,
+    seed: Annotated[int, typer.Option(help="World seed: buildings, textures, procedural route.")] = 0,
+    photometric: Annotated[
+        bool, typer.Option(help="Per-sequence exposure changes, sensor noise and vignetting.")
+    ] = False,
+    photo_seed: Annotated[
+        int | None, typer.Option(help="Seed of the photometric variation (default: the world seed).")
+    ] = None,
+    workers: Annotated[int, typer.Option(help="Render processes.")] = 2,
+) -> None:
+    """Render a synthetic street drive in the KITTI odometry layout."""
+    from models.data.synth.generate import generate_sequence
+
+    seq_dir = generate_sequence(
+        out,
+        sequence,
+        route=route,
+        frames=frames,
+        width=width,
+        height=height,
+        seed=seed,
+        photometric=photometric,
+        photo_seed=photo_seed,
+        workers=workers,
+    )
+    typer.echo(f"wrote {seq_dir} and {out / 'poses' / (sequence + '.txt')}")
+
+
+@eval_app.command("odometry")
+def eval_odometry(
+    gt: Annotated[Path, typer.Option(help="Ground-truth KITTI pose file.")],
+    est: Annotated[Path, typer.Option(help="Estimated KITTI pose file (same frames).")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    plot: Annotated[
+        Path | None,
+        typer.Option(help="Write the paper's Fig. 3 (x, y, z over frames) and Fig. 4 (x-z path) to this PNG."),
+    ] = None,
+) -> None:
+    """KITTI devkit odometry error (t_err %, r_err deg/m) and ATE RMSE after Umeyama alignment."""
+    from models.data.kitti import read_kitti_poses
+    from models.metrics import evaluate_odometry
+
+    gt_poses, est_poses = read_kitti_poses(gt), read_kitti_poses(est)
+    result = evaluate_odometry(gt_poses, est_poses)
+    if plot is not None:
+        from models.plots import plot_trajectory
+
+        for written in plot_trajectory(gt_poses, est_poses, plot):
+            typer.echo(f"wrote {written}", err=as_json)
+    if as_json:
+        typer.echo(json.dumps(result.as_dict()))
+    else:
+        typer.echo(result.summary())
+
+
+@train_app.command("vo")
+def train_vo_command(
+    data: Annotated[Path, typer.Option(help="KITTI-format root.")],
+    train: Annotated[str, typer.Option(help="Comma-separated training sequences, e.g. 01,02,03.")],
+    val: Annotated[str, typer.Option(help="Held-out validation sequence.")],
+    out: Annotated[Path, typer.Option(help="Where the best checkpoint goes.")] = DEFAULT_WEIGHTS / "vo.pt",
+    epochs: Annotated[str, typer.Option(help="Epochs of the four stages (alpha 1, 0.7, 0.3, 0.3).")] = "5,5,10,10",
+    windows: Annotated[str, typer.Option(help="Window lengths of the four stages.")] = "1,3,5,8",
+    max_gap: Annotated[int, typer.Option(help="Frame gaps 1..G are trained on.")] = 3,
+    samples_per_epoch: Annotated[int | None, typer.Option(help="Pairs per epoch (default: all g=1 pairs).")] = None,
+    flow: Annotated[str, typer.Option(help="Flow estimator key, e.g. dis-medium or dis-fast.")] = "dis-medium",
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    seed: Annotated[int, typer.Option()] = 0,
+    cache: Annotated[Path | None, typer.Option(help="Flow cache folder (default ROOT/flow_cache).")] = None,
+) -> None:
+    """Curriculum training of the VO regressor (CLVO stages, windowed composition loss)."""
+    from models.errors import ConfigError
+    from models.train.vo import PAPER_STAGES, Stage, VOTrainConfig, train_vo
+    from models.vo import VOConfig
+
+    ep, win = [int(e) for e in _csv(epochs)], [int(w) for w in _csv(windows)]
+    if len(ep) != len(PAPER_STAGES) or len(win) != len(PAPER_STAGES):
+        raise ConfigError(f"--epochs and --windows need {len(PAPER_STAGES)} values each")
+    stages = tuple(Stage(s.alpha, w, e) for s, w, e in zip(PAPER_STAGES, win, ep, strict=True))
+    conf = VOTrainConfig(stages=stages, max_gap=max_gap, samples_per_epoch=samples_per_epoch, device=device, seed=seed)
+    result = train_vo(data, _csv(train), val, out, conf, VOConfig(flow=flow), cache_dir=cache)
+    typer.echo(f"best {result.best} -> {result.checkpoint}")
+
+
+@vo_app.command("run")
+def vo_run(
+    data: Annotated[Path, typer.Option(help="KITTI-format root.")],
+    sequence: Annotated[str, typer.Option(help="Sequence to run on.")],
+    out: Annotated[Path, typer.Option(help="Estimated trajectory, KITTI pose file.")],
+    weights: Annotated[Path, typer.Option(help="VO checkpoint.")] = DEFAULT_WEIGHTS / "vo.pt",
+    mode: Annotated[str, typer.Option(help="net, hybrid or geometric.")] = "net",
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+) -> None:
+    """Compose a sequence's trajectory with VO and write it as a KITTI pose file."""
+    from models.data.kitti import KittiSequence, write_kitti_poses
+    from models.train.vo import load_grey_images
+    from models.vo import VisualOdometry
+
+    vo = VisualOdometry.from_checkpoint(weights, device=device, mode=mode)
+    seq = KittiSequence.open(data, sequence)
+    images = load_grey_images(seq, vo.image_size, progress=True)
+    traj = vo.run(images, seq.intrinsics.scaled(*vo.image_size), progress=True)
+    write_kitti_poses(out, traj)
+    typer.echo(f"wrote {out} ({len(traj)} poses)")
+
+
+def register(cli: typer.Typer) -> None:
+    """Mount this package's commands on the root ``atdn`` app."""
+    cli.command("synth")(synth)
+    cli.add_typer(eval_app, name="eval")
+    cli.add_typer(train_app, name="train")
+    cli.add_typer(vo_app, name="vo")

@@ -1,0 +1,83 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from pydantic import ValidationError
+
+from app.core import errors
+from app.core.config import Settings, get_settings
+
+
+def test_default_database_is_sqlite_under_data_dir(tmp_path: Path) -> None:
+    s = Settings.explicit(data_dir=tmp_path / "d")
+    assert s.database_url is None
+    assert s.effective_database_url == f"sqlite:///{tmp_path / 'd' / 'atdn.sqlite3'}"
+    assert s.index_dir == tmp_path / "d" / "indexes"
+
+
+def test_environment_is_read_with_the_atdn_prefix(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("ATDN_DATABASE_URL", "postgresql+psycopg://u@h/db")
+    monkeypatch.setenv("ATDN_REQUIRE_POSTGRES", "1")
+    monkeypatch.setenv("ATDN_INDEX_FLAT_MAX", "7")
+    monkeypatch.setenv("ATDN_DATA_DIR", str(tmp_path))
+    s = Settings()
+    assert (s.effective_database_url, s.require_postgres, s.index_flat_max, s.data_dir) == (
+        "postgresql+psycopg://u@h/db",
+        True,
+        7,
+        tmp_path,
+    )
+
+
+def test_explicit_settings_ignore_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ATDN_INDEX_FLAT_MAX", "7")
+    monkeypatch.setenv("ATDN_DATABASE_URL", "postgresql+psycopg://u@h/db")
+    s = Settings.explicit(hnsw_m=16)
+    assert (s.index_flat_max, s.database_url, s.hnsw_m) == (20_000, None, 16)
+    assert isinstance(s, Settings)
+
+
+def test_get_settings_reads_the_environment_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    get_settings.cache_clear()
+    monkeypatch.setenv("ATDN_MAX_BATCH_FRAMES", "5")
+    try:
+        first = get_settings()
+        monkeypatch.setenv("ATDN_MAX_BATCH_FRAMES", "9")
+        assert get_settings() is first and first.max_batch_frames == 5
+    finally:
+        get_settings.cache_clear()
+
+
+@pytest.mark.parametrize("field", ["index_flat_max", "max_upload_mb", "max_batch_frames", "hnsw_ef_search"])
+def test_limits_must_be_positive(field: str) -> None:
+    with pytest.raises(ValidationError):
+        Settings.explicit(**{field: 0})
+
+
+def test_max_upload_bytes_is_mebibytes() -> None:
+    assert Settings.explicit(max_upload_mb=3).max_upload_bytes == 3 * 1024 * 1024
+
+
+def test_every_error_maps_to_its_http_status() -> None:
+    expected = {
+        errors.ServiceError: 500,
+        errors.NotFound: 404,
+        errors.Conflict: 409,
+        errors.IdempotencyInFlight: 409,
+        errors.InvalidInput: 422,
+        errors.IdempotencyMismatch: 422,
+        errors.PayloadTooLarge: 413,
+        errors.Unauthenticated: 401,
+        errors.Forbidden: 403,
+        errors.Unavailable: 503,
+    }
+    defined = {obj for obj in vars(errors).values() if isinstance(obj, type) and issubclass(obj, errors.ServiceError)}
+    assert defined == set(expected), "a new error needs a status here and a line in the docstring tree"
+    for cls, status in expected.items():
+        exc = cls("what went wrong")
+        assert (exc.http_status, exc.detail, str(exc)) == (status, "what went wrong", "what went wrong")
+        assert cls.__name__ in (errors.__doc__ or "")
+    assert len({cls.code for cls in expected}) == len(expected)
+    assert issubclass(errors.IdempotencyInFlight, errors.Conflict)
+    assert issubclass(errors.IdempotencyMismatch, errors.InvalidInput)
