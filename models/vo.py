@@ -1,0 +1,424 @@
+"""CLVO-style visual odometry: a pose regressor over optical flow (the paper's Fig. 2, §3.3.3).
+
+Input, per frame pair, at the network resolution (``VOConfig.net_width`` x ``net_height``):
+
+* 2 channels of flow, normalised by the focal length (``flow_u / fx``, ``flow_v / fy``) times
+  ``flow_gain``, so that the values do not depend on the camera or the resolution;
+* 2 channels of intrinsics per pixel, ``(u - cx) / fx`` and ``(v - cy) / fy``: the viewing ray,
+  so that one net serves several cameras.
+
+Output: the 6-DoF relative motion T_i_j (translation in metres, axis-angle in radians), in
+metric scale: the supervised training gives the scale.
+
+Inference modes of :class:`VisualOdometry`:
+
+* ``net``: the regressor alone (optionally averaged with its mirror image, ``mirror_tta``);
+* ``hybrid``: the rotation from an essential matrix fitted to the dense flow (MAGSAC++), the
+  translation direction and scale from the net;
+* ``geometric``: rotation and translation direction from the essential matrix, only the
+  scale (the length of the translation) from the net.
+
+A geometric estimate that fails its gate (too few inliers, an implausible rotation, or a
+direction that disagrees with the net) falls back to the net for that pair.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from models.data.kitti import Intrinsics
+from models.errors import ConfigError, ShapeError, WeightsError
+from models.flow import FlowEstimator, downsample_flow, make_flow, parse_flow_key
+from models.geometry import make_pose, so3_exp, so3_log, vec_to_pose
+
+VOMode = Literal["net", "hybrid", "geometric"]
+VO_MODES: tuple[str, ...] = ("net", "hybrid", "geometric")
+CHECKPOINT_KIND = "atdn-vo"
+
+
+@dataclass
+class VOConfig:
+    """Everything needed to rebuild the network; stored inside every checkpoint."""
+
+    image_width: int = 416  # images are resized to this before flow
+    image_height: int = 128
+    downsample: int = 2  # flow is average-pooled by this before the net
+    channels: tuple[int, ...] = (24, 48, 96, 160, 256)
+    hidden: int = 256
+    flow_gain: float = 20.0
+    # the net's raw outputs are multiplied by these: per-frame rotations are ~100x smaller
+    # than translations, and equal-sized raw outputs train better
+    output_scale: tuple[float, ...] = (1.0, 1.0, 1.0, 0.02, 0.02, 0.02)
+    flow: str = "dis-medium"
+
+    @property
+    def net_width(self) -> int:
+        return self.image_width // self.downsample
+
+    @property
+    def net_height(self) -> int:
+        return self.image_height // self.downsample
+
+    @property
+    def feature_size(self) -> tuple[int, int]:
+        """(h, w) of the last feature map: each stride-2 stage rounds up."""
+        h, w = self.net_height, self.net_width
+        for _ in self.channels:
+            h, w = -(-h // 2), -(-w // 2)
+        return h, w
+
+    def validate(self) -> None:
+        if self.image_width % (self.downsample * 8) or self.image_height % (self.downsample * 8):
+            raise ConfigError(
+                f"image size {self.image_width}x{self.image_height} must be a multiple of {self.downsample * 8} "
+                "(flow is pooled by the downsampling factor, and RAFT needs multiples of 8)"
+            )
+        if len(self.output_scale) != 6:
+            raise ConfigError(f"output_scale needs 6 entries, got {len(self.output_scale)}")
+
+
+def ray_channels(intrinsics: Intrinsics, width: int, height: int) -> np.ndarray:
+    """(2, height, width) float32: (u - cx) / fx and (v - cy) / fy at the given resolution."""
+    k = intrinsics.scaled(width, height)
+    u = (np.arange(width, dtype=np.float32) - k.cx) / k.fx
+    v = (np.arange(height, dtype=np.float32) - k.cy) / k.fy
+    return np.stack([np.broadcast_to(u[None, :], (height, width)), np.broadcast_to(v[:, None], (height, width))])
+
+
+def _block(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.LeakyReLU(0.1, inplace=True),
+        nn.Conv2d(cout, cout, 3, padding=1, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.LeakyReLU(0.1, inplace=True),
+    )
+
+
+class PoseRegressor(nn.Module):
+    """Flow + ray channels (B, 4, h, w) -> 6-DoF relative pose (B, 6).
+
+    Five stride-2 stages, then the spatial map is flattened (not pooled: where in the image a
+    flow pattern sits tells rotation from translation) into two small heads.
+    """
+
+    def __init__(self, config: VOConfig) -> None:
+        super().__init__()
+        config.validate()
+        self.config = config
+        chans = (4, *config.channels)
+        self.features = nn.Sequential(*[_block(a, b) for a, b in itertools.pairwise(chans)])
+        h, w = config.feature_size
+        flat = config.channels[-1] * h * w
+        self.trunk = nn.Sequential(nn.Flatten(), nn.Linear(flat, config.hidden), nn.LeakyReLU(0.1, inplace=True))
+        self.head_t = nn.Linear(config.hidden, 3)
+        self.head_r = nn.Linear(config.hidden, 3)
+        self.register_buffer("scale", torch.tensor(config.output_scale, dtype=torch.float32))
+        for head in (self.head_t, self.head_r):
+            nn.init.zeros_(head.bias)
+            nn.init.normal_(head.weight, std=1e-3)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Shape: x (B, 4, net_height, net_width) -> (B, 6)."""
+        c = self.config
+        if x.dim() != 4 or x.shape[1:] != (4, c.net_height, c.net_width):
+            raise ShapeError(f"PoseRegressor: expected (B, 4, {c.net_height}, {c.net_width}), got {tuple(x.shape)}")
+        z = self.trunk(self.features(x))
+        scale: torch.Tensor = self.scale  # type: ignore[assignment]
+        return torch.cat([self.head_t(z), self.head_r(z)], -1) * scale
+
+
+def net_input(flow: np.ndarray | torch.Tensor, rays: np.ndarray | torch.Tensor, config: VOConfig) -> torch.Tensor:
+    """Flow at the net resolution (B, 2, h, w) in pixels + rays (2, h, w) -> (B, 4, h, w) net input.
+
+    ``rays`` are the ray channels at the net resolution; the flow is divided by the focal
+    lengths those imply (the difference of rays of neighbouring pixels).
+    """
+    f = torch.as_tensor(flow, dtype=torch.float32)
+    r = torch.as_tensor(rays, dtype=torch.float32)
+    if f.dim() != 4 or f.shape[1] != 2 or r.shape != (2, *f.shape[2:]):
+        raise ShapeError(f"net_input: flow (B, 2, h, w) and rays (2, h, w), got {tuple(f.shape)}, {tuple(r.shape)}")
+    inv_fx = r[0, 0, 1] - r[0, 0, 0]
+    inv_fy = r[1, 1, 0] - r[1, 0, 0]
+    scale = torch.stack([inv_fx, inv_fy]).view(1, 2, 1, 1) * config.flow_gain
+    return torch.cat([f * scale, r.unsqueeze(0).expand(f.shape[0], -1, -1, -1)], 1)
+
+
+# --------------------------------------------------------------------------- mirror symmetry
+
+
+def mirror_flow(flow: torch.Tensor) -> torch.Tensor:
+    """The flow of the horizontally mirrored image pair: (B, 2, h, w), u negated."""
+    out = flow.flip(-1).clone()
+    out[:, 0] = -out[:, 0]
+    return out
+
+
+def mirror_intrinsics(intrinsics: Intrinsics) -> Intrinsics:
+    return dataclasses.replace(intrinsics, cx=intrinsics.width - 1 - intrinsics.cx)
+
+
+def mirror_pose_vec(v: torch.Tensor) -> torch.Tensor:
+    """Motion seen in the mirror (x -> -x): t = (-tx, ty, tz), w = (wx, -wy, -wz)."""
+    sign = torch.tensor([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0], dtype=v.dtype, device=v.device)
+    return v * sign
+
+
+def predict_pose_vectors(
+    model: PoseRegressor, flow_net: torch.Tensor, rays: torch.Tensor, rays_mirror: torch.Tensor | None
+) -> np.ndarray:
+    """Net pose vectors (B, 6) float64 from flow at the net resolution (B, 2, h, w).
+
+    With ``rays_mirror`` (the ray channels of the mirrored camera), the estimate is averaged
+    with the mirrored estimate of the mirrored flow: that cancels any left/right bias.
+    """
+    with torch.inference_mode():
+        x = net_input(flow_net, rays, model.config)
+        if rays_mirror is None:
+            return model(x).double().cpu().numpy()
+        xm = net_input(mirror_flow(flow_net), rays_mirror, model.config)
+        out = model(torch.cat([x, xm]))
+        n = len(flow_net)
+        return ((out[:n] + mirror_pose_vec(out[n:])) / 2).double().cpu().numpy()
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def save_vo_checkpoint(path: str | Path, model: PoseRegressor, meta: dict[str, Any]) -> Path:
+    """Weights + config + metadata (training data, flow estimator, resolution) in one file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "kind": CHECKPOINT_KIND,
+        "config": dataclasses.asdict(model.config),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "meta": meta,
+    }
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_vo_checkpoint(path: str | Path, device: str = "cpu") -> tuple[PoseRegressor, dict[str, Any]]:
+    """Rebuild the regressor from the checkpoint alone; returns (model in eval mode, meta)."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"{path}: VO checkpoint not found")
+    try:
+        payload = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:
+        raise WeightsError(f"{path}: not a readable checkpoint ({exc.__class__.__name__})") from None
+    if not isinstance(payload, dict) or payload.get("kind") != CHECKPOINT_KIND:
+        raise WeightsError(f"{path}: not an atdn VO checkpoint")
+    cfg = dict(payload["config"])
+    for key in ("channels", "output_scale"):
+        cfg[key] = tuple(cfg[key])
+    model = PoseRegressor(VOConfig(**cfg))
+    model.load_state_dict(payload["state_dict"])
+    return model.to(device).eval(), dict(payload.get("meta", {}))
+
+
+def weights_version(model: nn.Module) -> str:
+    """A short content hash of the weights: what the service records as the model version."""
+    buf = io.BytesIO()
+    for k, v in sorted(model.state_dict().items()):
+        buf.write(k.encode())
+        buf.write(v.detach().cpu().numpy().tobytes())
+    return hashlib.sha256(buf.getvalue()).hexdigest()[:12]
+
+
+# --------------------------------------------------------------------------- geometric rotation
+
+
+@dataclass(frozen=True)
+class EssentialGate:
+    """When to trust a rotation/direction from the essential matrix over the net's."""
+
+    min_inlier_share: float = 0.5
+    max_rotation_deg: float = 15.0
+    max_disagreement_deg: float = 2.0  # with the net's rotation
+    min_direction_cos: float = 0.8  # with the net's translation direction
+    min_net_translation_m: float = 0.05  # below this, no baseline: E is meaningless
+
+
+def essential_from_flow(
+    flow: np.ndarray,
+    intrinsics: Intrinsics,
+    step: int = 4,
+    border: int = 4,
+    threshold_px: float = 0.5,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Relative pose from one dense flow (2, H, W) via MAGSAC++ and recoverPose.
+
+    Returns (R, t_unit, inlier_share) for the motion T_1_2 (KITTI convention: points move
+    from camera 1 to camera 2 coordinates), or None when OpenCV finds no model.
+    """
+    import cv2
+
+    if flow.ndim != 3 or flow.shape[0] != 2:
+        raise ShapeError(f"essential_from_flow: expected (2, H, W), got {flow.shape}")
+    _, H, W = flow.shape
+    ys, xs = np.mgrid[border : H - border : step, border : W - border : step]
+    p1 = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    p2 = p1 + flow[:, ys.ravel(), xs.ravel()].T.astype(np.float64)
+    K = intrinsics.scaled(W, H).K
+    cv2.setRNGSeed(seed)
+    E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=threshold_px)
+    if E is None or E.shape != (3, 3):
+        return None
+    _, R, t, mask2 = cv2.recoverPose(E, p1, p2, K, mask=mask.copy())
+    share = float((mask2 > 0).mean())
+    # recoverPose gives x2 = R x1 + t, i.e. T_2_1; the KITTI relative pose T_1_2 is its inverse
+    R12 = R.T
+    t12 = -R.T @ t.ravel()
+    n = np.linalg.norm(t12)
+    if not np.isfinite(n) or n < 1e-9:
+        return None
+    return R12, t12 / n, share
+
+
+def fuse_with_essential(
+    net_vec: np.ndarray, geo: tuple[np.ndarray, np.ndarray, float] | None, mode: VOMode, gate: EssentialGate
+) -> tuple[np.ndarray, bool]:
+    """Combine one net estimate (6,) with the essential-matrix estimate; returns (T (4,4), used_geometry)."""
+    T_net = vec_to_pose(net_vec)
+    if mode == "net" or geo is None:
+        return T_net, False
+    R_geo, dir_geo, share = geo
+    t_net = net_vec[:3]
+    speed = float(np.linalg.norm(t_net))
+    if speed < gate.min_net_translation_m or share < gate.min_inlier_share:
+        return T_net, False
+    angle = float(np.degrees(np.linalg.norm(so3_log(R_geo))))
+    disagreement = float(np.degrees(np.linalg.norm(so3_log(R_geo.T @ so3_exp(net_vec[3:])))))
+    cos_dir = float(dir_geo @ t_net / speed)
+    if angle > gate.max_rotation_deg or disagreement > gate.max_disagreement_deg or cos_dir < gate.min_direction_cos:
+        return T_net, False
+    t = t_net if mode == "hybrid" else dir_geo * speed
+    return make_pose(R_geo, t), True
+
+
+# --------------------------------------------------------------------------- inference
+
+
+@dataclass
+class VOStats:
+    pairs: int = 0
+    geometric: int = 0
+    seconds: dict[str, float] = field(default_factory=lambda: {"flow": 0.0, "net": 0.0, "essential": 0.0})
+
+
+class VisualOdometry:
+    """Flow estimator + pose regressor (+ optional essential-matrix fusion), batched.
+
+    ``estimate`` works on batches of image pairs already at the configured image size.
+    """
+
+    def __init__(
+        self,
+        model: PoseRegressor,
+        flow: FlowEstimator | None = None,
+        mode: VOMode = "net",
+        mirror_tta: bool = True,
+        gate: EssentialGate | None = None,
+        device: str = "cpu",
+    ) -> None:
+        if mode not in VO_MODES:
+            raise ConfigError(f"unknown VO mode {mode!r}; choose one of {', '.join(VO_MODES)}")
+        self.model = model.to(device).eval()
+        self.config = model.config
+        self.flow = flow if flow is not None else make_flow(**parse_flow_key(self.config.flow))  # type: ignore[arg-type]
+        self.mode: VOMode = mode
+        self.mirror_tta = mirror_tta
+        self.gate = gate or EssentialGate()
+        self.device = device
+        self.stats = VOStats()
+        self._rays: dict[tuple[float, ...], tuple[torch.Tensor, torch.Tensor]] = {}
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", **kwargs: Any) -> VisualOdometry:
+        model, _ = load_vo_checkpoint(path, device)
+        return cls(model, device=device, **kwargs)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.config.image_width, self.config.image_height
+
+    def _ray_pair(self, intrinsics: Intrinsics) -> tuple[torch.Tensor, torch.Tensor]:
+        key = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, intrinsics.width, intrinsics.height)
+        if key not in self._rays:
+            c = self.config
+            plain = torch.from_numpy(ray_channels(intrinsics, c.net_width, c.net_height)).to(self.device)
+            mirrored = torch.from_numpy(ray_channels(mirror_intrinsics(intrinsics), c.net_width, c.net_height))
+            self._rays[key] = (plain, mirrored.to(self.device))
+        return self._rays[key]
+
+    def predict_vec(self, flow_net: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+        """Flow at the net resolution (B, 2, h, w) -> net pose vectors (B, 6), mirror-averaged if set."""
+        rays, rays_m = self._ray_pair(intrinsics)
+        f = torch.from_numpy(np.ascontiguousarray(flow_net, dtype=np.float32)).to(self.device)
+        return predict_pose_vectors(self.model, f, rays, rays_m if self.mirror_tta else None)
+
+    def estimate(self, images1: np.ndarray, images2: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+        """Relative poses T_1_2 (B, 4, 4) of image pairs (B, H, W[, 3]) uint8 at ``image_size``.
+
+        ``intrinsics`` describe the images at their own size.
+        """
+        import time
+
+        if images1.shape[1:3] != (self.config.image_height, self.config.image_width):
+            raise ShapeError(
+                f"VisualOdometry: images must be {self.config.image_width}x{self.config.image_height}, "
+                f"got {images1.shape[2]}x{images1.shape[1]}"
+            )
+        t0 = time.perf_counter()
+        flow = self.flow(images1, images2)
+        t1 = time.perf_counter()
+        vecs = self.predict_vec(downsample_flow(flow, self.config.downsample), intrinsics)
+        t2 = time.perf_counter()
+        out = np.empty((len(vecs), 4, 4))
+        for b, v in enumerate(vecs):
+            geo = essential_from_flow(flow[b], intrinsics) if self.mode != "net" else None
+            out[b], used = fuse_with_essential(v, geo, self.mode, self.gate)
+            self.stats.geometric += int(used)
+        t3 = time.perf_counter()
+        self.stats.pairs += len(vecs)
+        self.stats.seconds["flow"] += t1 - t0
+        self.stats.seconds["net"] += t2 - t1
+        self.stats.seconds["essential"] += t3 - t2
+        return out
+
+    def run(
+        self, images: Sequence[np.ndarray] | np.ndarray, intrinsics: Intrinsics, batch: int = 32, progress: bool = False
+    ) -> np.ndarray:
+        """Compose the trajectory (N, 4, 4) of a frame sequence, starting at the identity."""
+        from models.geometry import trajectory_from_relative
+
+        n = len(images)
+        rel = np.empty((max(n - 1, 0), 4, 4))
+        starts = range(0, n - 1, batch)
+        if progress:
+            from tqdm import tqdm
+
+            starts = tqdm(starts, desc="vo", unit="batch")
+        for s in starts:
+            e = min(n - 1, s + batch)
+            a = np.stack([images[i] for i in range(s, e)])
+            b = np.stack([images[i + 1] for i in range(s, e)])
+            rel[s:e] = self.estimate(a, b, intrinsics)
+        return trajectory_from_relative(rel)

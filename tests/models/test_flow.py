@@ -1,0 +1,115 @@
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from models.errors import ConfigError, ShapeError, WeightsError
+from models.flow import FlowCache, FlowCacheKey, RAFTFlow, dataset_key, downsample_flow, make_flow
+
+
+def textured_pair(shift_x: int = 3, shift_y: int = 1, size=(96, 32), batch: int = 2):
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.integers(0, 255, (size[1] + 20, size[0] + 20), np.uint8), (5, 5), 0)
+    a = base[10 : 10 + size[1], 10 : 10 + size[0]]
+    # image 2 sees the content moved by (-shift_x, -shift_y): flow is (-shift_x, -shift_y)
+    b = base[10 + shift_y : 10 + shift_y + size[1], 10 + shift_x : 10 + shift_x + size[0]]
+    return np.stack([a] * batch), np.stack([b] * batch)
+
+
+@pytest.mark.parametrize(("name", "kw"), [("dis", {"preset": "fast"}), ("dis", {"preset": "medium"}), ("farneback", {})])
+def test_opencv_flow_recovers_a_shift(name, kw):
+    a, b = textured_pair()
+    flow = make_flow(name, **kw)(a, b)
+    assert flow.shape == (2, 2, 32, 96)
+    assert flow.dtype == np.float32
+    inner = flow[:, :, 8:-8, 8:-8]
+    assert np.median(inner[:, 0]) == pytest.approx(-3.0, abs=0.15)
+    assert np.median(inner[:, 1]) == pytest.approx(-1.0, abs=0.15)
+
+
+def test_rgb_and_grey_inputs_agree():
+    a, b = textured_pair()
+    rgb_a, rgb_b = np.repeat(a[..., None], 3, -1), np.repeat(b[..., None], 3, -1)
+    flow = make_flow("dis", preset="fast")
+    np.testing.assert_allclose(flow(rgb_a, rgb_b), flow(a, b), atol=1e-5)
+
+
+def test_threaded_batch_equals_one_by_one():
+    a, b = textured_pair(batch=6)
+    a[3] = np.roll(a[3], 2, axis=1)
+    f2 = make_flow("dis", preset="medium", threads=2)(a, b)
+    f1 = np.concatenate([make_flow("dis", preset="medium", threads=1)(a[i : i + 1], b[i : i + 1]) for i in range(6)])
+    np.testing.assert_allclose(f2, f1, atol=1e-6)
+
+
+def test_bad_inputs():
+    a, b = textured_pair()
+    with pytest.raises(ShapeError, match="uint8"):
+        make_flow("dis")(a.astype(np.float32), b)
+    with pytest.raises(ShapeError, match="differ in shape"):
+        make_flow("dis")(a, b[:, :, :-1])
+    with pytest.raises(ConfigError, match="unknown flow estimator 'gma'"):
+        make_flow("gma")
+    with pytest.raises(ConfigError, match="unknown DIS preset"):
+        make_flow("dis", preset="slow")
+
+
+def test_raft_without_weights_says_so():
+    with pytest.raises(WeightsError, match="needs its weights as a local file"):
+        make_flow("raft_small")
+    with pytest.raises(WeightsError, match="not found"):
+        RAFTFlow("raft_small", weights="/nonexistent/raft.pth")
+
+
+def test_raft_runs_with_random_weights_from_a_file(tmp_path):
+    from models.flow import _import_torchvision_raft
+
+    raft_small, _ = _import_torchvision_raft()
+    torch.manual_seed(0)
+    path = tmp_path / "raft_small_random.pth"
+    torch.save(raft_small(weights=None).state_dict(), path)
+    est = make_flow("raft_small", weights=path)
+    # RAFT's correlation pyramid needs at least 128 px on each side
+    a, b = textured_pair(size=(128, 128), batch=1)
+    flow = est(a, b)
+    assert flow.shape == (1, 2, 128, 128)
+    assert np.isfinite(flow).all()
+    assert est.key.startswith("raft_small-")
+    with pytest.raises(ShapeError, match="multiples of 8"):
+        est(a[:, :30], b[:, :30])
+    (tmp_path / "garbage.pth").write_bytes(b"not a checkpoint")
+    with pytest.raises(WeightsError, match="not a raft_small state_dict"):
+        make_flow("raft_small", weights=tmp_path / "garbage.pth")
+
+
+def test_downsample_flow_averages_and_rescales():
+    flow = np.ones((1, 2, 4, 8), np.float32) * 4.0
+    flow[0, 0, :2, :2] = 8.0
+    out = downsample_flow(flow, 2)
+    assert out.shape == (1, 2, 2, 4)
+    assert out[0, 0, 0, 0] == pytest.approx(4.0)  # mean 8 px at half resolution
+    assert out[0, 1, 1, 1] == pytest.approx(2.0)
+
+
+def test_flow_cache_keys_and_round_trip(tmp_path):
+    rng = np.random.default_rng(1)
+    base = cv2.GaussianBlur(rng.integers(0, 255, (40, 120), np.uint8), (5, 5), 0)
+    images = np.stack([np.roll(base, k, axis=1)[4:36, 4:100] for k in range(5)])
+    cache = FlowCache(tmp_path / "cache")
+    key = FlowCacheKey(dataset_key(tmp_path / "data"), "00", "dis-fast", 48, 16)
+    est = make_flow("dis", preset="fast")
+    fwd = cache.build(key, 2, images, est, downsample=2)
+    back = cache.build(key, -2, images, est, downsample=2)
+    assert fwd.shape == (3, 2, 16, 48)
+    assert fwd.dtype == np.float16
+    # frame k+2 is frame k rolled 2 px right: forward flow +2 px (1 px at half size), backward -1
+    assert np.median(fwd[:, 0, 4:-4, 4:-4]) == pytest.approx(1.0, abs=0.1)
+    assert np.median(back[:, 0, 4:-4, 4:-4]) == pytest.approx(-1.0, abs=0.1)
+    files = sorted(p.name for p in key.folder(tmp_path / "cache").iterdir())
+    assert files == ["pairs_g+2.npy", "pairs_g-2.npy"]
+    # a second build loads from disk and never calls the estimator
+    again = cache.build(key, 2, images, lambda *_: pytest.fail("recomputed"), downsample=2)
+    np.testing.assert_array_equal(np.asarray(again), np.asarray(fwd))
+    other = FlowCacheKey(key.dataset, "00", "farneback", 48, 16)
+    assert cache.load(other, 2) is None
+    assert dataset_key(tmp_path / "data") != dataset_key(tmp_path / "data2")
