@@ -16,7 +16,9 @@ def textured_pair(shift_x: int = 3, shift_y: int = 1, size=(96, 32), batch: int 
     return np.stack([a] * batch), np.stack([b] * batch)
 
 
-@pytest.mark.parametrize(("name", "kw"), [("dis", {"preset": "fast"}), ("dis", {"preset": "medium"}), ("farneback", {})])
+@pytest.mark.parametrize(
+    ("name", "kw"), [("dis", {"preset": "fast"}), ("dis", {"preset": "medium"}), ("farneback", {})]
+)
 def test_opencv_flow_recovers_a_shift(name, kw):
     a, b = textured_pair()
     flow = make_flow(name, **kw)(a, b)
