@@ -97,6 +97,8 @@ def train_vo_command(
     max_gap: Annotated[int, typer.Option(help="Frame gaps 1..G are trained on.")] = 3,
     samples_per_epoch: Annotated[int | None, typer.Option(help="Pairs per epoch (default: all g=1 pairs).")] = None,
     flow: Annotated[str, typer.Option(help="Flow estimator key, e.g. dis-medium or dis-fast.")] = "dis-medium",
+    head: Annotated[str, typer.Option(help="regress, or motion_field (least-squares motion-field fit).")] = "regress",
+    rot_weight: Annotated[float, typer.Option(help="Weight of the rotation error (radians) in the loss.")] = 1000.0,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
     seed: Annotated[int, typer.Option()] = 0,
     cache: Annotated[Path | None, typer.Option(help="Flow cache folder (default ROOT/flow_cache).")] = None,
@@ -111,7 +113,7 @@ def train_vo_command(
         raise ConfigError(f"--epochs and --windows need {len(PAPER_STAGES)} values each")
     stages = tuple(Stage(s.alpha, w, e) for s, w, e in zip(PAPER_STAGES, win, ep, strict=True))
     conf = VOTrainConfig(stages=stages, max_gap=max_gap, samples_per_epoch=samples_per_epoch, device=device, seed=seed)
-    result = train_vo(data, _csv(train), val, out, conf, VOConfig(flow=flow), cache_dir=cache)
+    result = train_vo(data, _csv(train), val, out, conf, VOConfig(flow=flow, head=head), cache_dir=cache)
     typer.echo(f"best {result.best} -> {result.checkpoint}")
 
 

@@ -54,8 +54,15 @@ class VOConfig:
     image_width: int = 416  # images are resized to this before flow
     image_height: int = 128
     downsample: int = 2  # flow is average-pooled by this before the net
-    channels: tuple[int, ...] = (24, 48, 96, 160, 256)
+    # "regress": conv stages flattened into a 6-DoF regressor (CLVO).
+    # "motion_field": the net predicts per-pixel inverse depth and confidence, and the pose is the
+    # weighted least-squares fit of the motion-field equations to the flow (see MotionFieldHead).
+    head: str = "regress"
+    channels: tuple[int, ...] = (16, 32, 64, 128, 192)
+    convs_per_stage: int = 1  # 3x3 convs at each resolution, the first with stride 2
     hidden: int = 256
+    mf_stages: int = 2  # motion_field: stride-2 stages before the per-pixel head (cells of 2^k px)
+    mf_iterations: int = 3  # motion_field: re-linearisations around the current rotation
     flow_gain: float = 20.0
     # the net's raw outputs are multiplied by these: per-frame rotations are ~100x smaller
     # than translations, and equal-sized raw outputs train better
@@ -84,6 +91,8 @@ class VOConfig:
                 f"image size {self.image_width}x{self.image_height} must be a multiple of {self.downsample * 8} "
                 "(flow is pooled by the downsampling factor, and RAFT needs multiples of 8)"
             )
+        if self.head not in ("regress", "motion_field"):
+            raise ConfigError(f"unknown VO head {self.head!r}; choose regress or motion_field")
         if len(self.output_scale) != 6:
             raise ConfigError(f"output_scale needs 6 entries, got {len(self.output_scale)}")
 
@@ -96,36 +105,40 @@ def ray_channels(intrinsics: Intrinsics, width: int, height: int) -> np.ndarray:
     return np.stack([np.broadcast_to(u[None, :], (height, width)), np.broadcast_to(v[:, None], (height, width))])
 
 
-def _block(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False),
-        nn.BatchNorm2d(cout),
-        nn.LeakyReLU(0.1, inplace=True),
-        nn.Conv2d(cout, cout, 3, padding=1, bias=False),
-        nn.BatchNorm2d(cout),
-        nn.LeakyReLU(0.1, inplace=True),
-    )
+def _block(cin: int, cout: int, convs: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for k in range(convs):
+        layers += [
+            nn.Conv2d(cin if k == 0 else cout, cout, 3, stride=2 if k == 0 else 1, padding=1, bias=False),
+            nn.BatchNorm2d(cout),
+            nn.LeakyReLU(0.1, inplace=True),
+        ]
+    return nn.Sequential(*layers)
 
 
 class PoseRegressor(nn.Module):
     """Flow + ray channels (B, 4, h, w) -> 6-DoF relative pose (B, 6).
 
-    Five stride-2 stages, then the spatial map is flattened (not pooled: where in the image a
-    flow pattern sits tells rotation from translation) into two small heads.
+    ``head="regress"``: five stride-2 stages, then the spatial map is flattened (not pooled:
+    where in the image a flow pattern sits tells rotation from translation) into two small
+    heads. ``head="motion_field"``: see :class:`MotionFieldHead`.
     """
 
     def __init__(self, config: VOConfig) -> None:
         super().__init__()
         config.validate()
         self.config = config
+        self.register_buffer("scale", torch.tensor(config.output_scale, dtype=torch.float32))
+        if config.head == "motion_field":
+            self.motion_field = MotionFieldHead(config)
+            return
         chans = (4, *config.channels)
-        self.features = nn.Sequential(*[_block(a, b) for a, b in itertools.pairwise(chans)])
+        self.features = nn.Sequential(*[_block(a, b, config.convs_per_stage) for a, b in itertools.pairwise(chans)])
         h, w = config.feature_size
         flat = config.channels[-1] * h * w
         self.trunk = nn.Sequential(nn.Flatten(), nn.Linear(flat, config.hidden), nn.LeakyReLU(0.1, inplace=True))
         self.head_t = nn.Linear(config.hidden, 3)
         self.head_r = nn.Linear(config.hidden, 3)
-        self.register_buffer("scale", torch.tensor(config.output_scale, dtype=torch.float32))
         for head in (self.head_t, self.head_r):
             nn.init.zeros_(head.bias)
             nn.init.normal_(head.weight, std=1e-3)
@@ -135,9 +148,131 @@ class PoseRegressor(nn.Module):
         c = self.config
         if x.dim() != 4 or x.shape[1:] != (4, c.net_height, c.net_width):
             raise ShapeError(f"PoseRegressor: expected (B, 4, {c.net_height}, {c.net_width}), got {tuple(x.shape)}")
+        if c.head == "motion_field":
+            return self.motion_field(x)
         z = self.trunk(self.features(x))
         scale: torch.Tensor = self.scale  # type: ignore[assignment]
         return torch.cat([self.head_t(z), self.head_r(z)], -1) * scale
+
+
+def auxiliary_loss(model: PoseRegressor, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor | None:
+    """The head's own training aid (motion_field: the flow residual under the true motion), or None."""
+    if model.config.head == "motion_field":
+        return model.motion_field.flow_residual(x, target)
+    return None
+
+
+class MotionFieldHead(nn.Module):
+    """Pose as the weighted least-squares fit of the motion field to the flow.
+
+    For a pixel at normalised coordinates (x, y) with inverse depth ρ, a small motion
+    T_1_2 = (R = exp(ω), t) moves it by (to first order in ω, exactly in t for ρ taken at the
+    point's distance after the motion)::
+
+        δx = ρ (x t_z - t_x) + x y ω_x - (1 + x²) ω_y + y ω_z
+        δy = ρ (y t_z - t_y) + (1 + y²) ω_x - x y ω_y - x ω_z
+
+    The net predicts ρ and a confidence w per cell; (t, ω) then solve a 6x6 linear system,
+    differentiably, and the system is re-linearised around the current rotation (the flow is
+    derotated exactly) ``mf_iterations`` times. Rotation thus comes from the geometry of every
+    pixel at once, which a plain regressor finds hard (FINDINGS.md); the metric scale comes from
+    ρ, which the net learns from the scene (the road is 1.65 m below the camera).
+    """
+
+    def __init__(self, config: VOConfig) -> None:
+        super().__init__()
+        self.config = config
+        chans = (4, *config.channels[: config.mf_stages])
+        self.encoder = nn.Sequential(*[_block(a, b, config.convs_per_stage) for a, b in itertools.pairwise(chans)])
+        c = chans[-1]
+        self.context = nn.Sequential(
+            nn.Conv2d(c, c, 3, padding=2, dilation=2, bias=False),
+            nn.BatchNorm2d(c),
+            nn.LeakyReLU(0.1, inplace=True),
+            nn.Conv2d(c, c, 3, padding=4, dilation=4, bias=False),
+            nn.BatchNorm2d(c),
+            nn.LeakyReLU(0.1, inplace=True),
+        )
+        self.global_ctx = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(c, c), nn.LeakyReLU(0.1))
+        self.out = nn.Conv2d(2 * c, 2, 1, bias=True)
+        nn.init.zeros_(self.out.weight)
+        assert self.out.bias is not None
+        nn.init.zeros_(self.out.bias)
+        self.cell = 2**config.mf_stages
+
+    def cell_geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Flow in normalised units and cell-centre rays, both (B, 2, h', w'), from the net input."""
+        pooled = nn.functional.avg_pool2d(x, self.cell)
+        return pooled[:, :2] / self.config.flow_gain, pooled[:, 2:]
+
+    def inverse_depth_and_weight(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, h', w') inverse depth in 1/m (positive) and confidence (positive)."""
+        f = self.encoder(x)
+        f = self.context(f)
+        g = self.global_ctx(f)[:, :, None, None].expand_as(f)
+        raw = self.out(torch.cat([f, g], 1))
+        # ρ starts near 1/8 m: a plausible street depth, so that the first solves are sane
+        rho = nn.functional.softplus(raw[:, 0] - 2.0) * 0.98 + 0.02 * torch.sigmoid(raw[:, 0])
+        weight = nn.functional.softplus(raw[:, 1]) + 1e-3
+        return rho, weight
+
+    def flow_residual(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Training aid: how well the predicted ρ explains the flow under the true motion.
+
+        With the ground-truth motion (which supervised VO has anyway) the flow of each cell is
+        ρ·A·t + B·ω; the mean Huber norm of its residual teaches ρ the depth structure of the
+        scene long before the pose loss alone could. Shape: target (B, 6) -> scalar.
+        """
+        from models.geometry import so3_exp_torch
+
+        flow, rays = self.cell_geometry(x)
+        rho, _ = self.inverse_depth_and_weight(x)
+        xs, ys = rays[:, 0], rays[:, 1]
+        R = so3_exp_torch(target[:, 3:])
+        t = target[:, :3]
+        ray = torch.einsum("bhwi,bij->bhwj", torch.stack([xs, ys, torch.ones_like(xs)], -1), R)
+        xr, yr = ray[..., 0] / ray[..., 2], ray[..., 1] / ray[..., 2]
+        # translation in the derotated camera, t' = R^T t
+        tv = (R.transpose(1, 2) @ t[..., None])[..., 0]
+        tx, ty, tz = (tv[:, i, None, None] for i in range(3))
+        px = xr + rho * (xr * tz - tx)
+        py = yr + rho * (yr * tz - ty)
+        err = torch.stack([px - (xs + flow[:, 0]), py - (ys + flow[:, 1])], 1) * self.config.flow_gain
+        return nn.functional.huber_loss(err, torch.zeros_like(err), delta=0.5)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        from models.geometry import so3_exp_torch, so3_log_torch
+
+        flow, rays = self.cell_geometry(x)
+        rho, weight = self.inverse_depth_and_weight(x)
+        B = x.shape[0]
+        xs, ys = rays[:, 0], rays[:, 1]
+        target = torch.stack([xs + flow[:, 0], ys + flow[:, 1]], 1)  # where each cell centre went
+        R = torch.eye(3, dtype=x.dtype, device=x.device).expand(B, 3, 3)
+        t = torch.zeros(B, 3, dtype=x.dtype, device=x.device)
+        ones = torch.ones_like(xs)
+        for _ in range(self.config.mf_iterations):
+            # cell rays of the virtual camera 1' = camera 1 rotated by the current R
+            ray = torch.einsum("bhwi,bij->bhwj", torch.stack([xs, ys, ones], -1), R)  # (R^T r)^T = r^T R
+            xr, yr = ray[..., 0] / ray[..., 2], ray[..., 1] / ray[..., 2]
+            fx, fy = target[:, 0] - xr, target[:, 1] - yr
+            zero = torch.zeros_like(xr)
+            # Jacobian rows (B, h, w, 6) of δx and δy with respect to (t', δω)
+            jx = torch.stack([-rho, zero, rho * xr, xr * yr, -(1 + xr * xr), yr], -1)
+            jy = torch.stack([zero, -rho, rho * yr, 1 + yr * yr, -xr * yr, -xr], -1)
+            w = weight[..., None]
+            J = torch.cat([jx.flatten(1, 2), jy.flatten(1, 2)], 1)  # (B, 2N, 6)
+            W = torch.cat([w.flatten(1, 2), w.flatten(1, 2)], 1)  # (B, 2N, 1)
+            r = torch.cat([fx.flatten(1), fy.flatten(1)], 1)[..., None]  # (B, 2N, 1)
+            JtW = (J * W).transpose(1, 2)
+            M = JtW @ J
+            M = M + 1e-6 * M.diagonal(dim1=1, dim2=2).mean(-1)[:, None, None] * torch.eye(6, dtype=x.dtype)
+            sol = torch.linalg.solve(M, JtW @ r)[..., 0]
+            t_virtual, d_omega = sol[:, :3], sol[:, 3:]
+            # X2 = R_δ^T (X1' - t'), X1' = R^T X1: the full motion is R R_δ and t = R t'
+            t = (R @ t_virtual[..., None])[..., 0]
+            R = R @ so3_exp_torch(d_omega)
+        return torch.cat([t, so3_log_torch(R)], -1)
 
 
 def net_input(flow: np.ndarray | torch.Tensor, rays: np.ndarray | torch.Tensor, config: VOConfig) -> torch.Tensor:

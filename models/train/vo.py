@@ -39,6 +39,7 @@ from models.metrics import evaluate_odometry
 from models.vo import (
     PoseRegressor,
     VOConfig,
+    auxiliary_loss,
     mirror_flow,
     mirror_intrinsics,
     mirror_pose_vec,
@@ -71,7 +72,9 @@ class VOTrainConfig:
     lr_max: float = 1e-3
     lr_min: float = 1e-6
     weight_decay: float = 1e-4
-    rot_weight: float = 100.0
+    # a 0.2 degree rotation error then weighs as much as a 0.1 m translation error
+    rot_weight: float = 1000.0
+    aux_weight: float = 1.0  # the head's own training aid, if it has one (motion_field)
     seed: int = 0
     device: str = "cpu"
     threads: int = 2
@@ -278,14 +281,18 @@ def train_vo(
                 )
             for _ in step_iter:
                 x, target = sampler.batch(windows, stage.window, vo_conf)
-                pred = model(x.to(conf.device)).view(windows, stage.window, 6)
-                loss = curriculum_loss(pred, target.to(conf.device), stage.alpha, conf.rot_weight)
+                x, target = x.to(conf.device), target.to(conf.device)
+                pred = model(x).view(windows, stage.window, 6)
+                loss = curriculum_loss(pred, target, stage.alpha, conf.rot_weight)
+                aux = auxiliary_loss(model, x, target.view(-1, 6))
+                if aux is not None:
+                    loss = loss + conf.aux_weight * aux
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
                 opt.step()
                 sched.step()
-                losses.append(float(loss))
+                losses.append(loss.item())
                 if conf.progress and len(losses) % 20 == 0:
                     step_iter.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
             model.eval()

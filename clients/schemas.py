@@ -1,0 +1,425 @@
+"""The typed values of the map API: small frozen dataclasses parsed from its JSON.
+
+Poses are ``Pose``: a tuple of 12 floats, the 3x4 row-major ``T_world_camera`` of the KITTI
+convention, exactly as the API sends them (``pose_matrix`` turns one into a (3, 4) array).
+Tuples keep the client free of numpy and keep every value hashable and comparable.
+
+Each ``from_json`` raises ``ResponseFormatError`` naming the missing or malformed field, so a
+service that drifts from the contract fails loudly at the boundary, not later in caller code.
+Fields the contract does not name are ignored, which lets the service add fields freely.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
+
+from clients.exceptions import InputError, ResponseFormatError
+
+if TYPE_CHECKING:
+    import numpy as np
+
+__all__ = [
+    "Camera",
+    "FrameMeta",
+    "FrameResult",
+    "Health",
+    "IngestResult",
+    "Keyframe",
+    "KeyframePage",
+    "Map",
+    "Pose",
+    "RelocCandidate",
+    "RelocMethod",
+    "RelocResult",
+    "Session",
+    "TrajectoryFrame",
+    "UploadSummary",
+    "pose_matrix",
+]
+
+Pose = tuple[float, ...]
+"""12 floats: the 3x4 row-major T_world_camera (KITTI). Always of length 12 when parsed."""
+
+RelocMethod = Literal["loose", "tight"]
+TrajectoryFormat = Literal["kitti", "tum", "json"]
+ExportFormat = Literal["bundle", "kitti", "tum", "json"]
+
+_T = TypeVar("_T")
+
+
+def pose_matrix(pose: Sequence[float]) -> np.ndarray:
+    """A 12-float pose as a float64 (3, 4) array (imports numpy on first use).
+
+    Shape: (12,) -> (3, 4).
+    """
+    import numpy as np
+
+    if len(pose) != 12:
+        raise ValueError(f"pose_matrix: expected 12 floats, got {len(pose)}")
+    return np.asarray(pose, dtype=np.float64).reshape(3, 4)
+
+
+# --------------------------------------------------------------------------- parsing helpers
+
+
+_MISSING: Any = object()
+
+
+class _Fields:
+    """Typed reads from one JSON object; errors name ``what`` and the field."""
+
+    def __init__(self, data: object, what: str) -> None:
+        if not isinstance(data, Mapping):
+            raise ResponseFormatError(f"{what}: expected a JSON object, got {type(data).__name__}")
+        self.data: Mapping[str, Any] = data
+        self.what = what
+
+    def _get(self, key: str) -> Any:
+        if key not in self.data:
+            raise ResponseFormatError(f"{self.what}: missing field {key!r}")
+        return self.data[key]
+
+    def _fail(self, key: str, expected: str, value: object) -> ResponseFormatError:
+        return ResponseFormatError(f"{self.what}: field {key!r} should be {expected}, got {value!r:.80}")
+
+    def integer(self, key: str, default: Any = _MISSING) -> Any:
+        if key not in self.data and default is not _MISSING:
+            return default
+        value = self._get(key)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self._fail(key, "an integer", value)
+        return value
+
+    def opt_integer(self, key: str) -> int | None:
+        return None if self.data.get(key) is None else self.integer(key)
+
+    def number(self, key: str) -> float:
+        value = self._get(key)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self._fail(key, "a number", value)
+        return float(value)
+
+    def text(self, key: str, default: Any = _MISSING) -> Any:
+        if key not in self.data and default is not _MISSING:
+            return default
+        value = self._get(key)
+        if not isinstance(value, str):
+            raise self._fail(key, "a string", value)
+        return value
+
+    def flag(self, key: str, default: Any = _MISSING) -> Any:
+        if key not in self.data and default is not _MISSING:
+            return default
+        value = self._get(key)
+        if not isinstance(value, bool):
+            raise self._fail(key, "a boolean", value)
+        return value
+
+    def when(self, key: str) -> datetime:
+        value = self.text(key)
+        try:
+            return datetime.fromisoformat(value)
+        except ValueError:
+            raise self._fail(key, "an ISO 8601 date-time", value) from None
+
+    def pose(self, key: str) -> Pose:
+        value = self._get(key)
+        if (
+            not isinstance(value, list)
+            or len(value) != 12
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+        ):
+            raise self._fail(key, "a list of 12 numbers", value)
+        return tuple(float(v) for v in value)
+
+    def obj(self, key: str) -> _Fields:
+        return _Fields(self._get(key), f"{self.what}.{key}")
+
+    def items(self, key: str, parse: Callable[[object, str], _T]) -> tuple[_T, ...]:
+        value = self._get(key)
+        if not isinstance(value, list):
+            raise self._fail(key, "a list", value)
+        return tuple(parse(item, f"{self.what}.{key}[{i}]") for i, item in enumerate(value))
+
+
+# --------------------------------------------------------------------------- values
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole intrinsics of the uploaded images, in pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def to_json(self) -> dict[str, float | int]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "camera") -> Camera:
+        f = _Fields(data, what)
+        return cls(
+            fx=f.number("fx"),
+            fy=f.number("fy"),
+            cx=f.number("cx"),
+            cy=f.number("cy"),
+            width=f.integer("width"),
+            height=f.integer("height"),
+        )
+
+
+@dataclass(frozen=True)
+class Health:
+    status: str
+    database: str
+    models: Mapping[str, str]
+    maps: int
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "health") -> Health:
+        f = _Fields(data, what)
+        models = f.obj("models").data
+        return cls(
+            status=f.text("status"),
+            database=f.text("database"),
+            models={str(k): str(v) for k, v in models.items()},
+            maps=f.integer("maps"),
+        )
+
+
+@dataclass(frozen=True)
+class Map:
+    id: int
+    name: str
+    description: str
+    created_at: datetime
+    session_count: int
+    frame_count: int
+    keyframe_count: int
+    # Not in the contract's table, but sent by the service: the encoder the map's embeddings use.
+    encoder_version: str | None = None
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "map") -> Map:
+        f = _Fields(data, what)
+        return cls(
+            id=f.integer("id"),
+            name=f.text("name"),
+            description=f.text("description", ""),
+            created_at=f.when("created_at"),
+            session_count=f.integer("session_count"),
+            frame_count=f.integer("frame_count"),
+            keyframe_count=f.integer("keyframe_count"),
+            encoder_version=f.text("encoder_version", None),
+        )
+
+
+@dataclass(frozen=True)
+class Session:
+    """One drive of one vehicle in a map; ``next_index`` is the frame index it expects next."""
+
+    id: int
+    map_id: int
+    vehicle_id: str
+    camera: Camera
+    frame_count: int
+    keyframe_count: int
+    created_at: datetime
+    next_index: int
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "session") -> Session:
+        f = _Fields(data, what)
+        frame_count = f.integer("frame_count")
+        return cls(
+            id=f.integer("id"),
+            map_id=f.integer("map_id"),
+            vehicle_id=f.text("vehicle_id"),
+            camera=Camera.from_json(f.obj("camera").data, f"{what}.camera"),
+            frame_count=frame_count,
+            keyframe_count=f.integer("keyframe_count"),
+            created_at=f.when("created_at"),
+            # The create answer may leave it out; frames are contiguous from 0, so it is frame_count.
+            next_index=f.integer("next_index", frame_count),
+        )
+
+
+@dataclass(frozen=True)
+class FrameMeta:
+    """What ``meta`` says about one uploaded image."""
+
+    index: int
+    timestamp: float
+
+    def __post_init__(self) -> None:
+        if isinstance(self.index, bool) or not isinstance(self.index, int) or self.index < 0:
+            raise InputError(f"frame index must be an integer >= 0, got {self.index!r}")
+        if not math.isfinite(self.timestamp):
+            raise InputError(f"frame {self.index}: timestamp must be finite, got {self.timestamp!r}")
+
+    def to_json(self) -> dict[str, float | int]:
+        return {"index": self.index, "timestamp": float(self.timestamp)}
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """The VO pose of one ingested frame, and its keyframe id when it became a keyframe."""
+
+    index: int
+    pose: Pose
+    keyframe_id: int | None
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "frame") -> FrameResult:
+        f = _Fields(data, what)
+        return cls(index=f.integer("index"), pose=f.pose("pose"), keyframe_id=f.opt_integer("keyframe_id"))
+
+
+@dataclass(frozen=True)
+class IngestResult:
+    frames: tuple[FrameResult, ...]
+    keyframes_added: int
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "ingest") -> IngestResult:
+        f = _Fields(data, what)
+        return cls(frames=f.items("frames", FrameResult.from_json), keyframes_added=f.integer("keyframes_added"))
+
+
+@dataclass(frozen=True)
+class TrajectoryFrame:
+    index: int
+    timestamp: float
+    pose: Pose
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "trajectory frame") -> TrajectoryFrame:
+        f = _Fields(data, what)
+        return cls(index=f.integer("index"), timestamp=f.number("timestamp"), pose=f.pose("pose"))
+
+
+@dataclass(frozen=True)
+class Keyframe:
+    """A frame kept in the map; ``pose`` is in the map's frame."""
+
+    id: int
+    session_id: int
+    frame_index: int
+    timestamp: float
+    pose: Pose
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "keyframe") -> Keyframe:
+        f = _Fields(data, what)
+        return cls(
+            id=f.integer("id"),
+            session_id=f.integer("session_id"),
+            frame_index=f.integer("frame_index"),
+            timestamp=f.number("timestamp"),
+            pose=f.pose("pose"),
+        )
+
+
+@dataclass(frozen=True)
+class KeyframePage:
+    """One page of a map's keyframes; ``count`` is what the service reports."""
+
+    data: tuple[Keyframe, ...]
+    count: int
+    offset: int
+    limit: int
+
+    @classmethod
+    def from_json(cls, data: object, *, offset: int, limit: int, what: str = "keyframes") -> KeyframePage:
+        f = _Fields(data, what)
+        return cls(data=f.items("data", Keyframe.from_json), count=f.integer("count"), offset=offset, limit=limit)
+
+
+@dataclass(frozen=True)
+class RelocCandidate:
+    keyframe_id: int
+    distance: float
+    pose: Pose
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "candidate") -> RelocCandidate:
+        f = _Fields(data, what)
+        return cls(keyframe_id=f.integer("keyframe_id"), distance=f.number("distance"), pose=f.pose("pose"))
+
+
+@dataclass(frozen=True)
+class RelocResult:
+    """Where a query image is in the map: the pose, the matched keyframe and the candidates."""
+
+    pose: Pose
+    keyframe_id: int | None
+    distance: float
+    confidence: float
+    is_outlier: bool
+    method: str
+    candidates: tuple[RelocCandidate, ...]
+    # Sent by the service, not in the contract table: whether VO refined the keyframe pose.
+    refined: bool | None = None
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "relocalize") -> RelocResult:
+        f = _Fields(data, what)
+        return cls(
+            pose=f.pose("pose"),
+            keyframe_id=f.opt_integer("keyframe_id"),
+            distance=f.number("distance"),
+            confidence=f.number("confidence"),
+            is_outlier=f.flag("is_outlier"),
+            method=f.text("method"),
+            candidates=f.items("candidates", RelocCandidate.from_json),
+            refined=f.flag("refined", None),
+        )
+
+
+def trajectory_from_json(data: object) -> tuple[TrajectoryFrame, ...]:
+    return _Fields(data, "trajectory").items("frames", TrajectoryFrame.from_json)
+
+
+def maps_from_json(data: object) -> tuple[tuple[Map, ...], int]:
+    """A page of ``GET /v1/maps``: (maps, count of all maps)."""
+    f = _Fields(data, "maps")
+    return f.items("data", Map.from_json), f.integer("count")
+
+
+# --------------------------------------------------------------------------- upload summary
+
+
+@dataclass(frozen=True)
+class UploadSummary:
+    """What ``upload_sequence`` did.
+
+    - ``frames_sent``: frames this call stored in the session (confirmed or recovered).
+    - ``frames_skipped``: frames the session already held when the call began (resume).
+    - ``frames_recovered``: frames a batch stored although its answer was lost and could not be
+      replayed; they are in the session, but their per-frame results are not in ``results``.
+    - ``retries``: repeated requests over the whole call; ``batches``: batches committed.
+    """
+
+    session_id: int
+    frames_sent: int
+    frames_skipped: int
+    frames_recovered: int
+    keyframes_added: int
+    batches: int
+    retries: int
+    seconds: float
+    next_index: int
+    results: tuple[FrameResult, ...] = field(repr=False)
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames_sent / self.seconds if self.seconds > 0 else 0.0
