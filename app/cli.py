@@ -1,12 +1,14 @@
 """The ``atdn`` launcher: one typer app, with the command groups of each package mounted on it.
 
-Known errors (the ``AtdnError`` tree of ``models`` and the service's own) become one clear
-line on stderr and exit code 1, the way evo's launcher does it.
+Known errors (the ``AtdnError`` tree of ``models``, the service's ``ServiceError`` and the
+client's ``MapClientError``) become one clear line on stderr and exit code 1, the way evo's
+launcher does it.
 """
 
 from __future__ import annotations
 
 import sys
+from typing import Annotated
 
 import typer
 
@@ -20,14 +22,64 @@ cli = typer.Typer(
     add_completion=False,
 )
 register_models(cli)
+db_app = typer.Typer(help="The service's database.", no_args_is_help=True)
+cli.add_typer(db_app, name="db")
+
+
+@cli.command("serve")
+def serve(
+    host: Annotated[str, typer.Option(help="Address to bind.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port to bind.")] = 8000,
+    log_level: Annotated[str, typer.Option(help="uvicorn log level.")] = "info",
+) -> None:
+    """Run the map service under uvicorn (settings from ATDN_* variables; docs at /docs)."""
+    import uvicorn
+
+    from app.main import create_app
+
+    uvicorn.run(create_app(), host=host, port=port, log_level=log_level)
+
+
+@db_app.command("upgrade")
+def db_upgrade(revision: Annotated[str, typer.Option(help="Target revision.")] = "head") -> None:
+    """Run the Alembic migrations on ATDN_DATABASE_URL (or the SQLite file in ATDN_DATA_DIR)."""
+    from app.core.config import get_settings
+    from app.db import migrate
+
+    settings = get_settings()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    url = settings.effective_database_url
+    migrate.upgrade(url, revision)
+    typer.echo(f"{migrate.current_revision(url)} at {url.split('@')[-1]}")
+
+
+def _mount_client() -> None:
+    try:
+        from clients.cli import client_app
+    except ImportError:  # the client package is optional for the server
+        return
+    cli.add_typer(client_app, name="client")
+
+
+_mount_client()
 
 
 def main() -> None:
     from models.errors import AtdnError
 
+    known: tuple[type[BaseException], ...] = (AtdnError,)
+    try:
+        from app.core.errors import ServiceError
+
+        known += (ServiceError,)
+        from clients.exceptions import MapClientError
+
+        known += (MapClientError,)
+    except ImportError:
+        pass
     try:
         cli()
-    except AtdnError as exc:
+    except known as exc:
         typer.secho(f"error: {exc}", err=True, fg=typer.colors.RED)
         sys.exit(1)
 

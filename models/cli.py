@@ -40,6 +40,9 @@ def synth(
         int | None, typer.Option(help="Seed of the photometric variation (default: the world seed).")
     ] = None,
     workers: Annotated[int, typer.Option(help="Render processes.")] = 2,
+    vibration: Annotated[
+        bool, typer.Option(help="Shake a procedural route's camera like KITTI's (pitch, roll, sway).")
+    ] = False,
 ) -> None:
     """Render a synthetic street drive in the KITTI odometry layout."""
     from models.data.synth.generate import generate_sequence
@@ -55,6 +58,7 @@ def synth(
         photometric=photometric,
         photo_seed=photo_seed,
         workers=workers,
+        vibration=vibration,
     )
     typer.echo(f"wrote {seq_dir} and {out / 'poses' / (sequence + '.txt')}")
 
@@ -139,8 +143,18 @@ def vo_run(
     typer.echo(f"wrote {out} ({len(traj)} poses)")
 
 
+def _register_training(app: typer.Typer) -> None:
+    # these modules import torch at the top; the cost is paid by every atdn start (~2 s)
+    from models.train.mapper import train_mapper_command
+    from models.train.reloc_head import train_reloc_head_command
+
+    app.command("mapper")(train_mapper_command)
+    app.command("reloc-head")(train_reloc_head_command)
+
+
 def register(cli: typer.Typer) -> None:
     """Mount this package's commands on the root ``atdn`` app."""
+    _register_training(train_app)
     cli.command("synth")(synth)
     cli.add_typer(eval_app, name="eval")
     cli.add_typer(train_app, name="train")

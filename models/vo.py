@@ -13,10 +13,14 @@ metric scale: the supervised training gives the scale.
 Inference modes of :class:`VisualOdometry`:
 
 * ``net``: the regressor alone (optionally averaged with its mirror image, ``mirror_tta``);
-* ``hybrid``: the rotation from an essential matrix fitted to the dense flow (MAGSAC++), the
+* ``hybrid``: the rotation from an essential matrix fitted to the dense flow, the
   translation direction and scale from the net;
 * ``geometric``: rotation and translation direction from the essential matrix, only the
   scale (the length of the translation) from the net.
+
+The essential matrix is fitted to the forward-backward consistent flow vectors by robust
+Gauss-Newton started from the net's motion (:func:`refine_essential`); OpenCV's MAGSAC++ from
+scratch (:func:`essential_from_flow`) is kept as the reference it is measured against.
 
 A geometric estimate that fails its gate (too few inliers, an implausible rotation, or a
 direction that disagrees with the net) falls back to the net for that pair.
@@ -40,7 +44,7 @@ from torch import nn
 from models.data.kitti import Intrinsics
 from models.errors import ConfigError, ShapeError, WeightsError
 from models.flow import FlowEstimator, downsample_flow, make_flow, parse_flow_key
-from models.geometry import make_pose, so3_exp, so3_log, vec_to_pose
+from models.geometry import hat, make_pose, so3_exp, so3_log, vec_to_pose
 
 VOMode = Literal["net", "hybrid", "geometric"]
 VO_MODES: tuple[str, ...] = ("net", "hybrid", "geometric")
@@ -383,7 +387,7 @@ def weights_version(model: nn.Module) -> str:
 class EssentialGate:
     """When to trust a rotation/direction from the essential matrix over the net's."""
 
-    min_inlier_share: float = 0.5
+    min_inlier_share: float = 0.3
     max_rotation_deg: float = 15.0
     max_disagreement_deg: float = 2.0  # with the net's rotation
     min_direction_cos: float = 0.8  # with the net's translation direction
@@ -425,6 +429,94 @@ def essential_from_flow(
     if not np.isfinite(n) or n < 1e-9:
         return None
     return R12, t12 / n, share
+
+
+def consistent_points(
+    flow_fwd: np.ndarray, flow_bwd: np.ndarray | None, step: int = 8, border: int = 4, max_fb_px: float = 0.15
+) -> tuple[np.ndarray, np.ndarray]:
+    """Grid points (2, N) of image 1 and where the flow takes them, (2, N), in pixels.
+
+    With the backward flow, only points whose forward-backward round trip returns within
+    ``max_fb_px`` are kept: DIS is biased where the flow varies fast (the near road), and
+    measured on the KITTI-00-route drive that bias alone pitched the estimate by 0.03°/frame.
+    """
+    import cv2
+
+    _, H, W = flow_fwd.shape
+    ys, xs = np.mgrid[border : H - border : step, border : W - border : step]
+    ys, xs = ys.ravel(), xs.ravel()
+    f = flow_fwd[:, ys, xs].astype(np.float64)
+    if flow_bwd is not None:
+        mx = (xs + f[0]).astype(np.float32)[None]
+        my = (ys + f[1]).astype(np.float32)[None]
+        bx = cv2.remap(np.ascontiguousarray(flow_bwd[0]), mx, my, cv2.INTER_LINEAR, borderValue=1e3)[0]
+        by = cv2.remap(np.ascontiguousarray(flow_bwd[1]), mx, my, cv2.INTER_LINEAR, borderValue=1e3)[0]
+        keep = np.hypot(f[0] + bx, f[1] + by) < max_fb_px
+        xs, ys, f = xs[keep], ys[keep], f[:, keep]
+    p1 = np.stack([xs, ys]).astype(np.float64)
+    return p1, p1 + f
+
+
+def refine_essential(
+    p1: np.ndarray,
+    p2: np.ndarray,
+    intrinsics: Intrinsics,
+    init: np.ndarray,
+    scale_px: float = 0.5,
+    iterations: int = 10,
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """The essential matrix of dense correspondences, refined from the net's estimate.
+
+    Minimises the robust (Cauchy, ``scale_px``) Sampson distance over the rotation and the
+    translation direction by iteratively reweighted Gauss-Newton. Started from the net's
+    motion, it needs no RANSAC: the net is already in the basin, which is what makes a
+    per-frame fit affordable at ingest rates. Returns (R, t_unit, inlier share) of T_1_2,
+    or None when there are too few points or no baseline.
+
+    Shape: p1, p2 (2, N) pixels at ``intrinsics``' resolution; init (6,) the net's vector.
+    """
+    n_pts = p1.shape[1]
+    speed = float(np.linalg.norm(init[:3]))
+    if n_pts < 30 or speed < 1e-6:
+        return None
+    Ki = np.linalg.inv(intrinsics.K)
+    x1 = Ki @ np.vstack([p1, np.ones(n_pts)])
+    x2 = Ki @ np.vstack([p2, np.ones(n_pts)])
+    t0 = init[:3] / speed
+    a = np.array([1.0, 0.0, 0.0]) if abs(t0[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(t0, a)
+    u /= np.linalg.norm(u)
+    v = np.cross(t0, u)
+    focal = float(intrinsics.fx)
+
+    def residual(p: np.ndarray) -> np.ndarray:
+        t = t0 + p[3] * u + p[4] * v
+        t = t / np.linalg.norm(t)
+        # X1 = R X2 + t: the epipolar constraint of T_1_2 is x1^T [t]x R x2 = 0
+        E = hat(t) @ so3_exp(p[:3])
+        Ex2 = E @ x2
+        Etx1 = E.T @ x1
+        err = np.einsum("ij,ij->j", x1, Ex2)
+        denom = Ex2[0] ** 2 + Ex2[1] ** 2 + Etx1[0] ** 2 + Etx1[1] ** 2
+        return err / np.sqrt(denom + 1e-18) * focal
+
+    p = np.concatenate([init[3:], [0.0, 0.0]])
+    steps = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
+    r = residual(p)
+    for _ in range(iterations):
+        w = 1.0 / (1.0 + (r / scale_px) ** 2)
+        J = np.stack([(residual(p + np.eye(5)[k] * steps[k]) - r) / steps[k] for k in range(5)], 1)
+        JtW = J.T * w
+        H = JtW @ J
+        dp = -np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(5), JtW @ r)
+        p = p + dp
+        r = residual(p)
+        if np.abs(dp[:3]).max() < 1e-7 and np.abs(dp[3:]).max() < 1e-6:
+            break
+    t = t0 + p[3] * u + p[4] * v
+    if not np.all(np.isfinite(p)):
+        return None
+    return so3_exp(p[:3]), t / np.linalg.norm(t), float(np.mean(np.abs(r) < 1.0))
 
 
 def fuse_with_essential(
@@ -523,12 +615,17 @@ class VisualOdometry:
             )
         t0 = time.perf_counter()
         flow = self.flow(images1, images2)
+        # the backward flow is what tells reliable correspondences from biased ones
+        back = self.flow(images2, images1) if self.mode != "net" else None
         t1 = time.perf_counter()
         vecs = self.predict_vec(downsample_flow(flow, self.config.downsample), intrinsics)
         t2 = time.perf_counter()
         out = np.empty((len(vecs), 4, 4))
         for b, v in enumerate(vecs):
-            geo = essential_from_flow(flow[b], intrinsics) if self.mode != "net" else None
+            geo = None
+            if back is not None:
+                p1, p2 = consistent_points(flow[b], back[b])
+                geo = refine_essential(p1, p2, intrinsics, v)
             out[b], used = fuse_with_essential(v, geo, self.mode, self.gate)
             self.stats.geometric += int(used)
         t3 = time.perf_counter()

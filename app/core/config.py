@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
@@ -37,6 +37,25 @@ class Settings(BaseSettings):
 
     max_upload_mb: int = Field(default=64, ge=1, description="Largest request body accepted, in MiB.")
     max_batch_frames: int = Field(default=64, ge=1, description="Most frames in one ingest batch.")
+    max_image_pixels: int = Field(
+        default=16_000_000, ge=1, description="Largest image (width x height) accepted, checked before decoding."
+    )
+
+    # The vision core (models/). Default weights ship in models/weights/.
+    vo_weights: Path | None = Field(default=None, description="VO checkpoint; None: the bundled models/weights/vo.pt.")
+    mapper_weights: Path | None = Field(
+        default=None, description="Mapping-encoder checkpoint; None: the bundled models/weights/mapper.pt."
+    )
+    vo_mode: Literal["net", "hybrid", "geometric"] = Field(
+        default="net", description="net: the regressor; hybrid/geometric: rotation (and direction) from E."
+    )
+    device: str = Field(default="cpu", description="torch device for the networks: cpu or cuda.")
+    keyframe_min_translation_m: float = Field(default=1.5, gt=0, description="New keyframe after this distance.")
+    keyframe_min_rotation_deg: float = Field(default=5.0, gt=0, description="New keyframe after this rotation.")
+    index_save_every: int = Field(
+        default=500, ge=1, description="Save a map's FAISS index after this many new keyframes (and at shutdown)."
+    )
+    migrate_on_start: bool = Field(default=True, description="Run the Alembic migrations when the service starts.")
 
     @property
     def effective_database_url(self) -> str:

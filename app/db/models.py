@@ -23,6 +23,7 @@ from __future__ import annotations
 from datetime import datetime
 
 from sqlalchemy import (
+    Boolean,
     CheckConstraint,
     Double,
     ForeignKey,
@@ -88,6 +89,8 @@ class DriveSession(Base):
     # Alignment of this session into the map frame (multi-session alignment); identity for now.
     T_map_session: Mapped[PoseArray] = mapped_column("t_map_session", PoseType, default=identity_pose)
     next_index: Mapped[int] = mapped_column(Integer, default=0)
+    # A closed session takes no more frames (an imported session: its drive ended elsewhere).
+    closed: Mapped[bool] = mapped_column(Boolean, default=False)
     # The last frame at network resolution and its session-frame pose, so that VO continues
     # across batches and across restarts.
     tail_image: Mapped[bytes | None] = mapped_column(LargeBinary, deferred=True)

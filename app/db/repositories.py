@@ -12,7 +12,7 @@ then queue instead of failing); an ingest also calls ``lock_map_for_ingest`` (do
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import timedelta
 
@@ -42,7 +42,15 @@ from app.db.models import (
     Keyframe,
     Map,
 )
-from app.db.types import EmbeddingArray, PoseArray, identity_pose, pack_embedding, pose_to_3x4, utcnow
+from app.db.types import (
+    EmbeddingArray,
+    PoseArray,
+    identity_pose,
+    pack_embedding,
+    pose_to_3x4,
+    unpack_embedding,
+    utcnow,
+)
 
 
 def _check_text(what: str, value: str, max_len: int) -> None:
@@ -107,6 +115,10 @@ def list_maps(session: Session, *, offset: int = 0, limit: int = 100) -> list[Ma
     return [MapSummary(m, s, f, k) for m, s, f, k in rows]
 
 
+def count_maps(session: Session) -> int:
+    return int(session.scalar(select(func.count(Map.id))) or 0)
+
+
 def get_map_summary(session: Session, *, map_id: int) -> MapSummary:
     """One map with its counts. Raises NotFound."""
     row = session.execute(_map_summaries().where(Map.id == map_id)).one_or_none()
@@ -156,8 +168,13 @@ def create_session(
     width: int,
     height: int,
     T_map_session: npt.ArrayLike | None = None,
+    closed: bool = False,
+    next_index: int = 0,
 ) -> DriveSession:
-    """A new drive session in map ``map_id`` (raises NotFound), aligned by ``T_map_session``."""
+    """A new drive session in map ``map_id`` (raises NotFound), aligned by ``T_map_session``.
+
+    ``closed`` sessions (imported ones) take no frames; ``next_index`` says where their drive ended.
+    """
     get_map(session, map_id=map_id)
     _check_text("vehicle id", vehicle_id, NAME_LEN)
     if width <= 0 or height <= 0:
@@ -172,7 +189,8 @@ def create_session(
         width=width,
         height=height,
         T_map_session=identity_pose() if T_map_session is None else pose_to_3x4(T_map_session),
-        next_index=0,
+        next_index=next_index,
+        closed=closed,
     )
     session.add(row)
     session.flush()
@@ -200,6 +218,52 @@ def set_session_alignment(session: Session, *, session_id: int, T_map_session: n
     row.T_map_session = pose_to_3x4(T_map_session)
     session.flush()
     return row
+
+
+@dataclass(frozen=True)
+class SessionSummary:
+    """A session with the number of frames and keyframes it holds."""
+
+    session: DriveSession
+    frame_count: int
+    keyframe_count: int
+
+
+def get_session_summary(session: Session, *, session_id: int) -> SessionSummary:
+    """One session with its counts, in one query. Raises NotFound."""
+    frames = select(func.count(Frame.id)).where(Frame.session_id == DriveSession.id).correlate(DriveSession)
+    keyframes = select(func.count(Keyframe.id)).where(Keyframe.session_id == DriveSession.id).correlate(DriveSession)
+    row = session.execute(
+        select(DriveSession, frames.scalar_subquery(), keyframes.scalar_subquery()).where(DriveSession.id == session_id)
+    ).one_or_none()
+    if row is None:
+        raise NotFound(f"session {session_id} does not exist")
+    return SessionSummary(row[0], int(row[1]), int(row[2]))
+
+
+@dataclass(frozen=True)
+class LastKeyframe:
+    """The latest keyframe of a session: its session-frame pose (3, 4) and embedding (d,)."""
+
+    keyframe_id: int
+    frame_index: int
+    pose_session: PoseArray
+    embedding: EmbeddingArray
+
+
+def last_keyframe_of_session(session: Session, *, session_id: int) -> LastKeyframe | None:
+    """What keyframe selection continues from after a restart, or None for a new session."""
+    row = session.execute(
+        select(Keyframe.id, Keyframe.frame_index, Frame.pose, Keyframe.embedding, Keyframe.embedding_dim)
+        .join(Frame, Frame.keyframe_id == Keyframe.id)
+        .where(Keyframe.session_id == session_id)
+        .order_by(Keyframe.id.desc())
+        .limit(1)
+    ).one_or_none()
+    if row is None:
+        return None
+    kid, index, pose, blob, dim = row
+    return LastKeyframe(int(kid), int(index), pose, unpack_embedding(bytes(blob), int(dim)))
 
 
 # --------------------------------------------------------------------------- ingest
@@ -259,6 +323,8 @@ def append_frames(
     drive = get_session(session, session_id=session_id)
     map_row = lock_map_for_ingest(session, map_id=drive.map_id)
     session.refresh(drive)  # next_index as of the lock, not as of an earlier read
+    if drive.closed:
+        raise Conflict(f"session {session_id} is closed and takes no more frames; start a new session")
 
     first = frames[0].index
     if first != drive.next_index:
@@ -318,6 +384,45 @@ def append_frames(
     drive.tail_pose = pose_to_3x4(frame_rows[-1].pose if tail_pose is None else tail_pose)
     session.flush()
     return AppendResult(session=drive, frames=frame_rows, keyframes=keyframes)
+
+
+@dataclass(frozen=True)
+class ImportedKeyframe:
+    """A keyframe of a map bundle, for :func:`import_keyframes`. Shape: pose (3, 4), embedding (d,)."""
+
+    session_id: int
+    frame_index: int
+    timestamp: float
+    pose: npt.ArrayLike
+    embedding: npt.ArrayLike
+    image_jpeg: bytes
+
+
+def import_keyframes(session: Session, *, map_id: int, keyframes: Sequence[ImportedKeyframe]) -> list[int]:
+    """Insert a bundle's keyframes into map ``map_id`` in the given order; returns their new ids.
+
+    They get the map's encoder version. Nothing is committed.
+    """
+    map_row = lock_map_for_ingest(session, map_id=map_id)
+    rows = []
+    for kf in keyframes:
+        blob = pack_embedding(kf.embedding)
+        rows.append(
+            Keyframe(
+                map_id=map_id,
+                session_id=kf.session_id,
+                frame_index=int(kf.frame_index),
+                timestamp=float(kf.timestamp),
+                pose=pose_to_3x4(kf.pose),
+                embedding=blob,
+                embedding_dim=len(blob) // 4,
+                image_jpeg=kf.image_jpeg,
+                encoder_version=map_row.encoder_version,
+            )
+        )
+    session.add_all(rows)
+    session.flush()
+    return [r.id for r in rows]
 
 
 # --------------------------------------------------------------------------- keyframes
@@ -400,6 +505,47 @@ def count_keyframes(session: Session, *, map_id: int, encoder_version: str, afte
         )
         or 0
     )
+
+
+@dataclass(frozen=True)
+class KeyframePoses:
+    """Keyframe ids, map-frame poses and sessions. Shape: ids (N,), poses (N, 3, 4), session_ids (N,)."""
+
+    ids: npt.NDArray[np.int64]
+    poses: npt.NDArray[np.float64]
+    session_ids: npt.NDArray[np.int64]
+
+
+def keyframe_poses_after(session: Session, *, map_id: int, after_id: int) -> KeyframePoses:
+    """The poses of a map's keyframes with id > ``after_id``, by id (for in-memory pose caches)."""
+    rows = session.execute(
+        select(Keyframe.id, Keyframe.pose, Keyframe.session_id)
+        .where(Keyframe.map_id == map_id, Keyframe.id > after_id)
+        .order_by(Keyframe.id)
+    ).all()
+    n = len(rows)
+    return KeyframePoses(
+        ids=np.fromiter((r[0] for r in rows), dtype=np.int64, count=n),
+        poses=np.stack([r[1] for r in rows]) if rows else np.zeros((0, 3, 4)),
+        session_ids=np.fromiter((r[2] for r in rows), dtype=np.int64, count=n),
+    )
+
+
+def keyframe_images(session: Session, *, map_id: int, page: int = 500) -> Iterator[tuple[int, bytes]]:
+    """(id, JPEG bytes) of every keyframe of a map, by id, read a page at a time."""
+    after = -1
+    while True:
+        rows = session.execute(
+            select(Keyframe.id, Keyframe.image_jpeg)
+            .where(Keyframe.map_id == map_id, Keyframe.id > after)
+            .order_by(Keyframe.id)
+            .limit(page)
+        ).all()
+        for kid, jpeg in rows:
+            yield int(kid), bytes(jpeg)
+        if len(rows) < page:
+            return
+        after = int(rows[-1][0])
 
 
 def keyframe_page(session: Session, *, map_id: int, offset: int = 0, limit: int = 100) -> list[Keyframe]:
@@ -556,6 +702,8 @@ def idempotency_release(session: Session, *, record: IdempotencyRecord) -> None:
 
 __all__ = [
     "AppendResult",
+    "ImportedKeyframe",
+    "KeyframePoses",
     "KeyframeStats",
     "KeyframeVectors",
     "MapSummary",
@@ -564,6 +712,7 @@ __all__ = [
     "Trajectory",
     "append_frames",
     "count_keyframes",
+    "count_maps",
     "create_map",
     "create_session",
     "delete_map",
@@ -571,14 +720,19 @@ __all__ = [
     "get_map",
     "get_map_summary",
     "get_session",
+    "get_session_summary",
     "idempotency_begin",
     "idempotency_complete",
     "idempotency_get",
     "idempotency_release",
+    "import_keyframes",
+    "keyframe_images",
     "keyframe_page",
+    "keyframe_poses_after",
     "keyframe_stats",
     "keyframes_after",
     "keyframes_by_ids",
+    "last_keyframe_of_session",
     "list_maps",
     "list_sessions",
     "lock_map_for_ingest",

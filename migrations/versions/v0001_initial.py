@@ -52,6 +52,7 @@ def upgrade() -> None:
         sa.Column("created_at", TIMESTAMP, nullable=False),
         sa.Column("t_map_session", sa.LargeBinary(), nullable=False),
         sa.Column("next_index", sa.Integer(), nullable=False),
+        sa.Column("closed", sa.Boolean(), nullable=False),
         sa.Column("tail_image", sa.LargeBinary(), nullable=True),
         sa.Column("tail_pose", sa.LargeBinary(), nullable=True),
         sa.PrimaryKeyConstraint("id", name="pk_sessions"),

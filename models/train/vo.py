@@ -66,6 +66,10 @@ class VOTrainConfig:
     max_gap: int = 3
     gap1_share: float = 0.5  # the rest is spread uniformly over gaps 2..max_gap
     reverse_share: float = 0.25
+    # windows of a car standing still: flow that is only sensor noise, and no motion. Without
+    # them the net never sees zero flow, and drifts while the car waits at a light
+    static_share: float = 0.03
+    static_noise_px: float = 0.05
     mirror: bool = True
     pairs_per_step: int = 64
     samples_per_epoch: int | None = None  # pairs; default: one pass over the g=1 pairs
@@ -162,6 +166,10 @@ class WindowSampler:
     def window(self, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(w, 2, h, w) flow, (w, 6) target vectors, (2, h, w) rays of one window."""
         d = self.data[int(self.rng.choice(len(self.data), p=self.weights))]
+        if self.rng.random() < self.conf.static_share:
+            shape = (w, *d.flows[1].shape[1:])
+            noise = self.rng.normal(0.0, self.conf.static_noise_px, shape).astype(np.float32)
+            return noise, np.zeros((w, 6), np.float32), d.rays
         g = self.gap()
         n = len(d.poses)
         while w * g > n - 1:

@@ -26,6 +26,7 @@ from models.data.synth.photometric import PhotometricModel
 from models.data.synth.render import Renderer
 from models.data.synth.routes import FRAME_DT_S, make_procedural_drive
 from models.data.synth.world import World
+from models.data.vibration import add_vibration
 from models.errors import ConfigError
 
 DEFAULT_FRAMES = 600
@@ -72,6 +73,7 @@ def generate_sequence(
     photo_seed: int | None = None,
     workers: int = 2,
     progress: bool = True,
+    vibration: bool = False,
 ) -> Path:
     """Render a drive into out/sequences/<sequence>/{image_2/000000.png..., calib.txt, times.txt} and
     out/poses/<sequence>.txt; returns the sequence folder.
@@ -79,7 +81,9 @@ def generate_sequence(
     ``route=None`` drives a procedural route from ``seed`` (``frames`` poses, default 600);
     otherwise exactly the poses of that KITTI pose file (its first ``frames``, or all).
     ``seed`` fixes the world (buildings, textures, colours, procedural route); ``photo_seed``
-    (default: ``seed``) fixes only the exposure and noise of ``photometric``.
+    (default: ``seed``) fixes only the exposure and noise of ``photometric``. ``vibration``
+    shakes a procedural route's camera the way KITTI's does (``models.data.vibration``); a
+    given route is driven as it is.
     """
     if width < 1 or height < 1:
         raise ConfigError(f"image size must be positive, got {width}x{height}")
@@ -88,6 +92,8 @@ def generate_sequence(
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", sequence) or sequence in (".", ".."):
         raise ConfigError(f"sequence name {sequence!r} must be a plain folder name such as 00")
     poses, streets = route_poses(route, frames, seed)
+    if vibration and route is None:
+        poses = add_vibration(poses, seed)
     intr = KITTI_00_INTRINSICS.scaled(width, height)
     world = World.build(poses, seed, streets=streets)
     photo = (

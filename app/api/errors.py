@@ -1,0 +1,48 @@
+"""The one place where errors become HTTP responses: ``{"detail": ..., "code": ...}``."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from app.core.errors import ServiceError
+from models.errors import AtdnError, DataFormatError, WeightsError
+
+log = logging.getLogger("atdn.api")
+
+
+def _json(status: int, detail: object, code: str) -> JSONResponse:
+    return JSONResponse(status_code=status, content={"detail": detail, "code": code})
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ServiceError)
+    async def _service(_: Request, exc: ServiceError) -> JSONResponse:
+        if exc.http_status >= 500:
+            log.error("service error: %s", exc.detail)
+        return _json(exc.http_status, exc.detail, exc.code)
+
+    @app.exception_handler(AtdnError)
+    async def _core(_: Request, exc: AtdnError) -> JSONResponse:
+        # the vision core's errors reach HTTP only through bad client data (a malformed bundle,
+        # an image the core cannot use); a missing weights file is the server's own fault
+        if isinstance(exc, WeightsError) and not isinstance(exc, DataFormatError):
+            log.error("weights error: %s", exc)
+            return _json(503, str(exc), "models_unavailable")
+        return _json(422, str(exc), "invalid_input")
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+        problems = [
+            {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
+            for e in exc.errors()
+        ]
+        return _json(422, problems, "request_validation")
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return _json(exc.status_code, exc.detail, "http_error")

@@ -1,0 +1,53 @@
+"""Map download (KITTI, TUM, JSON or the offline bundle) and bundle upload."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, File, Form, Response, UploadFile, status
+from fastapi.responses import StreamingResponse
+
+from app.api.deps import Access, ServicesDep
+from app.schemas import MapOut
+from app.services import bundles
+
+router = APIRouter(prefix="/v1/maps", tags=["maps"], dependencies=[Access])
+
+_MEDIA = {"kitti": "text/plain", "tum": "text/plain", "json": "application/json"}
+
+
+@router.get(
+    "/{map_id}/export",
+    response_class=Response,
+    responses={200: {"content": {"application/zip": {}, "text/plain": {}, "application/json": {}}}},
+)
+def export_map(
+    map_id: int, services: ServicesDep, format: Literal["bundle", "kitti", "tum", "json"] = "bundle"
+) -> Response:
+    """Download the map: its keyframe poses as text/JSON, or the whole map as a bundle."""
+    if format == "bundle":
+        fh, name = bundles.export_bundle(services, map_id=map_id)
+
+        def chunks() -> Any:
+            with fh:
+                while block := fh.read(1 << 20):
+                    yield block
+
+        return StreamingResponse(
+            chunks(), media_type="application/zip", headers={"Content-Disposition": f'attachment; filename="{name}"'}
+        )
+    body, name = bundles.export_text(services, map_id=map_id, fmt=format)
+    return Response(body, media_type=_MEDIA[format], headers={"Content-Disposition": f'attachment; filename="{name}"'})
+
+
+@router.post("/import", status_code=status.HTTP_201_CREATED, response_model=MapOut)
+def import_map(
+    services: ServicesDep,
+    bundle: Annotated[UploadFile, File(description="A map bundle from GET /v1/maps/{id}/export?format=bundle.")],
+    name: Annotated[
+        str | None, Form(max_length=200, description="Name of the new map (default: the bundle's).")
+    ] = None,
+) -> dict[str, Any]:
+    return bundles.import_bundle(
+        services, bundle=bundle.file, name=name, max_bytes=services.settings.max_upload_bytes * 4
+    )

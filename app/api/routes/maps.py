@@ -1,0 +1,87 @@
+"""Maps: create, list, read, delete; their keyframes; relocalization against them."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, File, Form, Query, Response, UploadFile, status
+
+from app.api.deps import Access, HeadsDep, PoseCacheDep, ServicesDep
+from app.core.errors import InvalidInput
+from app.schemas import Camera, KeyframeList, MapCreate, MapList, MapOut, RelocResponse
+from app.services import maps, relocalize
+from models.data.kitti import Intrinsics
+
+router = APIRouter(prefix="/v1/maps", tags=["maps"], dependencies=[Access])
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=MapOut)
+def create_map(body: MapCreate, services: ServicesDep) -> dict[str, Any]:
+    return maps.create_map(services, name=body.name, description=body.description)
+
+
+@router.get("", response_model=MapList)
+def list_maps(
+    services: ServicesDep,
+    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+) -> dict[str, Any]:
+    return maps.list_maps(services, offset=offset, limit=limit)
+
+
+@router.get("/{map_id}", response_model=MapOut)
+def get_map(map_id: int, services: ServicesDep) -> dict[str, Any]:
+    return maps.get_map(services, map_id=map_id)
+
+
+@router.delete("/{map_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_map(map_id: int, services: ServicesDep, pose_cache: PoseCacheDep, heads: HeadsDep) -> Response:
+    maps.delete_map(services, map_id=map_id)
+    pose_cache.drop(map_id)
+    heads.drop(map_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.get("/{map_id}/keyframes", response_model=KeyframeList)
+def list_keyframes(
+    map_id: int,
+    services: ServicesDep,
+    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Annotated[int, Query(ge=1, le=10_000)] = 100,
+) -> dict[str, Any]:
+    return maps.keyframe_page(services, map_id=map_id, offset=offset, limit=limit)
+
+
+@router.post("/{map_id}/relocalize", response_model=RelocResponse)
+def relocalize_image(
+    map_id: int,
+    services: ServicesDep,
+    pose_cache: PoseCacheDep,
+    heads: HeadsDep,
+    image: Annotated[UploadFile, File(description="The query image, PNG or JPEG.")],
+    k: Annotated[int, Form(ge=1, le=relocalize.MAX_K)] = 5,
+    method: Annotated[Literal["loose", "tight"], Form()] = "loose",
+    camera: Annotated[
+        str | None, Form(description='Optional JSON {"fx","fy","cx","cy","width","height"} of the query camera.')
+    ] = None,
+) -> dict[str, Any]:
+    intr = None
+    if camera is not None:
+        try:
+            cam = Camera.model_validate(json.loads(camera))
+        except (ValueError, TypeError) as exc:
+            raise InvalidInput(f"camera is not valid: {exc}") from None
+        intr = Intrinsics(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
+    data = image.file.read()
+    return relocalize.relocalize(
+        services,
+        map_id=map_id,
+        image=data,
+        filename=image.filename or "image",
+        k=k,
+        method=method,
+        camera=intr,
+        pose_cache=pose_cache,
+        heads=heads,
+    )

@@ -1,0 +1,48 @@
+"""The FastAPI application: ``create_app`` builds it, with its services, from one Settings."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from app.api.errors import install_error_handlers
+from app.api.limits import BodySizeLimit
+from app.api.routes import bundles, health, keyframes, maps, sessions
+from app.core.config import Settings, get_settings
+from app.services.container import Services, build_services
+from app.services.pipeline import Pipeline
+from app.services.relocalize import KeyframePoseCache, RelocHeads
+
+log = logging.getLogger("atdn")
+
+
+def create_app(settings: Settings | None = None, *, pipeline: Pipeline | None = None) -> FastAPI:
+    """The service. Migrations run and models load at start-up (the lifespan), not at import."""
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        services: Services = build_services(settings, pipeline)
+        app.state.services = services
+        app.state.pose_cache = KeyframePoseCache()
+        app.state.heads = RelocHeads(settings.data_dir / "heads")
+        log.info("atdn up: %s, models %s", services.database_kind, services.pipeline.versions())
+        try:
+            yield
+        finally:
+            services.close()
+
+    app = FastAPI(
+        title="atdn",
+        summary="Keyframe map database for visual SLAM (ATDN vSLAM).",
+        version="0.1.0",
+        lifespan=lifespan,
+    )
+    install_error_handlers(app)
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_upload_bytes)
+    for module in (health, maps, sessions, keyframes, bundles):
+        app.include_router(module.router)
+    return app

@@ -1,0 +1,143 @@
+"""The JSON shapes of the HTTP API (pydantic), as the issue's contract names them.
+
+Poses are 12 floats: the 3x4 row-major ``T_world_camera`` of the KITTI convention.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+Pose = Annotated[list[float], Field(min_length=12, max_length=12, description="3x4 row-major T_world_camera")]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class MapCreate(_Strict):
+    name: Annotated[str, Field(min_length=1, max_length=200, pattern=r"\S")]
+    description: Annotated[str, Field(max_length=10_000)] = ""
+
+
+class MapOut(BaseModel):
+    id: int
+    name: str
+    description: str
+    created_at: datetime
+    session_count: int
+    frame_count: int
+    keyframe_count: int
+    encoder_version: str
+
+
+class MapList(BaseModel):
+    data: list[MapOut]
+    count: int
+
+
+class Camera(_Strict):
+    fx: Annotated[float, Field(gt=0, lt=1e6)]
+    fy: Annotated[float, Field(gt=0, lt=1e6)]
+    cx: Annotated[float, Field(gt=-1e5, lt=1e5)]
+    cy: Annotated[float, Field(gt=-1e5, lt=1e5)]
+    width: Annotated[int, Field(gt=0, le=16384)]
+    height: Annotated[int, Field(gt=0, le=16384)]
+
+
+class SessionCreate(_Strict):
+    vehicle_id: Annotated[str, Field(min_length=1, max_length=200)]
+    camera: Camera
+
+
+class SessionOut(BaseModel):
+    id: int
+    map_id: int
+    vehicle_id: str
+    camera: Camera
+    frame_count: int
+    keyframe_count: int
+    next_index: int
+    created_at: datetime
+
+
+class FrameMeta(_Strict):
+    index: Annotated[int, Field(ge=0)]
+    timestamp: float
+
+    @field_validator("timestamp")
+    @classmethod
+    def _finite(cls, v: float) -> float:
+        if v != v or v in (float("inf"), float("-inf")):
+            raise ValueError("timestamp must be a finite number")
+        return v
+
+
+class FramesMeta(_Strict):
+    frames: Annotated[list[FrameMeta], Field(min_length=1)]
+
+
+class FrameResult(BaseModel):
+    index: int
+    pose: Pose
+    keyframe_id: int | None
+
+
+class IngestResponse(BaseModel):
+    frames: list[FrameResult]
+    keyframes_added: int
+
+
+class TrajectoryFrame(BaseModel):
+    index: int
+    timestamp: float
+    pose: Pose
+
+
+class TrajectoryOut(BaseModel):
+    session_id: int
+    frames: list[TrajectoryFrame]
+
+
+class KeyframeOut(BaseModel):
+    id: int
+    session_id: int
+    frame_index: int
+    timestamp: float
+    pose: Pose
+
+
+class KeyframeList(BaseModel):
+    data: list[KeyframeOut]
+    count: int
+
+
+class RelocCandidate(BaseModel):
+    keyframe_id: int
+    distance: float
+    pose: Pose
+
+
+class RelocResponse(BaseModel):
+    pose: Pose
+    keyframe_id: int | None
+    distance: float
+    confidence: float
+    is_outlier: bool
+    method: Literal["loose", "tight"]
+    refined: bool = Field(description="loose: the keyframe pose was refined by VO to the query")
+    candidates: list[RelocCandidate]
+
+
+class HealthOut(BaseModel):
+    status: Literal["ok"]
+    database: Literal["sqlite", "postgresql"]
+    models: dict[str, str]
+    maps: int
+
+
+class ErrorOut(BaseModel):
+    detail: str | list[dict[str, object]]
+    code: str | None = None

@@ -1,0 +1,262 @@
+"""Map export (KITTI, TUM, JSON, bundle) and bundle import.
+
+A bundle is one zip archive that a vehicle can relocalize from offline, with no server
+(``models.bundle.load_bundle``)::
+
+    manifest.json     format and version, the map, counts, model versions, sha256 of every member
+    sessions.json     the sessions: vehicle, camera, T_map_session
+    keyframes.json    per keyframe, in row order: id, session, frame index, timestamp, pose
+    embeddings.npy    (N, D) float32, the keyframes' embeddings in the same order
+    index.faiss       the map's FAISS index (app/index format), ids = keyframe ids
+    mapper.pt         the mapping-encoder weights that made the embeddings (the map, §2.2.2)
+    images/<id>.jpg   every keyframe image
+
+Import refuses anything but these names (so no path can escape), checks every size against
+the limits before reading, and every checksum before writing; then it creates a new map
+whose keyframes, embeddings and encoder are the bundle's. Ids are new; the index is rebuilt
+from the database, which stays the source of truth.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import re
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from app.core.errors import Conflict, InvalidInput, PayloadTooLarge
+from app.db import repositories as repo
+from app.db.engine import begin_write
+from app.services.container import Services
+from app.services.images import image_format
+from app.services.maps import map_out, pose12
+from models.bundle import BUNDLE_FORMAT, BUNDLE_VERSION
+from models.data.kitti import format_kitti_poses, format_tum_trajectory
+from models.geometry import to_homogeneous
+
+_IMAGE_NAME = re.compile(r"^images/(\d{1,19})\.jpg$")
+_FIXED = ("manifest.json", "sessions.json", "keyframes.json", "embeddings.npy", "index.faiss", "mapper.pt")
+
+
+def _keyframe_rows(services: Services, map_id: int) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    with services.sessions() as db:
+        summary = repo.get_map_summary(db, map_id=map_id)
+        sessions = repo.list_sessions(db, map_id=map_id)
+        rows = []
+        offset = 0
+        while True:
+            page = repo.keyframe_page(db, map_id=map_id, offset=offset, limit=2000)
+            rows.extend(page)
+            offset += len(page)
+            if len(page) < 2000:
+                break
+        keyframes = [
+            {
+                "id": k.id,
+                "session_id": k.session_id,
+                "frame_index": k.frame_index,
+                "timestamp": k.timestamp,
+                "pose": pose12(k.pose),
+                "encoder_version": k.encoder_version,
+            }
+            for k in rows
+        ]
+        sess = [
+            {
+                "id": s.id,
+                "vehicle_id": s.vehicle_id,
+                "camera": {"fx": s.fx, "fy": s.fy, "cx": s.cx, "cy": s.cy, "width": s.width, "height": s.height},
+                "T_map_session": pose12(s.T_map_session),
+                "frames": s.next_index,
+            }
+            for s in sessions
+        ]
+        return {"summary": summary, "sessions": sess}, keyframes
+
+
+def export_text(services: Services, *, map_id: int, fmt: str) -> tuple[str, str]:
+    """(body, filename) of the keyframe poses as ``kitti`` / ``tum`` text or ``json``."""
+    info, keyframes = _keyframe_rows(services, map_id)
+    name = info["summary"].map.name
+    poses = np.array([np.asarray(k["pose"]).reshape(3, 4) for k in keyframes]).reshape(-1, 3, 4)
+    if fmt == "kitti":
+        return (format_kitti_poses(to_homogeneous(poses)) if len(poses) else ""), f"map_{map_id}_keyframes.txt"
+    if fmt == "tum":
+        stamps = [k["timestamp"] for k in keyframes]
+        body = format_tum_trajectory(stamps, to_homogeneous(poses)) if len(poses) else ""
+        return body, f"map_{map_id}_keyframes.tum"
+    if fmt == "json":
+        m = map_out(info["summary"])
+        m["created_at"] = m["created_at"].isoformat()
+        return json.dumps({"map": m, "sessions": info["sessions"], "keyframes": keyframes}), f"map_{map_id}.json"
+    raise InvalidInput(f"unknown export format {fmt!r}; use bundle, kitti, tum or json ({name})")
+
+
+def export_bundle(services: Services, *, map_id: int) -> tuple[IO[bytes], str]:
+    """The map bundle as a temporary file (rewound), and its download name."""
+    info, keyframes = _keyframe_rows(services, map_id)
+    summary = info["summary"]
+    version = summary.map.encoder_version
+    if any(k["encoder_version"] != version for k in keyframes):
+        raise Conflict(f"map {map_id} holds keyframes of several encoder versions; re-embed it before export")
+    index = services.index.index(map_id)
+    with services.sessions() as db:
+        vec = repo.keyframes_after(db, map_id=map_id, after_id=-1, limit=len(keyframes) + 1, encoder_version=version)
+    by_id = {int(i): r for r, i in enumerate(vec.ids)}
+    dim = vec.embeddings.shape[1] if len(vec) else 0
+    embeddings = np.stack([vec.embeddings[by_id[k["id"]]] for k in keyframes]) if keyframes else np.zeros((0, dim))
+    members: dict[str, bytes] = {
+        "sessions.json": json.dumps(info["sessions"]).encode(),
+        "keyframes.json": json.dumps(
+            [{k: v for k, v in kf.items() if k != "encoder_version"} for kf in keyframes]
+        ).encode(),
+        "embeddings.npy": _npy(embeddings.astype(np.float32)),
+        "index.faiss": index.to_bytes() if index is not None else b"",
+        "mapper.pt": services.pipeline.encoders.path(version).read_bytes(),
+    }
+    # handed to the response, which closes it when the download is done
+    out = tempfile.TemporaryFile()  # noqa: SIM115
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        checksums = {name: hashlib.sha256(data).hexdigest() for name, data in members.items()}
+        for name, data in members.items():
+            z.writestr(name, data, compress_type=zipfile.ZIP_STORED if name.endswith((".npy", ".pt")) else None)
+        with services.sessions() as db:
+            for kid, jpeg in repo.keyframe_images(db, map_id=map_id):
+                name = f"images/{kid}.jpg"
+                checksums[name] = hashlib.sha256(jpeg).hexdigest()
+                z.writestr(name, jpeg, compress_type=zipfile.ZIP_STORED)
+        m = map_out(summary)
+        manifest = {
+            "format": BUNDLE_FORMAT,
+            "format_version": BUNDLE_VERSION,
+            "map": {k: (v.isoformat() if hasattr(v, "isoformat") else v) for k, v in m.items()},
+            "counts": {"keyframes": len(keyframes), "sessions": len(info["sessions"])},
+            "embedding_dim": int(dim),
+            "models": {**services.pipeline.versions(), "mapper": version},
+            "image_size": list(services.pipeline.image_size),
+            "checksums": checksums,
+        }
+        z.writestr("manifest.json", json.dumps(manifest, indent=1))
+    out.seek(0)
+    return out, f"map_{map_id}.atdn.zip"
+
+
+def _npy(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, arr, allow_pickle=False)
+    return buf.getvalue()
+
+
+def import_bundle(services: Services, *, bundle: IO[bytes], name: str | None = None, max_bytes: int) -> dict[str, Any]:
+    """Create a new map from a bundle; returns it (as ``GET /v1/maps/{id}`` would)."""
+    try:
+        z = zipfile.ZipFile(bundle)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise InvalidInput(f"bundle is not a zip archive ({exc})") from None
+    with z:
+        infos = {i.filename: i for i in z.infolist()}
+        for fname in infos:
+            if fname not in _FIXED and not _IMAGE_NAME.match(fname):
+                raise InvalidInput(f"bundle member {fname!r} is not part of the bundle format")
+        missing = [f for f in _FIXED if f not in infos]
+        if missing:
+            raise InvalidInput(f"bundle lacks {', '.join(missing)}")
+        total = sum(i.file_size for i in infos.values())
+        if total > max_bytes:
+            raise PayloadTooLarge(f"bundle unpacks to {total} bytes, more than the {max_bytes} allowed")
+
+        def read(fname: str) -> bytes:
+            data = z.read(fname)
+            if hashlib.sha256(data).hexdigest() != checksums.get(fname):
+                raise InvalidInput(f"bundle member {fname} does not match its checksum in manifest.json")
+            return data
+
+        checksums: dict[str, str] = {}
+        try:
+            manifest = json.loads(z.read("manifest.json"))
+            checksums = dict(manifest["checksums"])
+            if manifest.get("format") != BUNDLE_FORMAT or manifest.get("format_version") != BUNDLE_VERSION:
+                raise InvalidInput(
+                    f"bundle format {manifest.get('format')!r} v{manifest.get('format_version')!r} is not "
+                    f"{BUNDLE_FORMAT!r} v{BUNDLE_VERSION}"
+                )
+            sessions = json.loads(read("sessions.json"))
+            keyframes = json.loads(read("keyframes.json"))
+            embeddings = np.load(io.BytesIO(read("embeddings.npy")), allow_pickle=False)
+            mapper_bytes = read("mapper.pt")
+            source_map = manifest["map"]
+        except (ValueError, KeyError, TypeError) as exc:
+            raise InvalidInput(f"bundle manifest or tables are malformed ({exc.__class__.__name__}: {exc})") from None
+        if embeddings.ndim != 2 or len(embeddings) != len(keyframes):
+            raise InvalidInput(f"embeddings.npy has shape {embeddings.shape} for {len(keyframes)} keyframes")
+        images = {}
+        for kf in keyframes:
+            fname = f"images/{int(kf['id'])}.jpg"
+            if fname not in infos:
+                raise InvalidInput(f"bundle lacks {fname}")
+            data = read(fname)
+            if image_format(data) != "jpeg":
+                raise InvalidInput(f"{fname} is not a JPEG image")
+            images[int(kf["id"])] = data
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "mapper.pt"
+        path.write_bytes(mapper_bytes)
+        version = services.pipeline.encoders.register(path)
+    if version != manifest.get("models", {}).get("mapper"):
+        raise InvalidInput(f"mapper.pt has version {version}, the manifest says {manifest['models'].get('mapper')!r}")
+
+    new_name = (name or source_map.get("name") or "imported map").strip()
+    with services.sessions() as db:
+        begin_write(db)
+        row = repo.create_map(
+            db, name=new_name, description=str(source_map.get("description", "")), encoder_version=version
+        )
+        session_ids = {}
+        for s in sessions:
+            cam = s["camera"]
+            new = repo.create_session(
+                db,
+                map_id=row.id,
+                vehicle_id=str(s["vehicle_id"]),
+                fx=float(cam["fx"]),
+                fy=float(cam["fy"]),
+                cx=float(cam["cx"]),
+                cy=float(cam["cy"]),
+                width=int(cam["width"]),
+                height=int(cam["height"]),
+                T_map_session=np.asarray(s["T_map_session"], dtype=np.float64),
+                closed=True,
+                next_index=int(s.get("frames", 0)),
+            )
+            session_ids[int(s["id"])] = new.id
+        try:
+            items = [
+                repo.ImportedKeyframe(
+                    session_id=session_ids[int(kf["session_id"])],
+                    frame_index=int(kf["frame_index"]),
+                    timestamp=float(kf["timestamp"]),
+                    pose=np.asarray(kf["pose"], dtype=np.float64),
+                    embedding=embeddings[r],
+                    image_jpeg=images[int(kf["id"])],
+                )
+                for r, kf in enumerate(keyframes)
+            ]
+        except (KeyError, ValueError, TypeError) as exc:
+            raise InvalidInput(f"keyframes.json is malformed ({exc.__class__.__name__}: {exc})") from None
+        repo.import_keyframes(db, map_id=row.id, keyframes=items)
+        db.commit()
+        map_id = row.id
+    services.index.rebuild(map_id)
+    return map_out_by_id(services, map_id)
+
+
+def map_out_by_id(services: Services, map_id: int) -> dict[str, Any]:
+    with services.sessions() as db:
+        return map_out(repo.get_map_summary(db, map_id=map_id))

@@ -1,0 +1,83 @@
+"""What the service holds for its lifetime: settings, database, indexes, the vision pipeline.
+
+``build_services`` runs the migrations (the service owns its schema at start, as the FastAPI
+template's prestart does), opens the database, and wires the FAISS index manager and the
+pipeline. One ``Services`` per process; the HTTP layer keeps it on ``app.state``.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.core.config import Settings
+from app.db import migrate
+from app.db.engine import engine_from_settings, session_factory
+from app.index.manager import IndexManager
+from app.services.pipeline import DEFAULT_WEIGHTS_DIR, Pipeline
+from models.keyframes import KeyframeConfig
+
+
+@dataclass
+class Services:
+    settings: Settings
+    engine: Engine
+    sessions: sessionmaker[Session]
+    index: IndexManager
+    pipeline: Pipeline
+    # keyframes added per map since its index was last saved
+    unsaved: dict[int, int] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def database_kind(self) -> str:
+        return "postgresql" if self.engine.dialect.name == "postgresql" else "sqlite"
+
+    def note_added(self, map_id: int, count: int) -> None:
+        """Count new keyframes of a map; save its index every ``index_save_every`` of them."""
+        with self.lock:
+            self.unsaved[map_id] = self.unsaved.get(map_id, 0) + count
+            due = self.unsaved[map_id] >= self.settings.index_save_every
+            if due:
+                self.unsaved[map_id] = 0
+        if due:
+            self.index.save(map_id)
+
+    def close(self) -> None:
+        """Persist every index (the database stays the truth; this only saves catch-up work)."""
+        self.index.save_all()
+        self.engine.dispose()
+
+
+def build_pipeline(settings: Settings) -> Pipeline:
+    return Pipeline(
+        data_dir=settings.data_dir,
+        vo_weights=settings.vo_weights or DEFAULT_WEIGHTS_DIR / "vo.pt",
+        mapper_weights=settings.mapper_weights or DEFAULT_WEIGHTS_DIR / "mapper.pt",
+        vo_mode=settings.vo_mode,
+        keyframes=KeyframeConfig(
+            min_translation_m=settings.keyframe_min_translation_m,
+            min_rotation_deg=settings.keyframe_min_rotation_deg,
+        ),
+        device=settings.device,
+    )
+
+
+def build_services(settings: Settings, pipeline: Pipeline | None = None) -> Services:
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    if settings.migrate_on_start:
+        migrate.upgrade(settings.effective_database_url)
+    engine = engine_from_settings(settings)
+    factory = session_factory(engine)
+    pipe = pipeline or build_pipeline(settings)
+    pipe.load()
+    return Services(
+        settings=settings,
+        engine=engine,
+        sessions=factory,
+        index=IndexManager.from_settings(settings, factory),
+        pipeline=pipe,
+    )

@@ -1,0 +1,216 @@
+"""The vision core as the service runs it: batched flow, VO and the mapping encoder.
+
+One :class:`Pipeline` per process. Models load lazily on first use; inference is serialised
+by one lock, because torch and OpenCV already use every core for one batch and two batches
+at once would only thrash.
+
+Encoders are looked up by version: a map's keyframes carry the version of the encoder that
+embedded them, and the map's queries must be embedded by the same weights. The bundled
+default encoder is registered at start; an imported map bundle registers its own. Weights
+live in ``<data_dir>/encoders/<version>.pt``.
+"""
+
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from app.core.errors import InvalidInput, NotFound
+from models.data.kitti import Intrinsics
+from models.keyframes import KeyframeConfig, KeyframeSelector
+from models.mapper import MappingEncoder, embed_images, load_mapper, read_mapper_checkpoint
+from models.vo import VisualOdometry, VOMode, weights_version
+
+DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "models" / "weights"
+
+
+@dataclass
+class StageTimes:
+    """Seconds spent per stage since start (read by /metrics and the benchmarks)."""
+
+    seconds: dict[str, float] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def add(self, stage: str, seconds: float, count: int = 1) -> None:
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + seconds
+        self.counts[stage] = self.counts.get(stage, 0) + count
+
+
+@dataclass(frozen=True)
+class BatchOutput:
+    """What one upload batch becomes.
+
+    Shape: ``poses`` (N, 4, 4) session-frame T_session_camera; ``embeddings`` (N, D);
+    ``keyframes`` (K,) indices into the batch.
+    """
+
+    poses: np.ndarray
+    embeddings: np.ndarray
+    keyframes: np.ndarray
+
+
+class EncoderStore:
+    """Mapping encoders by weights version, on disk under one folder, loaded on demand."""
+
+    def __init__(self, folder: Path, device: str = "cpu") -> None:
+        self.folder = folder
+        self.device = device
+        self._loaded: dict[str, MappingEncoder] = {}
+        self._lock = threading.Lock()
+
+    def path(self, version: str) -> Path:
+        if not version or any(c not in "0123456789abcdef" for c in version):
+            raise InvalidInput(f"not an encoder version: {version!r}")
+        return self.folder / f"{version}.pt"
+
+    def register(self, weights: Path) -> str:
+        """Copy a mapper checkpoint into the store (if new) and return its version."""
+        ckpt = read_mapper_checkpoint(weights)
+        version = ckpt.version
+        dest = self.path(version)
+        if not dest.exists():
+            self.folder.mkdir(parents=True, exist_ok=True)
+            tmp = dest.with_name(f".{dest.name}.tmp")
+            shutil.copyfile(weights, tmp)
+            tmp.replace(dest)
+        return version
+
+    def get(self, version: str) -> MappingEncoder:
+        with self._lock:
+            if version not in self._loaded:
+                path = self.path(version)
+                if not path.exists():
+                    raise NotFound(f"encoder {version} is not installed in {self.folder}")
+                self._loaded[version] = load_mapper(path, self.device)
+            return self._loaded[version]
+
+
+class Pipeline:
+    """Flow + VO + encoder + keyframe selection, batched, for the ingest and relocalize services."""
+
+    def __init__(
+        self,
+        *,
+        data_dir: Path,
+        vo_weights: Path = DEFAULT_WEIGHTS_DIR / "vo.pt",
+        mapper_weights: Path = DEFAULT_WEIGHTS_DIR / "mapper.pt",
+        vo_mode: VOMode = "net",
+        keyframes: KeyframeConfig | None = None,
+        device: str = "cpu",
+    ) -> None:
+        self.vo_weights = vo_weights
+        self.mapper_weights = mapper_weights
+        self.vo_mode: VOMode = vo_mode
+        self.keyframe_config = keyframes or KeyframeConfig()
+        self.device = device
+        self.encoders = EncoderStore(data_dir / "encoders", device)
+        self.times = StageTimes()
+        self._vo: VisualOdometry | None = None
+        self._default_encoder: str | None = None
+        self._lock = threading.RLock()
+
+    # ------------------------------------------------------------------ models
+
+    @property
+    def vo(self) -> VisualOdometry:
+        with self._lock:
+            if self._vo is None:
+                self._vo = VisualOdometry.from_checkpoint(self.vo_weights, device=self.device, mode=self.vo_mode)
+            return self._vo
+
+    @property
+    def default_encoder_version(self) -> str:
+        with self._lock:
+            if self._default_encoder is None:
+                self._default_encoder = self.encoders.register(self.mapper_weights)
+            return self._default_encoder
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) every image is resized to before flow, VO and the encoder."""
+        return self.vo.image_size
+
+    def versions(self) -> dict[str, str]:
+        return {
+            "vo": f"{weights_version(self.vo.model)}:{self.vo_mode}",
+            "mapper": self.default_encoder_version,
+            "flow": self.vo.flow.key,
+        }
+
+    def load(self) -> None:
+        """Load everything now (at service start) rather than on the first request."""
+        self.versions()
+        self.encoders.get(self.default_encoder_version)
+
+    # ------------------------------------------------------------------ inference
+
+    def embed(self, images: np.ndarray, encoder_version: str) -> np.ndarray:
+        """Embeddings (N, D) of RGB images (N, H, W, 3) uint8 by the given encoder."""
+        encoder = self.encoders.get(encoder_version)
+        with self._lock:
+            t0 = time.perf_counter()
+            out = embed_images(encoder, images, self.device)
+            self.times.add("encoder", time.perf_counter() - t0, len(images))
+        return out
+
+    def relative_pose(self, image1: np.ndarray, image2: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+        """T_1_2 (4, 4) between two RGB images at :attr:`image_size`."""
+        with self._lock:
+            return self.vo.estimate(image1[None], image2[None], intrinsics)[0]
+
+    def process_batch(
+        self,
+        *,
+        images: np.ndarray,
+        intrinsics: Intrinsics,
+        tail_image: np.ndarray | None,
+        tail_pose: np.ndarray | None,
+        selector: KeyframeSelector,
+        encoder_version: str,
+    ) -> BatchOutput:
+        """Poses, embeddings and keyframe choice for one upload batch, all stages batched.
+
+        ``images`` (N, H, W, 3) uint8 RGB at :attr:`image_size`; ``intrinsics`` at that size.
+        ``tail_image``/``tail_pose`` are the session's previous frame and its pose; without
+        them the batch starts the session and its first frame has the identity pose.
+        """
+        n = len(images)
+        with self._lock:
+            t0 = time.perf_counter()
+            if tail_image is None:
+                rel = self.vo.estimate(images[:-1], images[1:], intrinsics) if n > 1 else np.zeros((0, 4, 4))
+                start = np.eye(4)
+                chain = [start]
+            else:
+                rel = self.vo.estimate(np.concatenate([tail_image[None], images[:-1]]), images, intrinsics)
+                start = np.asarray(tail_pose, dtype=np.float64)
+                chain = []
+            t1 = time.perf_counter()
+            pose = start
+            for T in rel:
+                pose = pose @ T
+                chain.append(pose)
+            poses = np.stack(chain)
+            embeddings = embed_images(self.encoders.get(encoder_version), images, self.device)
+            t2 = time.perf_counter()
+            keyframes = selector.update(poses, embeddings) - (selector.frames_seen - n)
+            self.times.add("vo", t1 - t0, n)
+            self.times.add("encoder", t2 - t1, n)
+        return BatchOutput(poses=poses, embeddings=embeddings, keyframes=keyframes)
+
+
+def resize_for_network(images: Sequence[np.ndarray], size: tuple[int, int]) -> np.ndarray:
+    """RGB images of one size -> (N, H, W, 3) uint8 at ``size`` = (width, height)."""
+    import cv2
+
+    out = [
+        im if (im.shape[1], im.shape[0]) == size else cv2.resize(im, size, interpolation=cv2.INTER_AREA)
+        for im in images
+    ]
+    return np.stack(out)

@@ -1,0 +1,220 @@
+"""Relocalization: "where was this image taken?" against one map (the paper's §3.1).
+
+* ``loose`` (default, the paper's experiments): the query's embedding is searched in the
+  map's FAISS index, the best match is tested against the distribution of distances to the
+  rest of the map (Fig. 6), and its pose is refined by VO between the keyframe image and the
+  query: ``T_map_query = T_map_keyframe · T_rel``.
+* ``tight``: a small MLP regresses the pose from the embedding. It is trained per map on the
+  map's keyframes, on first use and again once the map has grown by ``HEAD_RETRAIN_GROWTH``;
+  the head is kept on disk under ``<data_dir>/heads``.
+
+The map's keyframe poses are kept in memory per map (they are what the outlier test and
+the candidates need), caught up from the database by keyframe id like the FAISS index.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.core.errors import InvalidInput, NotFound
+from app.db import repositories as repo
+from app.services.container import Services
+from app.services.images import decode_image
+from app.services.maps import pose12
+from app.services.pipeline import resize_for_network
+from models.data.kitti import Intrinsics
+from models.geometry import to_homogeneous
+from models.reloc import KeyframeSet, LooseRelocConfig, RelocHead, relocalize_loose, relocalize_tight
+
+HEAD_RETRAIN_GROWTH = 0.1
+MAX_K = 100
+
+
+class _FaissAdapter:
+    """The map's FAISS index as ``models.reloc.EmbeddingIndex`` (which wants plain L2 distances)."""
+
+    def __init__(self, services: Services, map_id: int) -> None:
+        self.services = services
+        self.map_id = map_id
+
+    def __len__(self) -> int:
+        idx = self.services.index.index(self.map_id)
+        return 0 if idx is None else idx.ntotal
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        d2, ids = self.services.index.search(self.map_id, queries, k)
+        return np.sqrt(np.maximum(d2, 0.0)).astype(np.float32), ids
+
+    def distances_to_all(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d2, ids = self.services.index.distances_to_all(self.map_id, np.asarray(query)[None])
+        return np.sqrt(np.maximum(d2[0], 0.0)).astype(np.float32), ids
+
+
+@dataclass
+class _MapPoses:
+    ids: np.ndarray  # (N,) int64 ascending
+    poses: np.ndarray  # (N, 4, 4)
+    sessions: np.ndarray  # (N,) int64
+
+
+class KeyframePoseCache:
+    """Keyframe poses per map, in memory, caught up from the database by id."""
+
+    def __init__(self) -> None:
+        self._maps: dict[int, _MapPoses] = {}
+        self._lock = threading.Lock()
+
+    def get(self, services: Services, map_id: int) -> _MapPoses:
+        with self._lock:
+            cur = self._maps.get(map_id) or _MapPoses(np.zeros(0, np.int64), np.zeros((0, 4, 4)), np.zeros(0, np.int64))
+            after = int(cur.ids[-1]) if len(cur.ids) else -1
+            with services.sessions() as db:
+                rows = repo.keyframe_poses_after(db, map_id=map_id, after_id=after)
+            if len(rows.ids):
+                cur = _MapPoses(
+                    np.concatenate([cur.ids, rows.ids]),
+                    np.concatenate([cur.poses, to_homogeneous(rows.poses)]),
+                    np.concatenate([cur.sessions, rows.session_ids]),
+                )
+            self._maps[map_id] = cur
+            return cur
+
+    def drop(self, map_id: int) -> None:
+        with self._lock:
+            self._maps.pop(map_id, None)
+
+
+class RelocHeads:
+    """Per-map tight-coupling heads, trained on demand, kept in memory and on disk."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self._heads: dict[int, tuple[int, str, RelocHead]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, services: Services, map_id: int, encoder_version: str) -> RelocHead:
+        import torch
+
+        from models.train.reloc_head import train_reloc_head
+
+        with self._lock:
+            with services.sessions() as db:
+                stats = repo.keyframe_stats(db, map_id=map_id, encoder_version=encoder_version)
+            cached = self._heads.get(map_id)
+            if (
+                cached is not None
+                and cached[1] == encoder_version
+                and stats.count <= cached[0] * (1 + HEAD_RETRAIN_GROWTH)
+            ):
+                return cached[2]
+            path = self.folder / f"map_{map_id}_{encoder_version}_{stats.count}.pt"
+            if path.exists():
+                head = _load_head(path)
+            else:
+                if stats.count < 2:
+                    raise InvalidInput(f"map {map_id} has {stats.count} keyframes; the tight head needs at least 2")
+                with services.sessions() as db:
+                    vec = repo.keyframes_after(
+                        db, map_id=map_id, after_id=-1, limit=10**9, encoder_version=encoder_version
+                    )
+                    poses = repo.keyframe_poses_after(db, map_id=map_id, after_id=-1)
+                order = np.searchsorted(poses.ids, vec.ids)
+                head = train_reloc_head(vec.embeddings, to_homogeneous(poses.poses[order]))
+                self.folder.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(f".{path.name}.tmp")
+                torch.save({"config": head.config.to_dict(), "state_dict": head.state_dict()}, tmp)
+                tmp.replace(path)
+            self._heads[map_id] = (stats.count, encoder_version, head)
+            return head
+
+    def drop(self, map_id: int) -> None:
+        with self._lock:
+            self._heads.pop(map_id, None)
+        for p in self.folder.glob(f"map_{map_id}_*.pt"):
+            p.unlink(missing_ok=True)
+
+
+def _load_head(path: Path) -> RelocHead:
+    import torch
+
+    from models.reloc import RelocHeadConfig
+
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    head = RelocHead(RelocHeadConfig.from_dict(payload["config"]))
+    head.load_state_dict(payload["state_dict"])
+    return head.eval()
+
+
+def relocalize(
+    services: Services,
+    *,
+    map_id: int,
+    image: bytes,
+    filename: str = "image",
+    k: int = 5,
+    method: str = "loose",
+    camera: Intrinsics | None = None,
+    pose_cache: KeyframePoseCache,
+    heads: RelocHeads,
+) -> dict[str, Any]:
+    """Answer one relocalization query; the body of ``POST /v1/maps/{id}/relocalize``."""
+    if method not in ("loose", "tight"):
+        raise InvalidInput(f"method must be 'loose' or 'tight', got {method!r}")
+    if not 1 <= k <= MAX_K:
+        raise InvalidInput(f"k must lie in 1..{MAX_K}, got {k}")
+    pipeline = services.pipeline
+    rgb = decode_image(image, name=filename, max_pixels=services.settings.max_image_pixels)
+    with services.sessions() as db:
+        map_row = repo.get_map(db, map_id=map_id)
+        version = map_row.encoder_version
+    kf = pose_cache.get(services, map_id)
+    if len(kf.ids) == 0:
+        raise NotFound(f"map {map_id} has no keyframes to relocalize against")
+    net_size = pipeline.image_size
+    query = resize_for_network([rgb], net_size)[0]
+    embedding = pipeline.embed(query[None], version)[0]
+    index = _FaissAdapter(services, map_id)
+
+    def keyframe_image(keyframe_id: int) -> np.ndarray:
+        with services.sessions() as db:
+            jpeg = bytes(repo.get_keyframe(db, keyframe_id=keyframe_id).image_jpeg)
+        return decode_image(jpeg, name=f"keyframe {keyframe_id}", max_pixels=net_size[0] * net_size[1])
+
+    # VO needs the query's intrinsics: as given, else the camera of the nearest keyframe's session
+    if camera is None:
+        _, nearest = index.search(embedding[None], 1)
+        session_id = int(kf.sessions[int(np.searchsorted(kf.ids, nearest[0, 0]))])
+        with services.sessions() as db:
+            s = repo.get_session(db, session_id=session_id)
+        camera = Intrinsics(s.fx, s.fy, s.cx, s.cy, s.width, s.height).scaled(rgb.shape[1], rgb.shape[0])
+    net_camera = camera.scaled(*net_size)
+
+    def vo(kf_image: np.ndarray, query_image: np.ndarray) -> np.ndarray:
+        return pipeline.relative_pose(kf_image, query_image, net_camera)
+
+    result = relocalize_loose(
+        KeyframeSet(poses=kf.poses, ids=kf.ids, images=keyframe_image),
+        query_embedding=embedding,
+        query_image=query,
+        index=index,
+        relative_pose_fn=vo if method == "loose" else None,
+        conf=LooseRelocConfig(k=k),
+    )
+    pose = result.pose
+    if method == "tight":
+        pose = relocalize_tight(heads.get(services, map_id, version), embedding, encoder_version=version)
+    return {
+        "pose": pose12(pose),
+        "keyframe_id": result.keyframe_id,
+        "distance": result.distance,
+        "confidence": result.confidence,
+        "is_outlier": result.is_outlier,
+        "method": method,
+        "refined": result.method == "loose+vo",
+        "candidates": [{"keyframe_id": i, "distance": d, "pose": pose12(p)} for i, d, p in result.candidates],
+    }

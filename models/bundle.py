@@ -1,0 +1,132 @@
+"""Relocalizing from a map bundle alone, with no server: what a vehicle does offline.
+
+A bundle (see ``app/services/bundles.py`` for how the service writes it) is a zip archive, or
+the folder it unpacks to, holding the map's keyframe poses, embeddings, images and the
+mapping-encoder weights that made the embeddings. The paper's point (§2.2.2) is that those
+weights *are* the map; with them and the keyframes, relocalization needs nothing else.
+
+The search is exact numpy over ``embeddings.npy`` (the service's FAISS file is in the bundle
+too, for servers; the vision core does not depend on faiss).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from models.data.kitti import Intrinsics
+from models.errors import DataFormatError
+from models.geometry import to_homogeneous
+from models.mapper import MappingEncoder, embed_images, load_mapper
+from models.reloc import KeyframeSet, LooseRelocConfig, RelocResult, relocalize_loose
+from models.vo import VisualOdometry
+
+BUNDLE_FORMAT = "atdn-map-bundle"
+BUNDLE_VERSION = 1
+
+
+def unpack_bundle(archive: str | Path, dest: str | Path) -> Path:
+    """Unpack a bundle zip into ``dest``, refusing any member outside the bundle's names."""
+    archive, dest = Path(archive), Path(dest)
+    try:
+        with zipfile.ZipFile(archive) as z:
+            for name in z.namelist():
+                parts = Path(name).parts
+                if Path(name).is_absolute() or ".." in parts or (len(parts) > 1 and parts[0] != "images"):
+                    raise DataFormatError(archive, f"member {name!r} is not part of a map bundle")
+            z.extractall(dest)
+    except zipfile.BadZipFile as exc:
+        raise DataFormatError(archive, f"not a zip archive ({exc})") from None
+    return dest
+
+
+@dataclass
+class OfflineMap:
+    """A map loaded from an unpacked bundle folder."""
+
+    folder: Path
+    manifest: dict[str, Any]
+    keyframes: KeyframeSet
+    sessions: list[dict[str, Any]]
+    session_of: np.ndarray
+    encoder: MappingEncoder
+    vo: VisualOdometry | None = None
+
+    @classmethod
+    def load(cls, folder: str | Path, vo_weights: str | Path | None = None, verify: bool = True) -> OfflineMap:
+        """Read and check a bundle folder; with ``vo_weights``, answers are refined by VO."""
+        folder = Path(folder)
+        manifest_path = folder / "manifest.json"
+        if not manifest_path.is_file():
+            raise DataFormatError(manifest_path, "bundle manifest not found")
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except ValueError as exc:
+            raise DataFormatError(manifest_path, f"not JSON ({exc})") from None
+        if manifest.get("format") != BUNDLE_FORMAT or manifest.get("format_version") != BUNDLE_VERSION:
+            raise DataFormatError(manifest_path, f"not a {BUNDLE_FORMAT} v{BUNDLE_VERSION} manifest")
+        if verify:
+            for name, digest in manifest.get("checksums", {}).items():
+                path = folder / name
+                if not path.is_file() or hashlib.sha256(path.read_bytes()).hexdigest() != digest:
+                    raise DataFormatError(path, "missing or does not match its checksum in manifest.json")
+        rows = json.loads((folder / "keyframes.json").read_text())
+        sessions = json.loads((folder / "sessions.json").read_text())
+        embeddings = np.load(folder / "embeddings.npy", allow_pickle=False)
+        if len(embeddings) != len(rows):
+            raise DataFormatError(folder / "embeddings.npy", f"{len(embeddings)} embeddings for {len(rows)} keyframes")
+        ids = np.array([int(r["id"]) for r in rows], dtype=np.int64)
+        poses = to_homogeneous(np.array([r["pose"] for r in rows], dtype=np.float64).reshape(-1, 3, 4))
+        session_of = np.array([int(r["session_id"]) for r in rows], dtype=np.int64)
+
+        def image(keyframe_id: int) -> np.ndarray:
+            import cv2
+
+            path = folder / "images" / f"{int(keyframe_id)}.jpg"
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if img is None:
+                raise DataFormatError(path, "keyframe image missing or unreadable")
+            return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+        encoder = load_mapper(folder / "mapper.pt")
+        vo = VisualOdometry.from_checkpoint(vo_weights) if vo_weights is not None else None
+        return cls(
+            folder=folder,
+            manifest=manifest,
+            keyframes=KeyframeSet(poses=poses, ids=ids, embeddings=embeddings, images=image),
+            sessions=sessions,
+            session_of=session_of,
+            encoder=encoder,
+            vo=vo,
+        )
+
+    def camera(self, keyframe_id: int) -> Intrinsics:
+        sid = int(self.session_of[int(self.keyframes.rows(np.array([keyframe_id]))[0])])
+        cam = next(s["camera"] for s in self.sessions if int(s["id"]) == sid)
+        return Intrinsics(cam["fx"], cam["fy"], cam["cx"], cam["cy"], int(cam["width"]), int(cam["height"]))
+
+    def relocalize(self, image: np.ndarray, k: int = 5) -> RelocResult:
+        """Loosely coupled relocalization of one RGB image (H, W, 3) uint8 against the bundle."""
+        embedding = embed_images(self.encoder, np.asarray(image)[None])[0]
+        relative = None
+        if self.vo is not None:
+            vo = self.vo
+            best = int(self.keyframes.index().search(embedding[None], 1)[1][0, 0])
+            intr = self.camera(best).scaled(*vo.image_size)
+
+            def relative(kf_image: np.ndarray, query_image: np.ndarray) -> np.ndarray:
+                return vo.estimate(kf_image[None], query_image[None], intr)[0]
+
+        return relocalize_loose(
+            self.keyframes,
+            query_embedding=embedding,
+            query_image=np.asarray(image),
+            relative_pose_fn=relative,
+            conf=LooseRelocConfig(k=k),
+        )

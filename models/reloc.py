@@ -1,0 +1,574 @@
+"""Relocalization against a keyframe map, both couplings of the paper's §3.1.
+
+**Loosely coupled** (:func:`relocalize_loose`, the paper's experiments): embed the query,
+find the keyframe with the smallest embedding distance, decide whether that match is real
+(Fig. 6: the minimum must stand out from the distances to the rest of the map), then refine
+with VO between the keyframe image and the query: ``T_world_query = T_world_kf · T_kf_query``.
+
+**Tightly coupled** (:class:`RelocHead`, :func:`relocalize_tight`): "a dense neural network
+that estimates position and orientation directly from mapping embeddings", trained per map
+by ``models.train.reloc_head.train_reloc_head``.
+
+The nearest-neighbour search is pluggable through :class:`EmbeddingIndex`; the default
+:class:`BruteForceIndex` is exact numpy. This module never imports faiss: the service's
+own index module implements the protocol.
+
+Outliers and confidence (loose coupling)
+----------------------------------------
+Fig. 6 shows that for a frame that is not a keyframe, the best distance is "considerably
+lower than the mean distance of all the keyframes", while several similar keyframes may
+compete. Keyframes near the best match in space are part of the match, not competitors
+(their distances are legitimately small, and EDL makes them so on purpose), so both tests
+look only at the *far* keyframes, those more than ``far_m`` metres from the best match:
+
+* ratio test (Lowe's, but across places): ``ratio = d_best / min(d_far)``. A query from
+  somewhere the map has never seen has its best match at one place and an almost equally
+  good one at another, so the ratio is near 1; a real match is much closer than anything
+  elsewhere on the map.
+* robust z-score: ``z = (median(d_far) - d_best) / (1.4826 · MAD(d_far))``, the number of
+  robust standard deviations by which the best distance stands out from the distribution
+  of distances to other places (the histogram of Fig. 5/6).
+
+Each becomes a score in (0, 1) by a logistic around its threshold,
+``s_ratio = σ((ratio_max - ratio) / ratio_temperature)`` and
+``s_z = σ((z - z_min) / z_temperature)``, and ``confidence = min(s_ratio, s_z)`` (and the
+optional absolute gate ``max_distance``). So ``is_outlier`` is exactly
+``confidence < 0.5``: a match is accepted only when every test passes, and the confidence
+says by how much the weakest one did. With fewer than ``min_far_keyframes`` far keyframes
+(a map too small to have "other places") a test cannot be run and scores 0.5, undecided.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812  (the universal spelling)
+from torch import nn
+
+from models.errors import ConfigError, ShapeError, WeightsError
+
+if TYPE_CHECKING:
+    from models.mapper import MappingEncoder
+
+# (keyframe image, query image), RGB uint8 (128, 416, 3) each -> T_kf_query (4, 4)
+RelativePoseFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+# --------------------------------------------------------------------------- search
+
+
+@runtime_checkable
+class EmbeddingIndex(Protocol):
+    """Nearest-neighbour search over keyframe embeddings.
+
+    Distances are plain Euclidean (L2) distances, not squared: an adapter over a FAISS
+    ``IndexFlatL2``/HNSW, which return squared distances, takes the square root. Ids are the
+    keyframe ids the caller registered (int64), not row numbers.
+    """
+
+    def __len__(self) -> int: ...
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, D) float32 -> (distances (Q, k) float32 ascending, ids (Q, k) int64).
+
+        When the index holds fewer than k vectors, the tail is padded with distance inf and id -1.
+        """
+        ...
+
+    def distances_to_all(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(D,) float32 -> (distances (M,) float32, ids (M,) int64) to every keyframe, or to a
+        large uniform sample of them (M <= N) for indexes too big to scan per query."""
+        ...
+
+
+class BruteForceIndex:
+    """Exact search over an (N, D) array, in numpy; the default :class:`EmbeddingIndex`."""
+
+    def __init__(self, embeddings: np.ndarray, ids: np.ndarray | None = None) -> None:
+        emb = np.ascontiguousarray(embeddings, dtype=np.float32)
+        if emb.ndim != 2:
+            raise ShapeError(f"BruteForceIndex: expected embeddings (N, D), got {emb.shape}")
+        self.embeddings = emb
+        self.ids = np.arange(len(emb), dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64)
+        if self.ids.shape != (len(emb),):
+            raise ShapeError(f"BruteForceIndex: expected ids ({len(emb)},), got {self.ids.shape}")
+        self._sq_norms = (emb.astype(np.float64) ** 2).sum(1)
+
+    def __len__(self) -> int:
+        return len(self.embeddings)
+
+    def _check(self, q: np.ndarray) -> np.ndarray:
+        q = np.asarray(q, dtype=np.float32)
+        if q.ndim != 2 or q.shape[1] != self.embeddings.shape[1]:
+            raise ShapeError(f"BruteForceIndex: expected queries (Q, {self.embeddings.shape[1]}), got {q.shape}")
+        return q
+
+    def _all(self, q: np.ndarray) -> np.ndarray:
+        q_sq = (q.astype(np.float64) ** 2).sum(1)[:, None]
+        sq = q_sq + self._sq_norms[None] - 2.0 * (q @ self.embeddings.T)
+        # the expanded form cancels catastrophically for near-duplicates (float32 dot
+        # products); recompute those few pairs directly
+        close = np.argwhere(sq < 1e-3 * (q_sq + self._sq_norms[None]))
+        if len(close):
+            diff = q[close[:, 0]].astype(np.float64) - self.embeddings[close[:, 1]].astype(np.float64)
+            sq[close[:, 0], close[:, 1]] = (diff**2).sum(1)
+        return np.sqrt(np.maximum(sq, 0.0))
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        q = self._check(queries)
+        if k < 1:
+            raise ConfigError(f"search: k must be >= 1, got {k}")
+        n = len(self)
+        dist = np.full((len(q), k), np.inf, np.float32)
+        ids = np.full((len(q), k), -1, np.int64)
+        if n == 0:
+            return dist, ids
+        kk = min(k, n)
+        d = self._all(q)
+        top = np.argpartition(d, kk - 1, axis=1)[:, :kk] if kk < n else np.tile(np.arange(n), (len(q), 1))
+        # exact distances for the few winners: the expanded form above loses ~1e-4 near zero
+        exact = np.linalg.norm(q[:, None, :].astype(np.float64) - self.embeddings[top].astype(np.float64), axis=-1)
+        order = np.argsort(exact, axis=1, kind="stable")
+        dist[:, :kk] = np.take_along_axis(exact, order, 1)
+        ids[:, :kk] = self.ids[np.take_along_axis(top, order, 1)]
+        return dist, ids
+
+    def distances_to_all(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        q = self._check(np.asarray(query)[None] if np.ndim(query) == 1 else query)
+        if len(q) != 1:
+            raise ShapeError(f"distances_to_all: expected one query (D,), got {q.shape}")
+        return self._all(q)[0].astype(np.float32), self.ids.copy()
+
+
+# --------------------------------------------------------------------------- keyframes
+
+
+@dataclass(frozen=True)
+class KeyframeSet:
+    """A map's keyframes as plain arrays (what a map bundle or the keyframes table holds).
+
+    ``images`` is either indexable by row (a list or an (N, H, W, 3) array) or a function
+    from keyframe id to image, so that a large map need not hold every image in memory.
+
+    Shape:
+        - poses: (N, 4, 4) T_world_keyframe
+        - ids: (N,) int64, unique (default 0..N-1)
+        - embeddings: (N, D) float32, or None when the caller brings its own index
+    """
+
+    poses: np.ndarray
+    ids: np.ndarray | None = None
+    embeddings: np.ndarray | None = None
+    images: Sequence[np.ndarray] | np.ndarray | Callable[[int], np.ndarray] | None = None
+    _order: np.ndarray = field(init=False, repr=False, compare=False)
+    _sorted_ids: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        poses = np.asarray(self.poses, dtype=np.float64)
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+            raise ShapeError(f"KeyframeSet: expected poses (N, 4, 4), got {poses.shape}")
+        ids = np.arange(len(poses), dtype=np.int64) if self.ids is None else np.asarray(self.ids, dtype=np.int64)
+        if ids.shape != (len(poses),):
+            raise ShapeError(f"KeyframeSet: expected ids ({len(poses)},), got {ids.shape}")
+        if self.embeddings is not None:
+            emb = np.asarray(self.embeddings, dtype=np.float32)
+            if emb.ndim != 2 or len(emb) != len(poses):
+                raise ShapeError(f"KeyframeSet: expected embeddings ({len(poses)}, D), got {emb.shape}")
+            object.__setattr__(self, "embeddings", emb)
+        order = np.argsort(ids, kind="stable")
+        if len(ids) and np.any(np.diff(ids[order]) == 0):
+            raise ConfigError("KeyframeSet: keyframe ids must be unique")
+        object.__setattr__(self, "poses", poses)
+        object.__setattr__(self, "ids", ids)
+        object.__setattr__(self, "_order", order)
+        object.__setattr__(self, "_sorted_ids", ids[order])
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def rows(self, ids: np.ndarray) -> np.ndarray:
+        """Row numbers of keyframe ids; raises ConfigError for an id that is not in the set."""
+        ids = np.asarray(ids, dtype=np.int64)
+        pos = np.searchsorted(self._sorted_ids, ids)
+        pos_c = np.minimum(pos, max(len(self._sorted_ids) - 1, 0))
+        if len(self._sorted_ids) == 0 or np.any(self._sorted_ids[pos_c] != ids):
+            missing = ids[(len(self._sorted_ids) == 0) | (self._sorted_ids[pos_c] != ids)]
+            raise ConfigError(f"keyframe ids {missing[:5].tolist()} are not in the keyframe set")
+        return self._order[pos_c]
+
+    def pose(self, keyframe_id: int) -> np.ndarray:
+        return self.poses[int(self.rows(np.array([keyframe_id]))[0])].copy()
+
+    def image(self, keyframe_id: int) -> np.ndarray | None:
+        if self.images is None:
+            return None
+        if callable(self.images):
+            return self.images(int(keyframe_id))
+        return np.asarray(self.images[int(self.rows(np.array([keyframe_id]))[0])])
+
+    def index(self) -> BruteForceIndex:
+        if self.embeddings is None:
+            raise ConfigError("KeyframeSet has no embeddings: pass an EmbeddingIndex or the embeddings")
+        return BruteForceIndex(self.embeddings, self.ids)
+
+
+# --------------------------------------------------------------------------- loose coupling
+
+
+@dataclass(frozen=True)
+class LooseRelocConfig:
+    """Options of :func:`relocalize_loose`; see the module docstring for the tests."""
+
+    k: int = 10  # candidates returned (and searched first)
+    far_m: float = 10.0  # keyframes farther than this from the best match are "other places"
+    # provisional, from a mapper trained on a synthetic drive: true matches (non-keyframes,
+    # photometrically perturbed) had ratio median 0.54-0.59 (p90 0.7-0.82) and z median 3.3
+    # (p10 2.6-2.8); queries from an unseen world had ratio p10 0.85 and z p90 2.7. The
+    # ratio test is the discriminating one, z the sanity check. Re-calibrate per encoder
+    # with the true_match_* figures the mapper trainer logs.
+    ratio_max: float = 0.8
+    ratio_temperature: float = 0.05
+    z_min: float = 2.5
+    z_temperature: float = 0.5
+    min_far_keyframes: int = 5
+    # an absolute ceiling on the best distance, per encoder; None = off
+    max_distance: float | None = None
+    distance_temperature: float = 0.02
+    # VO estimates that put the query farther than this from the keyframe are not trusted:
+    # a matched keyframe is by construction near the query, so such a T_rel is a VO failure
+    max_refine_translation_m: float = 20.0
+
+    def __post_init__(self) -> None:
+        if self.k < 1 or self.far_m <= 0 or self.min_far_keyframes < 1:
+            raise ConfigError(f"invalid LooseRelocConfig {self}")
+        if min(self.ratio_temperature, self.z_temperature, self.distance_temperature) <= 0:
+            raise ConfigError("LooseRelocConfig temperatures must be positive")
+
+
+@dataclass(frozen=True)
+class RelocResult:
+    """The answer of a relocalization.
+
+    ``pose`` is T_world_query. ``candidates`` are the k best keyframes as
+    (keyframe id, embedding distance, T_world_keyframe), best first. ``method`` is
+    ``"loose+vo"`` (keyframe pose refined by VO), ``"loose"`` (keyframe pose as is: no VO
+    given, no images, or the VO estimate was rejected) or ``"tight"``.
+    """
+
+    pose: np.ndarray
+    keyframe_id: int | None
+    distance: float
+    confidence: float
+    is_outlier: bool
+    method: str
+    candidates: list[tuple[int, float, np.ndarray]] = field(default_factory=list)
+    ratio: float | None = None
+    z_score: float | None = None
+
+
+def _sigmoid(x: float) -> float:
+    return 1.0 / (1.0 + math.exp(-max(min(x, 60.0), -60.0)))
+
+
+def match_statistics(
+    best_distance: float,
+    best_position: np.ndarray,
+    distances: np.ndarray,
+    positions: np.ndarray,
+    conf: LooseRelocConfig,
+) -> tuple[float, float | None, float | None]:
+    """(confidence, ratio, z) of a best match against the distances to the rest of the map.
+
+    Shape: best_position (3,); distances (M,); positions (M, 3) of the same keyframes.
+    """
+    far = np.linalg.norm(positions - best_position[None], axis=1) > conf.far_m
+    d_far = np.asarray(distances, dtype=np.float64)[far]
+    scores: list[float] = []
+    ratio: float | None = None
+    z: float | None = None
+    if len(d_far) >= conf.min_far_keyframes:
+        ratio = float(best_distance / max(float(d_far.min()), 1e-12))
+        med = float(np.median(d_far))
+        mad = float(np.median(np.abs(d_far - med)))
+        # a floor on the spread: a map whose other places are all equidistant is not evidence
+        sigma = max(1.4826 * mad, 1e-3 * med, 1e-9)
+        z = (med - best_distance) / sigma
+        scores.append(_sigmoid((conf.ratio_max - ratio) / conf.ratio_temperature))
+        scores.append(_sigmoid((z - conf.z_min) / conf.z_temperature))
+    else:
+        scores.append(0.5)
+    if conf.max_distance is not None:
+        scores.append(_sigmoid((conf.max_distance - best_distance) / conf.distance_temperature))
+    return min(scores), ratio, z
+
+
+def _service_size(img: np.ndarray) -> np.ndarray:
+    from models.mapper import SERVICE_IMAGE_SIZE
+
+    img = np.asarray(img)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ShapeError(f"relocalization images must be (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
+    w, h = SERVICE_IMAGE_SIZE
+    if img.shape[:2] != (h, w):
+        import cv2
+
+        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def relocalize_loose(
+    keyframes: KeyframeSet,
+    *,
+    query_embedding: np.ndarray | None = None,
+    query_image: np.ndarray | None = None,
+    encoder: MappingEncoder | None = None,
+    index: EmbeddingIndex | None = None,
+    relative_pose_fn: RelativePoseFn | None = None,
+    conf: LooseRelocConfig | None = None,
+    device: str | torch.device = "cpu",
+) -> RelocResult:
+    """Loosely coupled relocalization (§3.1): nearest keyframe embedding, outlier test, VO refinement.
+
+    The query is given as an embedding, or as an image plus the ``encoder`` that embedded the
+    keyframes. With ``relative_pose_fn`` and both images (the query's and, through
+    ``keyframes.images``, the best keyframe's) the keyframe pose is refined:
+    ``pose = T_world_kf @ relative_pose_fn(kf_image, query_image)``. Only the best candidate
+    is refined (one VO call per query); the other candidates are returned for a caller that
+    wants to verify more (loop closure does, ROADMAP).
+
+    Shape:
+        - query_embedding: (D,) float32; query_image: (H, W, 3) uint8 RGB (resized to
+          416x128 for VO, and by the encoder to its own size)
+        - result.pose: (4, 4) T_world_query
+    """
+    conf = conf or LooseRelocConfig()
+    if query_embedding is None:
+        if query_image is None or encoder is None:
+            raise ConfigError("relocalize_loose needs query_embedding, or query_image and the encoder")
+        from models.mapper import embed_images
+
+        query_embedding = embed_images(encoder, np.asarray(query_image)[None], device)[0]
+    q = np.asarray(query_embedding, dtype=np.float32)
+    if q.ndim != 1:
+        raise ShapeError(f"relocalize_loose: expected one query embedding (D,), got {q.shape}")
+    index = index if index is not None else keyframes.index()
+    if len(index) == 0 or len(keyframes) == 0:
+        raise ConfigError("relocalize_loose: the map has no keyframes")
+
+    top_d, top_ids = index.search(q[None], conf.k)
+    keep = top_ids[0] >= 0
+    top_d, top_ids = top_d[0][keep].astype(np.float64), top_ids[0][keep]
+    top_poses = keyframes.poses[keyframes.rows(top_ids)]
+    best_id, best_d, T_world_kf = int(top_ids[0]), float(top_d[0]), top_poses[0]
+
+    all_d, all_ids = index.distances_to_all(q)
+    all_pos = keyframes.poses[keyframes.rows(all_ids), :3, 3]
+    confidence, ratio, z = match_statistics(best_d, T_world_kf[:3, 3], all_d, all_pos, conf)
+
+    pose, method = T_world_kf.copy(), "loose"
+    kf_image = keyframes.image(best_id) if relative_pose_fn is not None and query_image is not None else None
+    if relative_pose_fn is not None and query_image is not None and kf_image is not None:
+        T_rel = np.asarray(relative_pose_fn(_service_size(kf_image), _service_size(query_image)), dtype=np.float64)
+        if T_rel.shape != (4, 4):
+            raise ShapeError(f"relative_pose_fn must return T_kf_query (4, 4), got {T_rel.shape}")
+        if np.all(np.isfinite(T_rel)) and np.linalg.norm(T_rel[:3, 3]) <= conf.max_refine_translation_m:
+            pose, method = T_world_kf @ T_rel, "loose+vo"
+    candidates = [(int(i), float(d), p.copy()) for i, d, p in zip(top_ids, top_d, top_poses, strict=True)]
+    return RelocResult(
+        pose=pose,
+        keyframe_id=best_id,
+        distance=best_d,
+        confidence=float(confidence),
+        is_outlier=bool(confidence < 0.5),
+        method=method,
+        candidates=candidates,
+        ratio=ratio,
+        z_score=z,
+    )
+
+
+# --------------------------------------------------------------------------- tight coupling
+
+RELOC_HEAD_KIND = "atdn.reloc_head"
+RELOC_HEAD_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class RelocHeadConfig:
+    """Build arguments of :class:`RelocHead`; stored in its checkpoint."""
+
+    embedding_dim: int = 128
+    hidden: tuple[int, ...] = (256, 256)
+
+    def __post_init__(self) -> None:
+        if self.embedding_dim < 1 or any(h < 1 for h in self.hidden):
+            raise ConfigError(f"invalid RelocHeadConfig {self}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> RelocHeadConfig:
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ConfigError(f"unknown RelocHeadConfig fields {sorted(unknown)}")
+        kw: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**kw)
+
+
+def rotation_6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
+    """Zhou et al. (CVPR 2019) continuous 6D rotation: Gram-Schmidt on two 3-vectors.
+
+    The two vectors are the first two *columns* of R. Unlike quaternions (double cover, a
+    sign to handle) or Euler/axis-angle (discontinuous somewhere), every 6D output maps
+    smoothly to a rotation, which is what a regressor needs.
+    Shape: (..., 6) -> (..., 3, 3).
+    """
+    if x.shape[-1] != 6:
+        raise ShapeError(f"rotation_6d_to_matrix: expected (..., 6), got {tuple(x.shape)}")
+    a, b = x[..., :3], x[..., 3:]
+    c1 = F.normalize(a, dim=-1, eps=1e-8)
+    c2 = F.normalize(b - (c1 * b).sum(-1, keepdim=True) * c1, dim=-1, eps=1e-8)
+    c3 = torch.cross(c1, c2, dim=-1)
+    return torch.stack([c1, c2, c3], dim=-1)
+
+
+def matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) -> (..., 6): the first two columns."""
+    if tuple(R.shape[-2:]) != (3, 3):
+        raise ShapeError(f"matrix_to_rotation_6d: expected (..., 3, 3), got {tuple(R.shape)}")
+    return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
+
+
+class RelocHead(nn.Module):
+    """MLP from a mapping embedding to the global pose (the paper's tightly coupled option).
+
+    Inputs are standardised and positions normalised with statistics of the map it is
+    trained on; they are buffers, so they travel in the state dict and the checkpoint.
+    """
+
+    embedding_mean: torch.Tensor
+    embedding_std: torch.Tensor
+    position_center: torch.Tensor
+    position_scale: torch.Tensor
+
+    def __init__(self, config: RelocHeadConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or RelocHeadConfig()
+        self.metadata: dict[str, Any] = {}
+        layers: list[nn.Module] = []
+        width = config.embedding_dim
+        for h in config.hidden:
+            layers += [nn.Linear(width, h), nn.SiLU()]
+            width = h
+        layers.append(nn.Linear(width, 9))
+        self.mlp = nn.Sequential(*layers)
+        self.register_buffer("embedding_mean", torch.zeros(config.embedding_dim))
+        self.register_buffer("embedding_std", torch.ones(config.embedding_dim))
+        self.register_buffer("position_center", torch.zeros(3))
+        self.register_buffer("position_scale", torch.ones(()))
+
+    def set_normalisation(self, embeddings: torch.Tensor, positions: torch.Tensor) -> None:
+        """Standardise inputs and centre/scale positions with the map's own statistics."""
+        self.embedding_mean.copy_(embeddings.mean(0))
+        self.embedding_std.copy_(embeddings.std(0, unbiased=False).clamp_min(1e-6))
+        self.position_center.copy_(positions.mean(0))
+        self.position_scale.copy_((positions - positions.mean(0)).norm(dim=1).max().clamp_min(1.0))
+
+    def forward(self, embeddings: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Embeddings -> (normalised positions (B, 3), rotation matrices (B, 3, 3)).
+
+        Shape: embeddings (B, embedding_dim).
+        """
+        if embeddings.dim() != 2 or embeddings.shape[1] != self.config.embedding_dim:
+            raise ShapeError(
+                f"RelocHead: expected (B, {self.config.embedding_dim}) embeddings, got {tuple(embeddings.shape)}"
+            )
+        out = self.mlp((embeddings - self.embedding_mean) / self.embedding_std)
+        # start the 6D part near the identity, so early rotations are sane
+        r6 = out[:, 3:] + torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], dtype=out.dtype, device=out.device)
+        return out[:, :3], rotation_6d_to_matrix(r6)
+
+    def normalise_positions(self, positions: torch.Tensor) -> torch.Tensor:
+        return (positions - self.position_center) / self.position_scale
+
+    def predict_poses(self, embeddings: torch.Tensor) -> torch.Tensor:
+        """Embeddings (B, D) -> T_world_camera (B, 4, 4) in metres."""
+        pos_n, R = self(embeddings)
+        t = pos_n * self.position_scale + self.position_center
+        T = torch.zeros((len(R), 4, 4), dtype=R.dtype, device=R.device)
+        T[:, :3, :3] = R
+        T[:, :3, 3] = t
+        T[:, 3, 3] = 1.0
+        return T
+
+
+@torch.inference_mode()
+def relocalize_tight(head: RelocHead, embedding: np.ndarray, encoder_version: str | None = None) -> np.ndarray:
+    """Tightly coupled relocalization: the head's pose for one or more embeddings.
+
+    ``encoder_version``, when given, must be the mapper version the head was trained on
+    (its ``metadata["mapper_version"]``): a head reads one encoder's embedding space only.
+
+    Shape: embedding (D,) -> (4, 4), or (B, D) -> (B, 4, 4), float64 T_world_camera.
+    """
+    trained_on = head.metadata.get("mapper_version")
+    if encoder_version is not None and trained_on is not None and encoder_version != trained_on:
+        raise WeightsError(f"reloc head was trained on mapper {trained_on}, not {encoder_version}")
+    e = np.asarray(embedding, dtype=np.float32)
+    single = e.ndim == 1
+    if single:
+        e = e[None]
+    device = head.position_center.device
+    was_training = head.training
+    head.eval()
+    try:
+        T = head.predict_poses(torch.from_numpy(np.ascontiguousarray(e)).to(device)).double().cpu().numpy()
+    finally:
+        head.train(was_training)
+    return T[0] if single else T
+
+
+def save_reloc_head(head: RelocHead, path: str | Path, metadata: Mapping[str, Any] | None = None) -> Path:
+    """Write the head with its config, normalisation and metadata (plain values), atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "kind": RELOC_HEAD_KIND,
+        "format": RELOC_HEAD_FORMAT,
+        "config": head.config.to_dict(),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in head.state_dict().items()},
+        "metadata": {**head.metadata, **dict(metadata or {})},
+    }
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_reloc_head(path: str | Path, device: str | torch.device = "cpu") -> RelocHead:
+    """Rebuild a :class:`RelocHead` from its checkpoint alone, in eval mode."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"{path}: reloc head checkpoint not found")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several unrelated types for a bad file
+        raise WeightsError(f"{path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(payload, dict) or payload.get("kind") != RELOC_HEAD_KIND:
+        kind = payload.get("kind") if isinstance(payload, dict) else type(payload).__name__
+        raise WeightsError(f"{path}: not a reloc head checkpoint (kind {kind!r}, expected {RELOC_HEAD_KIND!r})")
+    try:
+        head = RelocHead(RelocHeadConfig.from_dict(payload["config"]))
+        head.load_state_dict(payload["state_dict"])
+    except (KeyError, TypeError, RuntimeError, ConfigError) as exc:
+        raise WeightsError(f"{path}: malformed reloc head checkpoint ({exc})") from None
+    head.metadata = dict(payload.get("metadata", {}))
+    return head.to(device).eval()

@@ -1,0 +1,238 @@
+"""``make weights``: the bundled default weights, reproduced from scratch on a 2-core CPU.
+
+1. Render the training drives: procedural routes (straights, curves, junction turns, loops),
+   each with its own world seed, KITTI-like camera vibration and photometric variation on;
+   and one more procedural drive to pick the best VO epoch on.
+2. Train the VO net with the CLVO curriculum (``models.train.vo``).
+3. Train the mapping encoder on the keyframes of the training drives (``models.train.mapper``).
+4. Measure the held-out figures on the KITTI-00 route rendered with its own world seed — a
+   route and a world the weights never saw — and write ``manifest.json`` beside the weights.
+
+Nothing rendered along the KITTI-00 route is ever trained on or used to choose an epoch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+HELDOUT_WORLD_SEED = 2000
+HELDOUT_SEQUENCE = "00"
+
+
+@dataclass(frozen=True)
+class Recipe:
+    train_seeds: tuple[int, ...] = (101, 102, 103, 104, 105, 106, 107, 108)
+    train_frames: int = 1200
+    val_seed: int = 109
+    val_frames: int = 900
+    width: int = 416
+    height: int = 128
+    vo_epochs: tuple[int, int, int, int] = (8, 3, 3, 3)
+    vo_windows: tuple[int, int, int, int] = (1, 2, 3, 4)
+    vo_samples_per_epoch: int = 19_200
+    vo_channels: tuple[int, ...] = (32, 64, 128, 192, 256)
+    vo_hidden: int = 512
+    mapper_epochs: int = 10
+    seed: int = 0
+
+    @classmethod
+    def quick(cls) -> Recipe:
+        """A smoke-test recipe: minutes, not an hour; its weights are not the bundled ones."""
+        return cls(
+            train_seeds=(101, 102),
+            train_frames=120,
+            val_frames=120,
+            vo_epochs=(1, 1, 0, 0),
+            vo_samples_per_epoch=256,
+            vo_channels=(8, 16, 16, 32, 32),
+            vo_hidden=32,
+            mapper_epochs=1,
+        )
+
+
+def seq_name(seed: int) -> str:
+    return f"{seed:02d}"
+
+
+def git_revision() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True, check=True)
+        return rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def render_training_data(recipe: Recipe, root: Path) -> list[str]:
+    """Render (or reuse) the training and validation drives; returns the training sequence names."""
+    from models.data.synth.generate import generate_sequence
+
+    for seed, frames in [*((s, recipe.train_frames) for s in recipe.train_seeds), (recipe.val_seed, recipe.val_frames)]:
+        name = seq_name(seed)
+        if (root / "poses" / f"{name}.txt").exists():
+            continue  # a complete drive: the pose file is written last
+        generate_sequence(
+            root,
+            name,
+            frames=frames,
+            width=recipe.width,
+            height=recipe.height,
+            seed=seed,
+            photometric=True,
+            vibration=True,
+        )
+    return [seq_name(s) for s in recipe.train_seeds]
+
+
+def render_heldout(shared: Path, root: Path, width: int = 416, height: int = 128, photo_seed: int | None = None) -> str:
+    """The KITTI-00 route rendered with its own world seed: the held-out test drive."""
+    from models.data.synth.generate import generate_sequence
+
+    route = shared / "data" / "kitti00" / "KITTI_00_gt.txt"
+    name = HELDOUT_SEQUENCE if photo_seed is None else f"{HELDOUT_SEQUENCE}r{photo_seed}"
+    if not (root / "poses" / f"{name}.txt").exists():
+        generate_sequence(
+            root,
+            name,
+            route=route,
+            width=width,
+            height=height,
+            seed=HELDOUT_WORLD_SEED,
+            photometric=True,
+            photo_seed=photo_seed,
+        )
+    return name
+
+
+def evaluate_vo(weights: Path, root: Path, sequence: str) -> dict[str, Any]:
+    """t_err, r_err and ATE of every VO mode on one sequence."""
+    from models.data.kitti import KittiSequence
+    from models.metrics import evaluate_odometry
+    from models.train.vo import load_grey_images
+    from models.vo import VO_MODES, VisualOdometry
+
+    seq = KittiSequence.open(root, sequence)
+    out: dict[str, Any] = {}
+    images: np.ndarray | None = None
+    for mode in VO_MODES:
+        vo = VisualOdometry.from_checkpoint(weights, mode=mode)
+        if images is None:
+            images = load_grey_images(seq, vo.image_size)
+        t0 = time.perf_counter()
+        traj = vo.run(images, seq.intrinsics.scaled(*vo.image_size))
+        r = evaluate_odometry(seq.require_poses(), traj)
+        out[mode] = {
+            **r.as_dict(),
+            "segments": r.segments,
+            "frames": r.frames,
+            "ms_per_frame": round((time.perf_counter() - t0) / max(len(seq) - 1, 1) * 1000, 2),
+            "geometric_share": vo.stats.geometric / max(vo.stats.pairs, 1),
+        }
+    return out
+
+
+@dataclass
+class Timings:
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    def run(self, name: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self.seconds[name] = round(time.perf_counter() - t0, 1)
+            print(f"[make weights] {name}: {self.seconds[name]} s", file=sys.stderr, flush=True)
+
+
+def build_weights(recipe: Recipe, shared: Path, work: Path, out: Path, heldout: bool = True) -> Path:
+    """Run the whole recipe; returns the manifest path."""
+    from models.mapper import read_mapper_checkpoint
+    from models.train.mapper import MapperTrainConfig, train_mapper
+    from models.train.vo import Stage, VOTrainConfig, train_vo
+    from models.vo import VOConfig, load_vo_checkpoint, weights_version
+
+    t = Timings()
+    data = work / "data"
+    out.mkdir(parents=True, exist_ok=True)
+    train = t.run("render training drives", render_training_data, recipe, data)
+    val = seq_name(recipe.val_seed)
+    alphas = (1.0, 0.7, 0.3, 0.3)
+    stages = tuple(Stage(a, w, e) for a, w, e in zip(alphas, recipe.vo_windows, recipe.vo_epochs, strict=True) if e > 0)
+    vo_conf = VOTrainConfig(stages=stages, samples_per_epoch=recipe.vo_samples_per_epoch, seed=recipe.seed)
+    net_conf = VOConfig(
+        image_width=recipe.width, image_height=recipe.height, channels=recipe.vo_channels, hidden=recipe.vo_hidden
+    )
+    vo_result = t.run(
+        "train VO", train_vo, data, train, val, out / "vo.pt", vo_conf, net_conf, cache_dir=work / "flow_cache"
+    )
+    mapper_conf = MapperTrainConfig(epochs=recipe.mapper_epochs, val_sequences=(val,), seed=recipe.seed)
+    t.run("train mapper", train_mapper, mapper_conf, data, train, out / "mapper.pt")
+
+    figures: dict[str, Any] = {}
+    if heldout:
+        name = t.run(
+            "render held-out KITTI-00 route", render_heldout, shared, work / "heldout", recipe.width, recipe.height
+        )
+        figures["vo"] = t.run("evaluate VO on the held-out route", evaluate_vo, out / "vo.pt", work / "heldout", name)
+
+    vo_model, vo_meta = load_vo_checkpoint(out / "vo.pt")
+    mapper = read_mapper_checkpoint(out / "mapper.pt")
+    manifest = {
+        "command": "make weights",
+        "python": f"{sys.executable} -m models.train.default_weights " + " ".join(sys.argv[1:]),
+        "git_revision": git_revision(),
+        "machine": f"{platform.machine()}, {platform.system()}, torch CPU",
+        "recipe": dataclasses.asdict(recipe),
+        "data": {
+            "renderer": "atdn synth (models.data.synth), photometric variation and camera vibration on",
+            "train": dict.fromkeys(train, recipe.train_frames),
+            "val": {val: recipe.val_frames},
+            "heldout": "KITTI-00 ground-truth route (../shared/data/kitti00/KITTI_00_gt.txt), "
+            f"world seed {HELDOUT_WORLD_SEED}, never trained on",
+        },
+        "vo": {
+            "file": "vo.pt",
+            "version": weights_version(vo_model),
+            "val": vo_result.best,
+            "config": dataclasses.asdict(vo_model.config),
+            "train_frames": vo_meta.get("training_data", {}).get("train_frames"),
+        },
+        "mapper": {"file": "mapper.pt", "version": mapper.version, "val": mapper.metadata.get("val")},
+        "heldout_figures": figures,
+        "seconds": t.seconds,
+        "total_seconds": round(sum(t.seconds.values()), 1),
+    }
+    path = out / "manifest.json"
+    path.write_text(json.dumps(manifest, indent=2, default=str) + "\n")
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--shared", type=Path, default=REPO.parent / "shared", help="the shared folder (../shared)")
+    parser.add_argument("--work", type=Path, default=REPO / "runs" / "weights", help="rendered data and caches")
+    parser.add_argument("--out", type=Path, default=REPO / "models" / "weights", help="where the weights go")
+    parser.add_argument("--quick", action="store_true", help="a minutes-long smoke run (not the bundled weights)")
+    parser.add_argument("--no-heldout", action="store_true", help="skip the held-out KITTI-00 evaluation")
+    args = parser.parse_args(argv)
+    recipe = Recipe.quick() if args.quick else Recipe()
+    if not args.no_heldout and not (args.shared / "data" / "kitti00" / "KITTI_00_gt.txt").is_file():
+        parser.error(f"{args.shared}/data/kitti00/KITTI_00_gt.txt not found (pass --shared, or --no-heldout)")
+    manifest = build_weights(recipe, args.shared, args.work, args.out, heldout=not args.no_heldout)
+    print(manifest.read_text())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,199 @@
+"""Per-map training of the tightly coupled relocalization head (the paper's §3.1).
+
+"The tightly coupled alternative for relocalization is the construction of a dense neural
+network that estimates position and orientation directly from mapping embeddings." The
+head is trained on one map's keyframes (embedding -> T_world_keyframe), so like the mapper
+itself it is part of the map. Loss: squared position error in the map's normalised units
+(centre and scale stored in the head) plus ``rot_weight`` times the squared Frobenius
+(chordal) distance between rotation matrices from the 6D representation.
+
+Embeddings are jittered with Gaussian noise during training (``embedding_noise``, in units
+of the per-dimension standard deviation): a query is never exactly a keyframe, and the
+noise makes the head smooth between keyframes instead of memorising them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import torch
+import typer
+
+from models.errors import ConfigError, DataFormatError, ShapeError
+from models.keyframes import KeyframeConfig, select_keyframes
+from models.reloc import RelocHead, RelocHeadConfig, save_reloc_head
+
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "weights" / "reloc_head.pt"
+
+
+@dataclass(frozen=True)
+class RelocHeadTrainConfig:
+    hidden: tuple[int, ...] = (256, 256)
+    # optimiser steps, not epochs: a map of 100 keyframes needs as many steps as one of 5000
+    steps: int = 3000
+    batch_size: int = 64
+    # a small MLP on a few hundred pairs: 3e-3 converges in far fewer steps than 1e-3
+    lr_max: float = 3e-3
+    lr_min: float = 1e-5
+    weight_decay: float = 1e-4
+    rot_weight: float = 1.0
+    embedding_noise: float = 0.05
+    seed: int = 0
+    device: str = "cpu"
+    progress: bool = False
+
+    def validate(self) -> None:
+        if self.steps < 1 or self.batch_size < 1:
+            raise ConfigError(f"steps and batch_size must be >= 1, got {self.steps}, {self.batch_size}")
+        if not 0 < self.lr_min <= self.lr_max:
+            raise ConfigError(f"need 0 < lr_min <= lr_max, got {self.lr_min}, {self.lr_max}")
+
+
+def reloc_head_loss(
+    head: RelocHead, embeddings: torch.Tensor, positions: torch.Tensor, rotations: torch.Tensor, rot_weight: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(total, position term, rotation term); positions in metres (normalised inside)."""
+    pos_n, R = head(embeddings)
+    l_pos = (pos_n - head.normalise_positions(positions)).pow(2).sum(-1).mean()
+    l_rot = (R - rotations).pow(2).sum((-1, -2)).mean()
+    return l_pos + rot_weight * l_rot, l_pos, l_rot
+
+
+def train_reloc_head(embeddings: np.ndarray, poses: np.ndarray, conf: RelocHeadTrainConfig | None = None) -> RelocHead:
+    """Fit a :class:`RelocHead` to one map's (embedding, pose) pairs; returns it in eval mode.
+
+    Shape:
+        - embeddings: (N, D) float32 keyframe embeddings
+        - poses: (N, 4, 4) T_world_keyframe
+    """
+    conf = conf or RelocHeadTrainConfig()
+    conf.validate()
+    emb = np.asarray(embeddings, dtype=np.float32)
+    poses = np.asarray(poses, dtype=np.float64)
+    if emb.ndim != 2 or poses.shape != (len(emb), 4, 4):
+        raise ShapeError(
+            f"train_reloc_head: expected embeddings (N, D) and poses (N, 4, 4), got {emb.shape}, {poses.shape}"
+        )
+    if len(emb) < 2:
+        raise ConfigError(f"train_reloc_head needs at least 2 keyframes, got {len(emb)}")
+    torch.manual_seed(conf.seed)
+    gen = torch.Generator().manual_seed(conf.seed)
+    dev = conf.device
+    E = torch.from_numpy(emb).to(dev)
+    P = torch.from_numpy(poses[:, :3, 3]).float().to(dev)
+    R = torch.from_numpy(poses[:, :3, :3]).float().to(dev)
+    head = RelocHead(RelocHeadConfig(embedding_dim=emb.shape[1], hidden=conf.hidden)).to(dev)
+    head.set_normalisation(E, P)
+    opt = torch.optim.AdamW(head.parameters(), lr=conf.lr_max, weight_decay=conf.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=conf.steps, eta_min=conf.lr_min)
+    bar: Any = None
+    if conf.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=conf.steps, desc="reloc head", unit="step")
+    head.train()
+    step, order, cursor = 0, torch.randperm(len(E), generator=gen), 0
+    while step < conf.steps:
+        if cursor >= len(E):  # next epoch: a fresh permutation
+            order, cursor = torch.randperm(len(E), generator=gen), 0
+        idx = order[cursor : cursor + conf.batch_size].to(dev)
+        cursor += conf.batch_size
+        e = E[idx]
+        if conf.embedding_noise > 0:
+            e = e + torch.randn(e.shape, generator=gen).to(dev) * conf.embedding_noise * head.embedding_std
+        loss, _, _ = reloc_head_loss(head, e, P[idx], R[idx], conf.rot_weight)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        step += 1
+        if bar is not None:
+            bar.update(1)
+            if step % 50 == 0:
+                bar.set_postfix(loss=f"{float(loss.detach()):.5f}")
+    if bar is not None:
+        bar.close()
+    head.eval()
+    with torch.no_grad():
+        _, l_pos, l_rot = reloc_head_loss(head, E, P, R, conf.rot_weight)
+    head.metadata = {
+        "train_config": dataclasses.asdict(conf),
+        "keyframes": len(E),
+        "fit_position_rmse_m": float(l_pos.sqrt() * head.position_scale),
+        "fit_rotation_chordal": float(l_rot),
+    }
+    return head
+
+
+def train_reloc_head_on_sequence(
+    conf: RelocHeadTrainConfig,
+    mapper_checkpoint: str | Path,
+    data_root: str | Path,
+    sequence: str,
+    out: str | Path,
+    *,
+    keyframes: KeyframeConfig | None = None,
+    pose_file: str | Path | None = None,
+) -> Path:
+    """Select a sequence's keyframes, embed them with the mapper, fit the head, save it to ``out``."""
+    from models.data.kitti import KittiSequence, load_image, read_kitti_poses
+    from models.mapper import SERVICE_IMAGE_SIZE, embed_images, load_mapper
+
+    seq = KittiSequence.open(data_root, sequence)
+    if pose_file is not None:
+        poses = read_kitti_poses(pose_file)
+        if len(poses) != len(seq):
+            raise DataFormatError(pose_file, f"{len(poses)} poses for {len(seq)} images of sequence {sequence}")
+    else:
+        poses = seq.require_poses()
+    kf_conf = keyframes or KeyframeConfig()
+    frames = select_keyframes(poses, None, kf_conf)
+    mapper = load_mapper(mapper_checkpoint, conf.device)
+    paths: Any = [seq.image_paths[int(f)] for f in frames]
+    if conf.progress:
+        from tqdm import tqdm
+
+        paths = tqdm(paths, desc=f"keyframes {sequence}", unit="img", leave=False)
+    images = np.stack([load_image(p, SERVICE_IMAGE_SIZE) for p in paths])
+    emb = embed_images(mapper, images, conf.device)
+    head = train_reloc_head(emb, poses[frames], conf)
+    return save_reloc_head(
+        head,
+        out,
+        {
+            "mapper_version": mapper.metadata["version"],
+            "mapper_path": str(mapper_checkpoint),
+            "training_data": {
+                "data_root": str(Path(data_root).resolve()),
+                "sequence": sequence,
+                "pose_source": "ground truth" if pose_file is None else f"file:{Path(pose_file).name}",
+                "keyframe_config": kf_conf.to_dict(),
+                "keyframe_frames": frames.tolist(),
+            },
+            "created": time.time(),
+        },
+    )
+
+
+def train_reloc_head_command(
+    data: Annotated[Path, typer.Option(help="KITTI-format root.")],
+    sequence: Annotated[str, typer.Option(help="The map's sequence.")],
+    mapper: Annotated[Path, typer.Option(help="Mapper checkpoint whose embeddings the head reads.")],
+    out: Annotated[Path, typer.Option(help="Where the head checkpoint goes.")] = DEFAULT_OUT,
+    poses: Annotated[Path | None, typer.Option(help="KITTI pose file (e.g. VO) instead of ground truth.")] = None,
+    steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 3000,
+    kf_translation_m: Annotated[float, typer.Option(help="Keyframe translation threshold.")] = 1.5,
+    kf_rotation_deg: Annotated[float, typer.Option(help="Keyframe rotation threshold.")] = 5.0,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Fit the tightly coupled relocalization head (embedding -> global pose) to one map's keyframes."""
+    conf = RelocHeadTrainConfig(steps=steps, device=device, seed=seed, progress=True)
+    kf = KeyframeConfig(min_translation_m=kf_translation_m, min_rotation_deg=kf_rotation_deg)
+    path = train_reloc_head_on_sequence(conf, mapper, data, sequence, out, keyframes=kf, pose_file=poses)
+    typer.echo(f"wrote {path}")

@@ -1,0 +1,237 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+
+from app.db import repositories as repo
+from app.db.engine import begin_write
+from app.db.models import Frame, IdempotencyRecord, Keyframe
+from models import geometry as G
+from models.data.kitti import read_kitti_poses
+from tests.utils.service import Drive, frames_form
+
+
+def upload(client: TestClient, session_id: int, drive: Drive, start: int, stop: int, key: str | None = None):
+    files, data = frames_form(drive, start, stop)
+    headers = {"Idempotency-Key": key} if key else {}
+    return client.post(f"/v1/sessions/{session_id}/frames", files=files, data=data, headers=headers)
+
+
+def poses_of(body: dict) -> np.ndarray:
+    return G.to_homogeneous(np.array([f["pose"] for f in body["frames"]]))
+
+
+def test_ingest_gives_poses_and_keyframes(client: TestClient, session_id: int, drive: Drive) -> None:
+    r = upload(client, session_id, drive, 0, 32)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert [f["index"] for f in body["frames"]] == list(range(32))
+    poses = poses_of(body)
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-9)
+    kf = [f["keyframe_id"] for f in body["frames"] if f["keyframe_id"] is not None]
+    assert body["keyframes_added"] == len(kf) >= 2
+    assert body["frames"][0]["keyframe_id"] is not None  # a session's first frame is a keyframe
+    # the VO moved the car about as far as it really drove (the bundled weights' accuracy is
+    # measured in BENCHMARKS.md; this only catches a broken chain or a lost scale)
+    gt = G.relative_pose(drive.poses[0], drive.poses[31])[:3, 3]
+    est = poses[31][:3, 3]
+    assert np.linalg.norm(est) == pytest.approx(np.linalg.norm(gt), rel=0.3)
+    assert est @ gt / (np.linalg.norm(est) * np.linalg.norm(gt)) > 0.9
+    s = client.get(f"/v1/sessions/{session_id}").json()
+    assert (s["frame_count"], s["keyframe_count"], s["next_index"]) == (32, len(kf), 32)
+
+
+def test_vo_continues_across_batches(client: TestClient, make_client, drive: Drive, session_id: int) -> None:
+    """Three batches, and a service restart between two of them, give the poses of one batch."""
+    whole = poses_of(upload(client, session_id, drive, 0, 32).json())
+    m = client.post("/v1/maps", json={"name": "batched"}).json()
+    sid = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "car-2", "camera": drive.camera}).json()["id"]
+    parts = [upload(client, sid, drive, 0, 10).json(), upload(client, sid, drive, 10, 21).json()]
+    restarted = make_client()
+    parts.append(upload(restarted, sid, drive, 21, 32).json())
+    batched = np.concatenate([poses_of(p) for p in parts])
+    np.testing.assert_allclose(batched, whole, atol=1e-5)
+    # keyframe selection continues across the batches and the restart too
+    kf_whole = [k["frame_index"] for k in all_keyframes(client, session_id)]
+    assert [k["frame_index"] for k in all_keyframes(client, sid)] == kf_whole
+
+
+def all_keyframes(client: TestClient, session_id: int) -> list[dict]:
+    map_id = client.get(f"/v1/sessions/{session_id}").json()["map_id"]
+    data = client.get(f"/v1/maps/{map_id}/keyframes", params={"limit": 1000}).json()["data"]
+    return [k for k in data if k["session_id"] == session_id]
+
+
+def test_indices_must_continue_the_session(client: TestClient, session_id: int, drive: Drive) -> None:
+    assert upload(client, session_id, drive, 0, 8).status_code == 200
+    again = upload(client, session_id, drive, 0, 8)
+    assert again.status_code == 409
+    assert again.json()["detail"] == f"session {session_id} expects frame index 8 next, got 0"
+    gap = upload(client, session_id, drive, 10, 12)
+    assert gap.status_code == 409
+    assert client.get(f"/v1/sessions/{session_id}").json()["frame_count"] == 8
+
+
+def _count(client: TestClient, model) -> int:
+    services = client.app.state.services  # type: ignore[attr-defined]
+    with services.sessions() as db:
+        return int(db.scalar(select(func.count(model.id))) or 0)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "status", "detail"),
+    [
+        (lambda f, d: (f, {"meta": "{not json"}), 422, "meta is not valid"),
+        (lambda f, d: (f, {"meta": json.dumps({"frames": []})}), 422, "meta is not valid"),
+        (lambda f, d: (f[:-1], d), 422, "meta lists 4 frames but 3 images were sent"),
+        (lambda f, d: ([*f[:2], ("images", ("x.png", b"not an image", "image/png")), f[3]], d), 422, "image 2 (x.png)"),
+        (
+            lambda f, d: (f, {"meta": json.dumps({"frames": [{"index": i, "timestamp": 0.0} for i in (0, 1, 3, 4)]})}),
+            422,
+            "consecutive",
+        ),
+    ],
+)
+def test_bad_batches_store_nothing(client: TestClient, session_id: int, drive: Drive, mutate, status, detail) -> None:
+    files, data = mutate(*frames_form(drive, 0, 4))
+    r = client.post(f"/v1/sessions/{session_id}/frames", files=files, data=data)
+    assert r.status_code == status, r.text
+    assert detail in r.json()["detail"]
+    assert _count(client, Frame) == 0
+    assert _count(client, Keyframe) == 0
+    assert client.get(f"/v1/sessions/{session_id}").json()["next_index"] == 0
+
+
+def test_corrupt_and_mis_sized_images(client: TestClient, session_id: int, drive: Drive) -> None:
+    files, data = frames_form(drive, 0, 2)
+    truncated = drive.pngs[1][: len(drive.pngs[1]) // 2]
+    r = client.post(
+        f"/v1/sessions/{session_id}/frames", files=[files[0], ("images", ("t.png", truncated, "image/png"))], data=data
+    )
+    assert r.status_code == 422
+    assert "image 1 (t.png)" in r.json()["detail"]
+    small = cv2.imencode(".png", np.zeros((64, 208, 3), np.uint8))[1].tobytes()
+    r = client.post(
+        f"/v1/sessions/{session_id}/frames", files=[files[0], ("images", ("s.png", small, "image/png"))], data=data
+    )
+    assert r.status_code == 422
+    assert "208x64 but the session's camera is 416x128" in r.json()["detail"]
+    assert _count(client, Frame) == 0
+
+
+def test_decompression_bomb_is_refused_before_decoding(client: TestClient, session_id: int, drive: Drive) -> None:
+    # a 20000 x 20000 PNG of zeros compresses to a few hundred KB but would need 1.2 GB decoded
+    bomb = cv2.imencode(".png", np.zeros((20000, 20000), np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, 9])[1].tobytes()
+    _, data = frames_form(drive, 0, 1)
+    r = client.post(f"/v1/sessions/{session_id}/frames", files=[("images", ("b.png", bomb, "image/png"))], data=data)
+    assert r.status_code == 413
+    assert "20000x20000" in r.json()["detail"]
+
+
+def test_limits(make_client, drive: Drive) -> None:
+    client = make_client(max_batch_frames=4, max_upload_mb=1)
+    m = client.post("/v1/maps", json={"name": "lim"}).json()
+    sid = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "v", "camera": drive.camera}).json()["id"]
+    r = upload(client, sid, drive, 0, 5)
+    assert r.status_code == 413
+    assert "at most 4" in r.json()["detail"]
+    big = [("images", ("big.png", b"\x89PNG\r\n\x1a\n" + b"0" * (1 << 20), "image/png"))]
+    r = client.post(f"/v1/sessions/{sid}/frames", files=big, data=frames_form(drive, 0, 1)[1])
+    assert r.status_code == 413
+    assert r.json()["code"] == "payload_too_large"
+
+
+def test_unknown_session(client: TestClient, drive: Drive) -> None:
+    r = upload(client, 424242, drive, 0, 2)
+    assert r.status_code == 404
+    assert r.json()["detail"] == "session 424242 does not exist"
+
+
+# ------------------------------------------------------------------ idempotency
+
+
+def test_idempotent_replay_returns_the_stored_response(client: TestClient, session_id: int, drive: Drive) -> None:
+    first = upload(client, session_id, drive, 0, 6, key="batch-0")
+    assert first.status_code == 200
+    replay = upload(client, session_id, drive, 0, 6, key="batch-0")
+    assert replay.status_code == 200
+    assert replay.json() == first.json()
+    assert _count(client, Frame) == 6
+    assert client.get(f"/v1/sessions/{session_id}").json()["next_index"] == 6
+
+
+def test_same_key_other_payload_is_422(client: TestClient, session_id: int, drive: Drive) -> None:
+    assert upload(client, session_id, drive, 0, 4, key="k").status_code == 200
+    r = upload(client, session_id, drive, 4, 8, key="k")
+    assert r.status_code == 422
+    assert r.json()["code"] == "idempotency_mismatch"
+    assert _count(client, Frame) == 4
+
+
+def test_same_key_in_flight_is_409(client: TestClient, session_id: int, drive: Drive) -> None:
+    from app.services.ingest import Upload, parse_meta, request_fingerprint
+
+    files, data = frames_form(drive, 0, 3)
+    uploads = [Upload(filename=f[1][0], data=f[1][1]) for f in files]
+    services = client.app.state.services  # type: ignore[attr-defined]
+    with services.sessions() as db:
+        begin_write(db)
+        repo.idempotency_begin(
+            db,
+            scope=f"session:{session_id}:frames",
+            key="busy",
+            request_hash=request_fingerprint(parse_meta(data["meta"]), uploads),
+        )
+        db.commit()
+    r = client.post(f"/v1/sessions/{session_id}/frames", files=files, data=data, headers={"Idempotency-Key": "busy"})
+    assert r.status_code == 409
+    assert r.json()["code"] == "idempotency_in_flight"
+
+
+def test_a_failed_request_releases_its_key(client: TestClient, session_id: int, drive: Drive) -> None:
+    files, data = frames_form(drive, 0, 2)
+    bad = [files[0], ("images", ("bad.png", b"junk", "image/png"))]
+    r = client.post(f"/v1/sessions/{session_id}/frames", files=bad, data=data, headers={"Idempotency-Key": "retry-me"})
+    assert r.status_code == 422
+    assert _count(client, IdempotencyRecord) == 0
+    assert upload(client, session_id, drive, 0, 2, key="retry-me").status_code == 200
+
+
+# ------------------------------------------------------------------ reading back
+
+
+def test_trajectory_formats(client: TestClient, session_id: int, drive: Drive, tmp_path) -> None:
+    body = upload(client, session_id, drive, 0, 12).json()
+    kitti = client.get(f"/v1/sessions/{session_id}/trajectory", params={"format": "kitti"})
+    assert kitti.status_code == 200
+    path = tmp_path / "t.txt"
+    path.write_text(kitti.text)
+    np.testing.assert_allclose(read_kitti_poses(path), poses_of(body), atol=1e-8)
+    tum = client.get(f"/v1/sessions/{session_id}/trajectory", params={"format": "tum"}).text.splitlines()
+    assert len(tum) == 12
+    assert all(len(line.split()) == 8 for line in tum)
+    assert float(tum[3].split()[0]) == pytest.approx(drive.times[3], abs=1e-6)
+    js = client.get(f"/v1/sessions/{session_id}/trajectory").json()
+    assert [f["index"] for f in js["frames"]] == list(range(12))
+    assert client.get(f"/v1/sessions/{session_id}/trajectory", params={"format": "xml"}).status_code == 422
+
+
+def test_keyframes_listing_and_images(client: TestClient, session_id: int, drive: Drive) -> None:
+    body = upload(client, session_id, drive, 0, 20).json()
+    map_id = client.get(f"/v1/sessions/{session_id}").json()["map_id"]
+    page = client.get(f"/v1/maps/{map_id}/keyframes", params={"limit": 2}).json()
+    assert page["count"] == body["keyframes_added"]
+    assert len(page["data"]) == 2
+    rest = client.get(f"/v1/maps/{map_id}/keyframes", params={"offset": 2, "limit": 100}).json()["data"]
+    ids = [k["id"] for k in page["data"] + rest]
+    assert ids == sorted(ids)
+    assert ids == [f["keyframe_id"] for f in body["frames"] if f["keyframe_id"] is not None]
+    img = client.get(f"/v1/keyframes/{ids[1]}/image")
+    assert img.status_code == 200
+    assert img.headers["content-type"] == "image/jpeg"
+    decoded = cv2.imdecode(np.frombuffer(img.content, np.uint8), cv2.IMREAD_COLOR)
+    assert decoded.shape == (128, 416, 3)
+    assert client.get("/v1/keyframes/99999999/image").status_code == 404

@@ -1,0 +1,183 @@
+import io
+import json
+import zipfile
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from models import geometry as G
+from models.bundle import OfflineMap, unpack_bundle
+from models.data.kitti import read_kitti_poses, read_tum_trajectory
+from tests.utils.service import Drive, frames_form
+
+
+@pytest.fixture
+def mapped(client: TestClient, session_id: int, drive: Drive) -> dict:
+    """The drive uploaded into one map: its ids and the upload's answer."""
+    files, data = frames_form(drive, 0, 32)
+    body = client.post(f"/v1/sessions/{session_id}/frames", files=files, data=data).json()
+    map_id = client.get(f"/v1/sessions/{session_id}").json()["map_id"]
+    return {"map_id": map_id, "session_id": session_id, "body": body}
+
+
+def relocalize(client: TestClient, map_id: int, png: bytes, **form) -> dict:
+    r = client.post(f"/v1/maps/{map_id}/relocalize", files={"image": ("q.png", png, "image/png")}, data=form)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_a_keyframe_finds_itself(client: TestClient, mapped: dict, drive: Drive) -> None:
+    frames = mapped["body"]["frames"]
+    kf = next(f for f in frames[5:] if f["keyframe_id"] is not None)
+    ans = relocalize(client, mapped["map_id"], drive.pngs[kf["index"]], k=3)
+    assert ans["keyframe_id"] == kf["keyframe_id"]
+    assert ans["distance"] < 1e-2  # JPEG storage: the keyframe's own embedding is not bit-exact
+    assert len(ans["candidates"]) == 3
+    assert ans["candidates"][0]["keyframe_id"] == kf["keyframe_id"]
+    assert [c["distance"] for c in ans["candidates"]] == sorted(c["distance"] for c in ans["candidates"])
+    assert ans["method"] == "loose"
+    assert ans["refined"] is True
+    # VO between a keyframe and itself is (nearly) the identity: the answer is the keyframe's pose
+    np.testing.assert_allclose(np.array(ans["pose"])[[3, 7, 11]], np.array(kf["pose"])[[3, 7, 11]], atol=0.15)
+
+
+def test_a_frame_between_keyframes_is_placed_near_its_true_pose(client: TestClient, mapped: dict, drive: Drive) -> None:
+    frames = mapped["body"]["frames"]
+    est = G.to_homogeneous(np.array([f["pose"] for f in frames]))
+    gt = np.stack([G.relative_pose(drive.poses[0], p) for p in drive.poses])
+    query = next(f["index"] for f in frames[10:] if f["keyframe_id"] is None)
+    ans = relocalize(client, mapped["map_id"], drive.pngs[query])
+    kf_index = next(f["index"] for f in frames if f["keyframe_id"] == ans["keyframe_id"])
+    assert abs(kf_index - query) <= 3
+    # the answer is in the map frame, i.e. the VO frame of the upload: compare with the upload's pose
+    pose = G.to_homogeneous(np.array(ans["pose"]))
+    assert np.linalg.norm(pose[:3, 3] - est[query][:3, 3]) < 1.0
+    # and the uploaded trajectory itself is near the ground truth this early in the drive
+    assert np.linalg.norm(est[query][:3, 3] - gt[query][:3, 3]) < 2.0
+
+
+def test_tight_method_regresses_a_pose(client: TestClient, mapped: dict, drive: Drive) -> None:
+    ans = relocalize(client, mapped["map_id"], drive.pngs[12], method="tight")
+    assert ans["method"] == "tight"
+    assert len(ans["pose"]) == 12
+    R = np.array(ans["pose"]).reshape(3, 4)[:, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-4)
+
+
+def test_relocalize_errors(client: TestClient, mapped: dict, drive: Drive) -> None:
+    url = f"/v1/maps/{mapped['map_id']}/relocalize"
+    png = {"image": ("q.png", drive.pngs[3], "image/png")}
+    assert client.post(url, files=png, data={"method": "magic"}).status_code == 422
+    assert client.post(url, files=png, data={"k": 0}).status_code == 422
+    r = client.post(url, files={"image": ("q.png", b"nope", "image/png")})
+    assert r.status_code == 422
+    assert "q.png: not a PNG or JPEG image" in r.json()["detail"]
+    assert client.post("/v1/maps/987654/relocalize", files=png).status_code == 404
+    empty = client.post("/v1/maps", json={"name": "empty"}).json()
+    r = client.post(f"/v1/maps/{empty['id']}/relocalize", files=png)
+    assert r.status_code == 404
+    assert "no keyframes" in r.json()["detail"]
+
+
+def test_exports(client: TestClient, mapped: dict, tmp_path) -> None:
+    map_id = mapped["map_id"]
+    keyframes = [f for f in mapped["body"]["frames"] if f["keyframe_id"] is not None]
+    kitti = client.get(f"/v1/maps/{map_id}/export", params={"format": "kitti"})
+    assert kitti.status_code == 200
+    assert "attachment" in kitti.headers["content-disposition"]
+    (tmp_path / "k.txt").write_text(kitti.text)
+    poses = read_kitti_poses(tmp_path / "k.txt")
+    np.testing.assert_allclose(poses, G.to_homogeneous(np.array([f["pose"] for f in keyframes])), atol=1e-8)
+    (tmp_path / "k.tum").write_text(client.get(f"/v1/maps/{map_id}/export", params={"format": "tum"}).text)
+    stamps, tum_poses = read_tum_trajectory(tmp_path / "k.tum")
+    assert len(stamps) == len(keyframes)
+    np.testing.assert_allclose(tum_poses, poses, atol=1e-6)
+    js = client.get(f"/v1/maps/{map_id}/export", params={"format": "json"}).json()
+    assert [k["id"] for k in js["keyframes"]] == [f["keyframe_id"] for f in keyframes]
+    assert js["sessions"][0]["vehicle_id"] == "car-1"
+    assert client.get(f"/v1/maps/{map_id}/export", params={"format": "rar"}).status_code == 422
+
+
+def test_bundle_round_trip_answers_as_the_original(client: TestClient, mapped: dict, drive: Drive, tmp_path) -> None:
+    map_id = mapped["map_id"]
+    r = client.get(f"/v1/maps/{map_id}/export", params={"format": "bundle"})
+    assert r.status_code == 200
+    assert r.headers["content-type"] == "application/zip"
+    z = zipfile.ZipFile(io.BytesIO(r.content))
+    names = set(z.namelist())
+    assert {"manifest.json", "keyframes.json", "sessions.json", "embeddings.npy", "index.faiss", "mapper.pt"} <= names
+    manifest = json.loads(z.read("manifest.json"))
+    n = mapped["body"]["keyframes_added"]
+    assert manifest["counts"]["keyframes"] == n
+    assert len([x for x in names if x.startswith("images/")]) == n
+
+    imported = client.post(
+        "/v1/maps/import", files={"bundle": ("m.zip", r.content, "application/zip")}, data={"name": "copy"}
+    )
+    assert imported.status_code == 201, imported.text
+    copy = imported.json()
+    assert copy["name"] == "copy"
+    assert copy["keyframe_count"] == n
+    assert copy["id"] != map_id
+    for q in (7, 19, 26):
+        a = relocalize(client, map_id, drive.pngs[q])
+        b = relocalize(client, copy["id"], drive.pngs[q])
+        assert b["distance"] == pytest.approx(a["distance"], abs=1e-5)
+        np.testing.assert_allclose(b["pose"], a["pose"], atol=1e-5)
+        np.testing.assert_allclose(
+            [c["pose"] for c in b["candidates"]], [c["pose"] for c in a["candidates"]], atol=1e-6
+        )
+    # an imported session is closed: its drive ended where it was exported
+    sid = client.get(f"/v1/maps/{copy['id']}/keyframes").json()["data"][0]["session_id"]
+    files, data = frames_form(drive, 0, 1)
+    assert client.post(f"/v1/sessions/{sid}/frames", files=files, data=data).status_code == 409
+
+    # and a vehicle relocalizes from the bundle alone, with no server
+    (tmp_path / "m.zip").write_bytes(r.content)
+    offline = OfflineMap.load(unpack_bundle(tmp_path / "m.zip", tmp_path / "m"))
+    off = offline.relocalize(_rgb(drive.pngs[19]))
+    server = relocalize(client, map_id, drive.pngs[19])
+    assert off.keyframe_id == server["keyframe_id"]
+    assert off.distance == pytest.approx(server["distance"], abs=1e-4)
+
+
+def _rgb(png: bytes) -> np.ndarray:
+    import cv2
+
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def _bundle_with(content: dict[str, bytes]) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        for name, data in content.items():
+            z.writestr(name, data)
+    return buf.getvalue()
+
+
+def test_hostile_bundles_are_refused(client: TestClient, mapped: dict) -> None:
+    good = zipfile.ZipFile(io.BytesIO(client.get(f"/v1/maps/{mapped['map_id']}/export").content))
+    members = {n: good.read(n) for n in good.namelist()}
+    before = client.get("/v1/maps").json()["count"]
+
+    def post(data: bytes):
+        return client.post(
+            "/v1/maps/import", files={"bundle": ("b.zip", data, "application/zip")}, data={"name": "evil"}
+        )
+
+    r = post(b"this is not a zip")
+    assert r.status_code == 422
+    assert "not a zip" in r.json()["detail"]
+    r = post(_bundle_with({**members, "../../etc/passwd": b"x"}))
+    assert r.status_code == 422
+    assert "not part of the bundle format" in r.json()["detail"]
+    tampered = dict(members)
+    tampered["keyframes.json"] = members["keyframes.json"].replace(b"[", b"[ ", 1)
+    r = post(_bundle_with(tampered))
+    assert r.status_code == 422
+    assert "checksum" in r.json()["detail"]
+    r = post(_bundle_with({k: v for k, v in members.items() if k != "mapper.pt"}))
+    assert r.status_code == 422
+    assert "lacks mapper.pt" in r.json()["detail"]
+    assert client.get("/v1/maps").json()["count"] == before

@@ -1,0 +1,320 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from models import geometry as G
+from models.errors import ConfigError, ShapeError, WeightsError
+from models.mapper import MapperConfig, MappingEncoder, embed_images, save_mapper
+from models.reloc import (
+    BruteForceIndex,
+    EmbeddingIndex,
+    KeyframeSet,
+    LooseRelocConfig,
+    load_reloc_head,
+    matrix_to_rotation_6d,
+    relocalize_loose,
+    relocalize_tight,
+    rotation_6d_to_matrix,
+    save_reloc_head,
+)
+from models.train.reloc_head import RelocHeadTrainConfig, train_reloc_head
+
+SPACING_M = 1.5
+
+
+class SmoothMap:
+    """Keyframes on a curved 300 m drive whose embeddings are a smooth function of the pose.
+
+    Random Fourier features of (x, z, heading) approximate a Gaussian kernel of ~5 m, so
+    embedding distance grows with distance on the ground, as EDL trains the mapper to do.
+    """
+
+    def __init__(self, n: int = 200, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        self.W = rng.normal(size=(4, 64)) / np.array([[5.0], [5.0], [0.5], [0.5]])
+        self.b = rng.uniform(0, 2 * np.pi, 64)
+        self.s = np.arange(n) * SPACING_M
+        self.poses = self.pose(self.s)
+        self.embeddings = self.embed(self.poses)
+
+    @staticmethod
+    def pose(s: np.ndarray) -> np.ndarray:
+        yaw = s / 80.0  # a gentle left-hand curve
+        x, z = 80.0 * (1 - np.cos(yaw)), 80.0 * np.sin(yaw)
+        R = G.so3_exp(np.stack([np.zeros_like(yaw), -yaw, np.zeros_like(yaw)], 1))
+        return G.make_pose(R, np.stack([x, np.zeros_like(x), z], 1))
+
+    def embed(self, poses: np.ndarray) -> np.ndarray:
+        yaw = np.arctan2(poses[:, 0, 2], poses[:, 2, 2])
+        f = np.stack([poses[:, 0, 3], poses[:, 2, 3], np.cos(yaw), np.sin(yaw)], 1) @ self.W + self.b
+        e = np.concatenate([np.sin(f), np.cos(f)], 1)
+        return (e / np.linalg.norm(e, axis=1, keepdims=True)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def smooth_map() -> SmoothMap:
+    return SmoothMap()
+
+
+def kf_images(n: int) -> np.ndarray:
+    """Keyframe images that say which keyframe they are: pixel (0, 0) holds the id."""
+    imgs = np.zeros((n, 128, 416, 3), np.uint8)
+    imgs[:, :, :, 0] = np.arange(n, dtype=np.uint8)[:, None, None]
+    return imgs
+
+
+class FakeVO:
+    """Stands in for the VO module: returns a known T_kf_query and records what it was given."""
+
+    def __init__(self, T_rel: np.ndarray) -> None:
+        self.T_rel = T_rel
+        self.calls: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def __call__(self, kf_image: np.ndarray, query_image: np.ndarray) -> np.ndarray:
+        self.calls.append((kf_image, query_image))
+        return self.T_rel
+
+
+# --------------------------------------------------------------------------- search
+
+
+def test_brute_force_finds_the_right_ids():
+    rng = np.random.default_rng(0)
+    emb = rng.normal(size=(50, 16)).astype(np.float32)
+    ids = np.arange(50) * 7 + 1000  # database ids, not rows
+    index = BruteForceIndex(emb, ids)
+    assert isinstance(index, EmbeddingIndex)
+    q = emb[[3, 41]] + rng.normal(size=(2, 16)).astype(np.float32) * 1e-3
+    dist, got = index.search(q, 5)
+    assert got[:, 0].tolist() == [ids[3], ids[41]]
+    ref = np.linalg.norm(q[:, None] - emb[None], axis=-1)
+    np.testing.assert_allclose(dist, np.sort(ref, axis=1)[:, :5], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(got, ids[np.argsort(ref, axis=1)[:, :5]])
+    d_all, ids_all = index.distances_to_all(q[0])
+    np.testing.assert_allclose(d_all, ref[0], rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(ids_all, ids)
+
+
+def test_search_pads_when_k_exceeds_the_map():
+    index = BruteForceIndex(np.eye(3, dtype=np.float32))
+    dist, ids = index.search(np.eye(3, dtype=np.float32)[:1], 5)
+    assert ids[0].tolist() == [0, 1, 2, -1, -1]
+    assert dist[0, 0] == 0.0 and np.isinf(dist[0, 3:]).all()
+    with pytest.raises(ShapeError, match=r"expected queries \(Q, 3\), got \(1, 4\)"):
+        index.search(np.zeros((1, 4), np.float32), 1)
+
+
+# --------------------------------------------------------------------------- loose
+
+
+def test_near_duplicate_of_a_keyframe_is_an_inlier(smooth_map):
+    kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings)
+    q = smooth_map.embeddings[57] + np.random.default_rng(1).normal(size=128).astype(np.float32) * 1e-3
+    res = relocalize_loose(kfs, query_embedding=q)
+    assert res.keyframe_id == 57
+    assert not res.is_outlier
+    assert res.confidence > 0.9
+    assert res.ratio is not None and res.ratio < 0.05
+    assert res.method == "loose"
+    np.testing.assert_array_equal(res.pose, smooth_map.poses[57])
+    assert [c[0] for c in res.candidates][:1] == [57] and len(res.candidates) == 10
+    assert all(a[1] <= b[1] for a, b in zip(res.candidates, res.candidates[1:], strict=False))
+
+
+def test_frame_between_keyframes_matches_a_neighbour(smooth_map):
+    # the Fig. 6 case: a frame that is not a keyframe
+    kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings)
+    pose = SmoothMap.pose(np.array([120.5 * SPACING_M]))
+    res = relocalize_loose(kfs, query_embedding=smooth_map.embed(pose)[0])
+    assert res.keyframe_id in (120, 121)
+    assert not res.is_outlier and res.confidence > 0.5
+
+
+def test_query_far_from_all_keyframes_is_an_outlier(smooth_map):
+    kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings)
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        q = rng.normal(size=128).astype(np.float32)
+        res = relocalize_loose(kfs, query_embedding=q / np.linalg.norm(q))
+        assert res.is_outlier
+        assert res.confidence < 0.5
+        assert res.ratio is not None and res.ratio > 0.9
+
+
+def test_two_places_that_look_alike_are_flagged(smooth_map):
+    # perceptual aliasing: the query is equally like keyframes 20 and 150, 195 m apart
+    kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings)
+    q = smooth_map.embeddings[20] + smooth_map.embeddings[150]
+    res = relocalize_loose(kfs, query_embedding=q / np.linalg.norm(q))
+    assert res.keyframe_id in (20, 150)
+    assert res.is_outlier
+
+
+def test_is_outlier_is_exactly_low_confidence(smooth_map):
+    kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings)
+    rng = np.random.default_rng(4)
+    for k in range(20):
+        t = k / 19
+        q = (1 - t) * smooth_map.embeddings[k * 9] + t * rng.normal(size=128).astype(np.float32) * 0.1
+        res = relocalize_loose(kfs, query_embedding=q)
+        assert 0.0 <= res.confidence <= 1.0
+        assert res.is_outlier == (res.confidence < 0.5)
+
+
+def test_vo_refinement_composes_keyframe_pose_with_the_relative_pose(smooth_map):
+    n = len(smooth_map.poses)
+    kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings, images=kf_images(n))
+    T_rel = G.make_pose(G.so3_exp(np.array([0.01, -0.05, 0.02])), [0.3, -0.1, 1.2])
+    vo = FakeVO(T_rel)
+    query_image = np.full((256, 832, 3), 200, np.uint8)  # not the service size: must be resized
+    res = relocalize_loose(kfs, query_embedding=smooth_map.embeddings[33], query_image=query_image, relative_pose_fn=vo)
+    assert res.method == "loose+vo"
+    np.testing.assert_allclose(res.pose, smooth_map.poses[33] @ T_rel, atol=1e-12)
+    # the composition order matters: T_rel @ T_kf is a different pose
+    assert not np.allclose(res.pose, T_rel @ smooth_map.poses[33], atol=1e-3)
+    ((kf_img, q_img),) = vo.calls
+    assert kf_img.shape == q_img.shape == (128, 416, 3)
+    assert kf_img[0, 0, 0] == 33  # the best keyframe's own image
+    assert q_img[0, 0, 0] == 200
+
+
+def test_implausible_vo_is_not_applied(smooth_map):
+    kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings, images=kf_images(200))
+    vo = FakeVO(G.make_pose(np.eye(3), [0.0, 0.0, 500.0]))
+    res = relocalize_loose(
+        kfs, query_embedding=smooth_map.embeddings[10], query_image=kf_images(11)[10], relative_pose_fn=vo
+    )
+    assert res.method == "loose"
+    np.testing.assert_array_equal(res.pose, smooth_map.poses[10])
+
+
+class SampledIndex:
+    """A plug-in index like the service's: its own ids, and a sample for the distance profile."""
+
+    def __init__(self, embeddings: np.ndarray, ids: np.ndarray) -> None:
+        self.inner = BruteForceIndex(embeddings, ids)
+        self.searches = 0
+
+    def __len__(self) -> int:
+        return len(self.inner)
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        self.searches += 1
+        return self.inner.search(queries, k)
+
+    def distances_to_all(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d, ids = self.inner.distances_to_all(query)
+        return d[::2], ids[::2]
+
+
+def test_a_plugged_index_with_database_ids(smooth_map):
+    ids = 5000 + 3 * np.arange(200)
+    shuffle = np.random.default_rng(0).permutation(200)  # rows need not be sorted by id
+    kfs = KeyframeSet(poses=smooth_map.poses[shuffle], ids=ids[shuffle])  # no embeddings held
+    index = SampledIndex(smooth_map.embeddings, ids)
+    res = relocalize_loose(kfs, query_embedding=smooth_map.embeddings[77], index=index)
+    assert index.searches == 1
+    assert res.keyframe_id == ids[77]
+    np.testing.assert_array_equal(res.pose, smooth_map.poses[77])
+    assert not res.is_outlier
+    with pytest.raises(ConfigError, match="pass an EmbeddingIndex"):
+        relocalize_loose(kfs, query_embedding=smooth_map.embeddings[77])
+
+
+def test_small_map_cannot_judge_and_says_so():
+    poses = SmoothMap.pose(np.arange(3) * 1.5)
+    emb = np.eye(3, 8, dtype=np.float32)
+    res = relocalize_loose(KeyframeSet(poses=poses, embeddings=emb), query_embedding=emb[1])
+    assert res.keyframe_id == 1
+    assert res.ratio is None and res.z_score is None
+    assert res.confidence == 0.5 and not res.is_outlier
+
+
+def test_query_image_is_embedded_with_the_encoder():
+    torch.manual_seed(0)
+    enc = MappingEncoder(MapperConfig(image_width=104, image_height=32, latent_dim=16, channels=(8, 16, 16, 32)))
+    rng = np.random.default_rng(0)
+    imgs = rng.integers(0, 256, (12, 128, 416, 3), dtype=np.uint8)
+    kfs = KeyframeSet(poses=SmoothMap.pose(np.arange(12) * 1.5), embeddings=embed_images(enc, imgs), images=imgs)
+    res = relocalize_loose(kfs, query_image=imgs[7], encoder=enc)
+    assert res.keyframe_id == 7 and res.distance < 1e-4
+    with pytest.raises(ConfigError, match="needs query_embedding"):
+        relocalize_loose(kfs, query_image=imgs[7])
+
+
+def test_keyframe_set_checks():
+    with pytest.raises(ShapeError, match=r"expected poses \(N, 4, 4\)"):
+        KeyframeSet(poses=np.zeros((3, 3, 4)))
+    with pytest.raises(ConfigError, match="unique"):
+        KeyframeSet(poses=np.tile(np.eye(4), (2, 1, 1)), ids=np.array([4, 4]))
+    kfs = KeyframeSet(poses=np.tile(np.eye(4), (2, 1, 1)), ids=np.array([9, 4]))
+    with pytest.raises(ConfigError, match=r"\[5\] are not in the keyframe set"):
+        kfs.rows(np.array([4, 5]))
+
+
+# --------------------------------------------------------------------------- tight
+
+
+def test_6d_rotation_round_trip_and_orthonormality():
+    R = torch.from_numpy(G.so3_exp(np.random.default_rng(0).normal(size=(20, 3)))).float()
+    torch.testing.assert_close(rotation_6d_to_matrix(matrix_to_rotation_6d(R)), R, atol=1e-5, rtol=0)
+    M = rotation_6d_to_matrix(torch.randn(50, 6))
+    torch.testing.assert_close(M @ M.transpose(1, 2), torch.eye(3).expand(50, 3, 3), atol=1e-5, rtol=0)
+    assert torch.allclose(torch.linalg.det(M), torch.ones(50), atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def fitted_head(smooth_map):
+    torch.manual_seed(0)
+    idx = np.arange(0, 200, 2)  # every other keyframe: 3 m spacing, 150 m of road
+    conf = RelocHeadTrainConfig(steps=400, batch_size=100, hidden=(128, 128))  # full batch: fewer, cheaper steps
+    return train_reloc_head(smooth_map.embeddings[idx], smooth_map.poses[idx], conf), idx
+
+
+def test_tight_head_fits_a_smooth_map_and_interpolates(smooth_map, fitted_head):
+    head, idx = fitted_head
+    # held out: the keyframes between the training ones, and points halfway between those
+    s = np.concatenate([smooth_map.s[idx[:-1] + 1], smooth_map.s[idx[:-1]] + 0.75])
+    truth = SmoothMap.pose(s)
+    pred = relocalize_tight(head, smooth_map.embed(truth))
+    assert pred.shape == (len(s), 4, 4)
+    pos_err = np.linalg.norm(pred[:, :3, 3] - truth[:, :3, 3], axis=1)
+    rot_err = np.degrees(G.rotation_angle(np.swapaxes(pred[:, :3, :3], 1, 2) @ truth[:, :3, :3]))
+    # the training keyframes are 3 m apart; the route is 300 m long
+    assert np.median(pos_err) < 0.75, np.median(pos_err)
+    assert np.percentile(pos_err, 95) < 2.0, np.percentile(pos_err, 95)
+    assert np.median(rot_err) < 1.0 and rot_err.max() < 5.0
+    np.testing.assert_allclose(pred[:, 3], np.tile([0.0, 0, 0, 1], (len(s), 1)))
+    assert relocalize_tight(head, smooth_map.embed(truth[:1])[0]).shape == (4, 4)
+
+
+def test_tight_head_checkpoint_round_trip(fitted_head, smooth_map, tmp_path):
+    head, _ = fitted_head
+    path = save_reloc_head(head, tmp_path / "head.pt", {"mapper_version": "abc123def456"})
+    back = load_reloc_head(path)
+    q = smooth_map.embeddings[:5]
+    np.testing.assert_array_equal(relocalize_tight(back, q), relocalize_tight(head, q))
+    assert back.config == head.config
+    assert float(back.position_scale) == float(head.position_scale) > 1.0
+    assert relocalize_tight(back, q[0], encoder_version="abc123def456").shape == (4, 4)
+    with pytest.raises(WeightsError, match="trained on mapper abc123def456"):
+        relocalize_tight(back, q[0], encoder_version="000000000000")
+
+
+def test_reloc_head_loader_rejects_other_files(tmp_path):
+    with pytest.raises(WeightsError, match="not found"):
+        load_reloc_head(tmp_path / "none.pt")
+    mapper = save_mapper(MappingEncoder(MapperConfig(latent_dim=8, channels=(8, 16, 16, 16))), tmp_path / "m.pt")
+    with pytest.raises(WeightsError, match="not a reloc head checkpoint"):
+        load_reloc_head(mapper)
+    (tmp_path / "junk.pt").write_text("junk")
+    with pytest.raises(WeightsError, match="not a readable"):
+        load_reloc_head(tmp_path / "junk.pt")
+
+
+def test_loose_config_is_checked():
+    with pytest.raises(ConfigError):
+        LooseRelocConfig(k=0)
+    assert math.isclose(LooseRelocConfig().ratio_max, 0.8)

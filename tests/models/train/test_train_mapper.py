@@ -1,0 +1,207 @@
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import typer
+from typer.testing import CliRunner
+
+from models.data.kitti import KITTI_00_INTRINSICS, write_calib, write_kitti_poses, write_times
+from models.errors import ConfigError
+from models.geometry import make_pose
+from models.keyframes import KeyframeConfig
+from models.mapper import MapperConfig, load_mapper, read_mapper_checkpoint
+from models.reloc import load_reloc_head
+from models.train.mapper import (
+    KeyframeData,
+    MapperTrainConfig,
+    PhotometricAugment,
+    train_mapper,
+    train_mapper_command,
+    triplets,
+)
+from models.train.reloc_head import train_reloc_head_command
+
+STEP_M = 0.5
+
+
+def world_strip(seed: int, width: int, height: int = 128) -> np.ndarray:
+    """A wide panorama of smooth random texture: the 'street' the camera slides along."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((height, width, 3), np.float32)
+    for cell in (64, 16, 4):
+        small = rng.random((max(2, height // cell), max(2, width // cell), 3)).astype(np.float32)
+        img += cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC) / 3
+    return np.clip(img * 255, 0, 255).astype(np.uint8)
+
+
+def make_drive(root: Path, seq: str = "00", n: int = 40, seed: int = 0, px_per_m: int = 40) -> np.ndarray:
+    """A KITTI-layout drive at the service's 416x128: frame i shows the strip from i * 0.5 m."""
+    d = root / "sequences" / seq
+    (d / "image_2").mkdir(parents=True)
+    strip = world_strip(seed, int(n * STEP_M * px_per_m) + 420)
+    for i in range(n):
+        x0 = round(i * STEP_M * px_per_m)
+        cv2.imwrite(str(d / "image_2" / f"{i:06d}.png"), cv2.cvtColor(strip[:, x0 : x0 + 416], cv2.COLOR_RGB2BGR))
+    write_calib(d / "calib.txt", KITTI_00_INTRINSICS.scaled(416, 128))
+    write_times(d / "times.txt", np.arange(n) * 0.1)
+    poses = make_pose(
+        np.broadcast_to(np.eye(3), (n, 3, 3)), np.stack([np.zeros(n), np.zeros(n), np.arange(n) * STEP_M], 1)
+    )
+    write_kitti_poses(root / "poses" / f"{seq}.txt", poses)
+    return poses
+
+
+def tiny_conf(**kw) -> MapperTrainConfig:
+    # keyframes every 1 m (every other frame), short triplets, the real architecture
+    base = {
+        "keyframes": KeyframeConfig(min_translation_m=1.0),
+        "triplet_a": 1,
+        "triplet_b": 3,
+        "epochs": 4,
+        "progress": False,
+        "val_queries": 20,
+        # full loss weights from the first step, so "the loss falls" compares like with like
+        "warmup": 0.0,
+    }
+    base.update(kw)
+    return MapperTrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("kitti")
+    make_drive(root)
+    out = root / "runs" / "mapper.pt"
+    path = train_mapper(tiny_conf(), root, ["00"], out)
+    return root, path
+
+
+def test_training_run_loss_falls_and_checkpoint_is_complete(trained):
+    root, path = trained
+    assert path == root / "runs" / "mapper.pt" and path.is_file()
+    assert (root / "runs" / "mapper.last.pt").is_file()
+    log = [json.loads(line) for line in (root / "runs" / "mapper.log.jsonl").read_text().splitlines()]
+    assert [e["epoch"] for e in log] == [1, 2, 3, 4]
+    train_loss = [e["train"]["loss"] for e in log]
+    assert train_loss[-1] < train_loss[0], train_loss
+    assert log[-1]["train"]["recon"] < log[0]["train"]["recon"]
+    assert all(np.isfinite(e["train"][k]) for e in log for k in ("recon", "kl", "edl"))
+    assert log[-1]["lr"] == pytest.approx(1e-5, rel=1e-3)  # cosine annealing ran to its floor
+
+    model = load_mapper(path)
+    meta = model.metadata
+    assert meta["training_data"]["keyframes"] == {"00": 20}
+    assert meta["training_data"]["pose_source"] == {"00": "ground truth"}
+    assert meta["training_data"]["triplets"] == 17
+    assert meta["training_data"]["val_queries"] == {"00": 20}
+    assert meta["seed"] == 0 and 1 <= meta["epochs"] <= 4
+    assert 0.0 <= meta["val"]["recall_at_1"] <= 1.0
+    assert {"true_match_ratio_median", "true_match_z_median", "true_match_accepted"} <= set(meta["val"])
+    assert meta["train_config"]["triplet_b"] == 3
+    assert meta["version"] == read_mapper_checkpoint(path).version
+
+
+def test_fine_tuning_keeps_the_checkpoint_architecture(trained, tmp_path):
+    root, path = trained
+    base = load_mapper(path)
+    out = tmp_path / "tuned.pt"
+    other = MapperConfig(latent_dim=16, channels=(8, 16, 16, 32))  # must be ignored: the checkpoint wins
+    train_mapper(tiny_conf(model=other, epochs=1), root, ["00"], out, init=path)
+    tuned = load_mapper(out)
+    assert tuned.config == base.config
+    assert tuned.metadata["init"] == {"path": str(path), "version": base.metadata["version"]}
+    last = load_mapper(tmp_path / "tuned.last.pt")
+    assert last.metadata["version"] != base.metadata["version"]  # it did train
+    # the starting point was scored too, so a worse fine-tune never replaces the map
+    log = [json.loads(line) for line in (tmp_path / "tuned.log.jsonl").read_text().splitlines()]
+    assert [e["epoch"] for e in log] == [1]
+
+
+def test_pose_file_replaces_ground_truth(trained, tmp_path):
+    root, _ = trained
+    vo = make_pose(np.broadcast_to(np.eye(3), (40, 3, 3)), np.stack([np.zeros(40), np.zeros(40), np.arange(40.0)], 1))
+    pose_file = write_kitti_poses(tmp_path / "vo.txt", vo)  # 1 m a frame: every frame is a keyframe
+    out = train_mapper(tiny_conf(epochs=0), root, ["00"], tmp_path / "m.pt", pose_files={"00": pose_file})
+    meta = load_mapper(out).metadata
+    assert meta["training_data"]["keyframes"] == {"00": 40}
+    assert meta["training_data"]["pose_source"] == {"00": "file:vo.txt"}
+    assert meta["training_data"]["val_queries"] == {"00": 0}  # no non-keyframes left to query
+    with pytest.raises(ConfigError, match="not trained on"):
+        train_mapper(tiny_conf(epochs=0), root, ["00"], tmp_path / "x.pt", pose_files={"07": pose_file})
+
+
+def test_held_out_validation_sequence(trained, tmp_path):
+    root, _ = trained
+    make_drive(root, "01", n=24, seed=5)
+    out = train_mapper(tiny_conf(epochs=0, val_sequences=("01",)), root, ["00"], tmp_path / "m.pt")
+    meta = load_mapper(out).metadata
+    assert meta["training_data"]["val_queries"] == {"01": 12}
+    assert meta["training_data"]["val_sequences"] == ["01"]
+
+
+def test_too_few_keyframes_is_a_config_error(trained, tmp_path):
+    root, _ = trained
+    with pytest.raises(ConfigError, match=r"\{'00': 20\} keyframes, each needs more than b=30"):
+        train_mapper(tiny_conf(triplet_b=30), root, ["00"], tmp_path / "m.pt")
+    with pytest.raises(ConfigError, match="0 < a < b"):
+        train_mapper(tiny_conf(triplet_a=3, triplet_b=3), root, ["00"], tmp_path / "m.pt")
+
+
+def test_triplets_stay_inside_each_sequence():
+    def kd(name: str, k: int) -> KeyframeData:
+        return KeyframeData(name, np.arange(k), np.zeros((k, 2, 2, 3), np.uint8), np.zeros((k, 3)), "gt")
+
+    rows = triplets([kd("a", 5), kd("b", 4)], 1, 3)
+    assert rows.tolist() == [[0, 0, 1, 3], [0, 1, 2, 4], [1, 0, 1, 3]]
+
+
+def test_photometric_augment():
+    x = torch.rand(6, 3, 16, 24, generator=torch.Generator().manual_seed(0)) * 0.5 + 0.25
+    aug = PhotometricAugment()
+    a1 = aug(x, torch.Generator().manual_seed(3))
+    a2 = aug(x, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(a1, a2, rtol=0, atol=0)  # seeded: reproducible training
+    assert float(a1.min()) >= 0.0 and float(a1.max()) <= 1.0
+    assert float((a1 - x).abs().mean()) > 0.02
+    assert float(a1.mean((1, 2, 3)).std()) > 0.01  # exposure differs image to image
+    blur = PhotometricAugment(gain=(1, 1), gamma=(1, 1), channel_gain=0, bias=0, noise_std=(0, 0), blur_prob=1.0)
+    b = blur(x, torch.Generator().manual_seed(0))
+    assert float(b.diff(dim=-1).abs().mean()) < 0.8 * float(x.diff(dim=-1).abs().mean())
+    torch.testing.assert_close(b.mean(), x.mean(), atol=1e-2, rtol=0)
+
+
+def test_typer_commands(trained, tmp_path):
+    root, _ = trained
+    app = typer.Typer()
+    app.command("mapper")(train_mapper_command)
+    app.command("reloc-head")(train_reloc_head_command)
+    runner = CliRunner()
+    ckpt = tmp_path / "cli_mapper.pt"
+    res = runner.invoke(
+        app,
+        [
+            *("mapper", "--data", str(root), "--sequences", "00", "--out", str(ckpt), "--epochs", "0"),
+            *("--triplet-a", "1", "--triplet-b", "3", "--kf-translation-m", "1.0", "--no-variational"),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    mapper = load_mapper(ckpt)
+    assert mapper.config.variational is False
+    assert mapper.metadata["version"] in res.output
+
+    head_path = tmp_path / "head.pt"
+    res = runner.invoke(
+        app,
+        [
+            *("reloc-head", "--data", str(root), "--sequence", "00", "--mapper", str(ckpt), "--out", str(head_path)),
+            *("--steps", "20", "--kf-translation-m", "1.0"),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    head = load_reloc_head(head_path)
+    assert head.metadata["mapper_version"] == mapper.metadata["version"]
+    assert head.metadata["training_data"]["keyframe_frames"] == list(range(0, 40, 2))
+    assert head.config.embedding_dim == 128
