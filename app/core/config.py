@@ -47,7 +47,7 @@ class Settings(BaseSettings):
         default=None, description="Mapping-encoder checkpoint; None: the bundled models/weights/mapper.pt."
     )
     vo_mode: Literal["net", "hybrid", "geometric"] = Field(
-        default="net", description="net: the regressor; hybrid/geometric: rotation (and direction) from E."
+        default="geometric", description="net: the regressor; hybrid/geometric: rotation (and direction) from E."
     )
     device: str = Field(default="cpu", description="torch device for the networks: cpu or cuda.")
     keyframe_min_translation_m: float = Field(default=1.5, gt=0, description="New keyframe after this distance.")

@@ -15,6 +15,7 @@ the candidates need), caught up from the database by keyframe id like the FAISS 
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,15 @@ from app.services.maps import pose12
 from app.services.pipeline import resize_for_network
 from models.data.kitti import Intrinsics
 from models.geometry import to_homogeneous
-from models.reloc import KeyframeSet, LooseRelocConfig, RelocHead, relocalize_loose, relocalize_tight
+from models.reloc import (
+    KeyframeSet,
+    LooseRelocConfig,
+    RelocHead,
+    load_reloc_head,
+    relocalize_loose,
+    relocalize_tight,
+    save_reloc_head,
+)
 
 HEAD_RETRAIN_GROWTH = 0.1
 MAX_K = 100
@@ -41,17 +50,22 @@ class _FaissAdapter:
     def __init__(self, services: Services, map_id: int) -> None:
         self.services = services
         self.map_id = map_id
+        self.seconds = 0.0  # time spent inside FAISS, for the Server-Timing header
 
     def __len__(self) -> int:
         idx = self.services.index.index(self.map_id)
         return 0 if idx is None else idx.ntotal
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        t0 = time.perf_counter()
         d2, ids = self.services.index.search(self.map_id, queries, k)
+        self.seconds += time.perf_counter() - t0
         return np.sqrt(np.maximum(d2, 0.0)).astype(np.float32), ids
 
     def distances_to_all(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t0 = time.perf_counter()
         d2, ids = self.services.index.distances_to_all(self.map_id, np.asarray(query)[None])
+        self.seconds += time.perf_counter() - t0
         return np.sqrt(np.maximum(d2[0], 0.0)).astype(np.float32), ids
 
 
@@ -98,8 +112,6 @@ class RelocHeads:
         self._lock = threading.Lock()
 
     def get(self, services: Services, map_id: int, encoder_version: str) -> RelocHead:
-        import torch
-
         from models.train.reloc_head import train_reloc_head
 
         with self._lock:
@@ -114,7 +126,7 @@ class RelocHeads:
                 return cached[2]
             path = self.folder / f"map_{map_id}_{encoder_version}_{stats.count}.pt"
             if path.exists():
-                head = _load_head(path)
+                head = load_reloc_head(path)
             else:
                 if stats.count < 2:
                     raise InvalidInput(f"map {map_id} has {stats.count} keyframes; the tight head needs at least 2")
@@ -125,10 +137,9 @@ class RelocHeads:
                     poses = repo.keyframe_poses_after(db, map_id=map_id, after_id=-1)
                 order = np.searchsorted(poses.ids, vec.ids)
                 head = train_reloc_head(vec.embeddings, to_homogeneous(poses.poses[order]))
-                self.folder.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_name(f".{path.name}.tmp")
-                torch.save({"config": head.config.to_dict(), "state_dict": head.state_dict()}, tmp)
-                tmp.replace(path)
+                # the encoder version goes with the head: relocalize_tight refuses other embeddings
+                save_reloc_head(head, path, {**head.metadata, "mapper_version": encoder_version})
+                head = load_reloc_head(path)
             self._heads[map_id] = (stats.count, encoder_version, head)
             return head
 
@@ -137,17 +148,6 @@ class RelocHeads:
             self._heads.pop(map_id, None)
         for p in self.folder.glob(f"map_{map_id}_*.pt"):
             p.unlink(missing_ok=True)
-
-
-def _load_head(path: Path) -> RelocHead:
-    import torch
-
-    from models.reloc import RelocHeadConfig
-
-    payload = torch.load(path, map_location="cpu", weights_only=True)
-    head = RelocHead(RelocHeadConfig.from_dict(payload["config"]))
-    head.load_state_dict(payload["state_dict"])
-    return head.eval()
 
 
 def relocalize(
@@ -161,14 +161,19 @@ def relocalize(
     camera: Intrinsics | None = None,
     pose_cache: KeyframePoseCache,
     heads: RelocHeads,
-) -> dict[str, Any]:
-    """Answer one relocalization query; the body of ``POST /v1/maps/{id}/relocalize``."""
+) -> tuple[dict[str, Any], dict[str, float]]:
+    """Answer one relocalization query: (the body of ``POST /v1/maps/{id}/relocalize``, stage ms).
+
+    The stage timings (decode, embed, faiss, vo, total) become the response's Server-Timing.
+    """
+    t_start = time.perf_counter()
     if method not in ("loose", "tight"):
         raise InvalidInput(f"method must be 'loose' or 'tight', got {method!r}")
     if not 1 <= k <= MAX_K:
         raise InvalidInput(f"k must lie in 1..{MAX_K}, got {k}")
     pipeline = services.pipeline
     rgb = decode_image(image, name=filename, max_pixels=services.settings.max_image_pixels)
+    t_decoded = time.perf_counter()
     with services.sessions() as db:
         map_row = repo.get_map(db, map_id=map_id)
         version = map_row.encoder_version
@@ -177,8 +182,11 @@ def relocalize(
         raise NotFound(f"map {map_id} has no keyframes to relocalize against")
     net_size = pipeline.image_size
     query = resize_for_network([rgb], net_size)[0]
+    t_embed = time.perf_counter()
     embedding = pipeline.embed(query[None], version)[0]
+    t_embed = time.perf_counter() - t_embed
     index = _FaissAdapter(services, map_id)
+    vo_seconds = [0.0]
 
     def keyframe_image(keyframe_id: int) -> np.ndarray:
         with services.sessions() as db:
@@ -195,7 +203,11 @@ def relocalize(
     net_camera = camera.scaled(*net_size)
 
     def vo(kf_image: np.ndarray, query_image: np.ndarray) -> np.ndarray:
-        return pipeline.relative_pose(kf_image, query_image, net_camera)
+        t0 = time.perf_counter()
+        try:
+            return pipeline.relative_pose(kf_image, query_image, net_camera)
+        finally:
+            vo_seconds[0] += time.perf_counter() - t0
 
     result = relocalize_loose(
         KeyframeSet(poses=kf.poses, ids=kf.ids, images=keyframe_image),
@@ -208,6 +220,13 @@ def relocalize(
     pose = result.pose
     if method == "tight":
         pose = relocalize_tight(heads.get(services, map_id, version), embedding, encoder_version=version)
+    timings = {
+        "decode": (t_decoded - t_start) * 1000,
+        "embed": t_embed * 1000,
+        "faiss": index.seconds * 1000,
+        "vo": vo_seconds[0] * 1000,
+        "total": (time.perf_counter() - t_start) * 1000,
+    }
     return {
         "pose": pose12(pose),
         "keyframe_id": result.keyframe_id,
@@ -217,4 +236,4 @@ def relocalize(
         "method": method,
         "refined": result.method == "loose+vo",
         "candidates": [{"keyframe_id": i, "distance": d, "pose": pose12(p)} for i, d, p in result.candidates],
-    }
+    }, timings

@@ -6,6 +6,7 @@ import json
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, File, Form, Query, Response, UploadFile, status
+from fastapi.responses import JSONResponse
 
 from app.api.deps import Access, HeadsDep, PoseCacheDep, ServicesDep
 from app.core.errors import InvalidInput
@@ -65,7 +66,8 @@ def relocalize_image(
     camera: Annotated[
         str | None, Form(description='Optional JSON {"fx","fy","cx","cy","width","height"} of the query camera.')
     ] = None,
-) -> dict[str, Any]:
+) -> Response:
+    """Where was this image taken? Stage timings come back in the Server-Timing header."""
     intr = None
     if camera is not None:
         try:
@@ -74,7 +76,7 @@ def relocalize_image(
             raise InvalidInput(f"camera is not valid: {exc}") from None
         intr = Intrinsics(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
     data = image.file.read()
-    return relocalize.relocalize(
+    body, timings = relocalize.relocalize(
         services,
         map_id=map_id,
         image=data,
@@ -85,3 +87,5 @@ def relocalize_image(
         pose_cache=pose_cache,
         heads=heads,
     )
+    timing = ", ".join(f"{k};dur={v:.2f}" for k, v in timings.items())
+    return JSONResponse(RelocResponse.model_validate(body).model_dump(), headers={"Server-Timing": timing})

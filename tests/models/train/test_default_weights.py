@@ -1,0 +1,24 @@
+"""``make weights`` end to end, with the quick recipe: the pipeline that made the bundled weights."""
+
+import json
+
+from models.mapper import load_mapper
+from models.train.default_weights import Recipe, build_weights
+from models.vo import load_vo_checkpoint
+
+
+def test_quick_recipe_builds_loadable_weights_and_a_manifest(tmp_path):
+    manifest_path = build_weights(Recipe.quick(), tmp_path / "shared", tmp_path / "work", tmp_path / "out", heldout=False)
+    manifest = json.loads(manifest_path.read_text())
+    vo, meta = load_vo_checkpoint(tmp_path / "out" / "vo.pt")
+    mapper = load_mapper(tmp_path / "out" / "mapper.pt")
+    assert manifest["vo"]["version"]
+    assert manifest["mapper"]["version"] == mapper.metadata["version"]
+    assert manifest["recipe"]["train_seeds"] == [101, 102]
+    assert set(manifest["data"]["train"]) == {"101", "102"}
+    assert meta["training_data"]["train_sequences"] == ["101", "102"]
+    assert vo.config.channels == (8, 16, 16, 32, 32)
+    assert set(manifest["seconds"]) >= {"render training drives", "train VO", "train mapper"}
+    # the rendered drives are reused by a second run, not rendered again
+    again = build_weights(Recipe.quick(), tmp_path / "shared", tmp_path / "work", tmp_path / "out2", heldout=False)
+    assert json.loads(again.read_text())["seconds"]["render training drives"] < 5
