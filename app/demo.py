@@ -125,9 +125,7 @@ def main(argv: list[str] | None = None) -> None:
                 err = float(np.linalg.norm(pose[:3, 3] - gt_map[i][:3, 3]))
                 errors.append(err)
                 outliers += int(ans.is_outlier)
-                print(
-                    f"  frame {i:4d}: keyframe {ans.keyframe_id}, confidence {ans.confidence:.2f}, {err:5.2f} m off"
-                )
+                print(f"  frame {i:4d}: keyframe {ans.keyframe_id}, confidence {ans.confidence:.2f}, {err:5.2f} m off")
             errs = np.array(errors)
 
             _say("5. export the map bundle and the KITTI trajectory")

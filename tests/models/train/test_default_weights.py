@@ -8,7 +8,9 @@ from models.vo import load_vo_checkpoint
 
 
 def test_quick_recipe_builds_loadable_weights_and_a_manifest(tmp_path):
-    manifest_path = build_weights(Recipe.quick(), tmp_path / "shared", tmp_path / "work", tmp_path / "out", heldout=False)
+    manifest_path = build_weights(
+        Recipe.quick(), tmp_path / "shared", tmp_path / "work", tmp_path / "out", heldout=False
+    )
     manifest = json.loads(manifest_path.read_text())
     vo, meta = load_vo_checkpoint(tmp_path / "out" / "vo.pt")
     mapper = load_mapper(tmp_path / "out" / "mapper.pt")
