@@ -45,6 +45,11 @@ class Camera(_Strict):
     cy: Annotated[float, Field(gt=-1e5, lt=1e5)]
     width: Annotated[int, Field(gt=0, le=16384)]
     height: Annotated[int, Field(gt=0, le=16384)]
+    mount_height_m: Annotated[float | None, Field(gt=0, le=10)] = Field(
+        default=None,
+        description="The camera's height above the road, in metres: the scale of geometric VO. "
+        "Unset: the service's ATDN_CAMERA_HEIGHT_M.",
+    )
 
 
 class SessionCreate(_Strict):

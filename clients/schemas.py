@@ -104,6 +104,9 @@ class _Fields:
             raise self._fail(key, "a number", value)
         return float(value)
 
+    def opt_number(self, key: str) -> float | None:
+        return None if self.data.get(key) is None else self.number(key)
+
     def text(self, key: str, default: Any = _MISSING) -> Any:
         if key not in self.data and default is not _MISSING:
             return default
@@ -160,9 +163,11 @@ class Camera:
     cy: float
     width: int
     height: int
+    # height above the road (m): the scale of the service's geometric VO; None: its default
+    mount_height_m: float | None = None
 
     def to_json(self) -> dict[str, float | int]:
-        return dataclasses.asdict(self)
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
 
     @classmethod
     def from_json(cls, data: object, what: str = "camera") -> Camera:
@@ -174,6 +179,7 @@ class Camera:
             cy=f.number("cy"),
             width=f.integer("width"),
             height=f.integer("height"),
+            mount_height_m=f.opt_number("mount_height_m"),
         )
 
 

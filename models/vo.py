@@ -15,8 +15,9 @@ Inference modes of :class:`VisualOdometry`:
 * ``net``: the regressor alone (optionally averaged with its mirror image, ``mirror_tta``);
 * ``hybrid``: the rotation from an essential matrix fitted to the dense flow, the
   translation direction and scale from the net;
-* ``geometric``: rotation and translation direction from the essential matrix, only the
-  scale (the length of the translation) from the net.
+* ``geometric``: rotation and translation direction from the essential matrix, and the
+  length of the translation from the road plane and the camera's mounting height
+  (:func:`ground_scale`); where no road is seen, from the net.
 
 The essential matrix is fitted to the forward-backward consistent flow vectors by robust
 Gauss-Newton started from the net's motion (:func:`refine_essential`); OpenCV's MAGSAC++ from
@@ -392,6 +393,7 @@ class EssentialGate:
     max_disagreement_deg: float = 2.0  # with the net's rotation
     min_direction_cos: float = 0.8  # with the net's translation direction
     min_net_translation_m: float = 0.05  # below this, no baseline: E is meaningless
+    max_scale_ratio: float = 1.6  # the road plane's scale is believed within this factor of the net's
 
 
 def essential_from_flow(
@@ -519,10 +521,83 @@ def refine_essential(
     return so3_exp(p[:3]), t / np.linalg.norm(t), float(np.mean(np.abs(r) < 1.0))
 
 
+def ground_scale(
+    p1: np.ndarray,
+    p2: np.ndarray,
+    intrinsics: Intrinsics,
+    R: np.ndarray,
+    t_unit: np.ndarray,
+    prior_speed_m: float,
+    camera_height_m: float,
+    min_points: int = 15,
+    max_tilt: float = 0.25,
+) -> float | None:
+    """The metric length of the translation from the road plane and the camera's mounting height.
+
+    Correspondences are triangulated with the unit-length motion (R, t_unit); those that, at
+    the net's ``prior_speed_m``, land on the road 3-25 m ahead and about ``camera_height_m``
+    below the camera are fitted with a plane by iteratively reweighted least squares. The
+    plane's distance from the camera, in baseline units, against the known height gives the
+    scale. This is the classic monocular scale of driving datasets; it does not depend on what
+    the net learned of the scene, which (measured) is where the net's own scale goes wrong on a
+    world it has not seen. Returns None when too few road points are found, or when the fitted
+    plane tilts more than ``max_tilt`` (about 14 degrees) from the camera's horizontal.
+
+    Shape: p1, p2 (2, N) pixels; R (3, 3), t_unit (3,) of T_1_2.
+    """
+    Ki = np.linalg.inv(intrinsics.K)
+    d1 = Ki @ np.vstack([p1, np.ones(p1.shape[1])])
+    d2 = R @ (Ki @ np.vstack([p2, np.ones(p2.shape[1])]))
+    # X1 = λ1 d1 = λ2 R d2 + t: least-squares depths per correspondence (midpoint triangulation)
+    a11, a12, a22 = (d1 * d1).sum(0), -(d1 * d2).sum(0), (d2 * d2).sum(0)
+    b1, b2 = (d1 * t_unit[:, None]).sum(0), -(d2 * t_unit[:, None]).sum(0)
+    det = a11 * a22 - a12 * a12
+    ok = np.abs(det) > 1e-9
+    lam = np.where(ok, (a22 * b1 - a12 * b2) / np.where(ok, det, 1.0), np.nan)
+    X = d1 * lam
+    Xm = X * prior_speed_m
+    with np.errstate(invalid="ignore"):
+        road = (
+            ok
+            & (lam > 0)
+            & (Xm[2] > 3.0)
+            & (Xm[2] < 25.0)
+            & (np.abs(Xm[1] - camera_height_m) < 0.3 * camera_height_m)
+            & (np.abs(Xm[0]) < 6.0)
+        )
+    if int(road.sum()) < min_points:
+        return None
+    P = X[:, road]
+    A = np.stack([P[0], P[2], np.ones(P.shape[1])], 1)
+    y = P[1]
+    w = np.ones(len(y))
+    coef = np.zeros(3)
+    for _ in range(5):  # y = a x + b z + h, Cauchy-reweighted
+        coef = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0]
+        r = y - A @ coef
+        s = 1.4826 * float(np.median(np.abs(r))) + 1e-12
+        w = 1.0 / (1.0 + (r / (2.0 * s)) ** 2)
+    a, b, h = coef
+    if abs(a) > max_tilt or abs(b) > max_tilt:
+        return None  # not the road: a wall band at road height, or a degenerate fit
+    height_units = h / np.sqrt(1.0 + a * a + b * b)
+    if not np.isfinite(height_units) or height_units <= 0:
+        return None
+    return float(camera_height_m / height_units)
+
+
 def fuse_with_essential(
-    net_vec: np.ndarray, geo: tuple[np.ndarray, np.ndarray, float] | None, mode: VOMode, gate: EssentialGate
+    net_vec: np.ndarray,
+    geo: tuple[np.ndarray, np.ndarray, float] | None,
+    mode: VOMode,
+    gate: EssentialGate,
+    scale_m: float | None = None,
 ) -> tuple[np.ndarray, bool]:
-    """Combine one net estimate (6,) with the essential-matrix estimate; returns (T (4,4), used_geometry)."""
+    """Combine one net estimate (6,) with the essential-matrix estimate; returns (T (4,4), used_geometry).
+
+    ``geometric`` takes the translation length from ``scale_m`` (the road plane) when given and
+    within ``gate.max_scale_ratio`` of the net's, else from the net.
+    """
     T_net = vec_to_pose(net_vec)
     if mode == "net" or geo is None:
         return T_net, False
@@ -536,8 +611,11 @@ def fuse_with_essential(
     cos_dir = float(dir_geo @ t_net / speed)
     if angle > gate.max_rotation_deg or disagreement > gate.max_disagreement_deg or cos_dir < gate.min_direction_cos:
         return T_net, False
-    t = t_net if mode == "hybrid" else dir_geo * speed
-    return make_pose(R_geo, t), True
+    if mode == "hybrid":
+        return make_pose(R_geo, t_net), True
+    if scale_m is not None and 1.0 / gate.max_scale_ratio < scale_m / speed < gate.max_scale_ratio:
+        speed = scale_m
+    return make_pose(R_geo, dir_geo * speed), True
 
 
 # --------------------------------------------------------------------------- inference
@@ -564,6 +642,7 @@ class VisualOdometry:
         mirror_tta: bool = True,
         gate: EssentialGate | None = None,
         device: str = "cpu",
+        camera_height_m: float | None = 1.65,
     ) -> None:
         if mode not in VO_MODES:
             raise ConfigError(f"unknown VO mode {mode!r}; choose one of {', '.join(VO_MODES)}")
@@ -574,6 +653,8 @@ class VisualOdometry:
         self.mirror_tta = mirror_tta
         self.gate = gate or EssentialGate()
         self.device = device
+        # geometric mode takes the scale from the road and this mounting height (KITTI: 1.65 m)
+        self.camera_height_m = camera_height_m
         self.stats = VOStats()
         self._rays: dict[tuple[float, ...], tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -601,11 +682,19 @@ class VisualOdometry:
         f = torch.from_numpy(np.ascontiguousarray(flow_net, dtype=np.float32)).to(self.device)
         return predict_pose_vectors(self.model, f, rays, rays_m if self.mirror_tta else None)
 
-    def estimate(self, images1: np.ndarray, images2: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    def estimate(
+        self,
+        images1: np.ndarray,
+        images2: np.ndarray,
+        intrinsics: Intrinsics,
+        camera_height_m: float | None = None,
+    ) -> np.ndarray:
         """Relative poses T_1_2 (B, 4, 4) of image pairs (B, H, W[, 3]) uint8 at ``image_size``.
 
-        ``intrinsics`` describe the images at their own size.
+        ``intrinsics`` describe the images at their own size; ``camera_height_m`` (the camera's
+        height above the road, for ``geometric`` scale) overrides :attr:`camera_height_m`.
         """
+        height = camera_height_m if camera_height_m is not None else self.camera_height_m
         import time
 
         if images1.shape[1:3] != (self.config.image_height, self.config.image_width):
@@ -622,11 +711,14 @@ class VisualOdometry:
         t2 = time.perf_counter()
         out = np.empty((len(vecs), 4, 4))
         for b, v in enumerate(vecs):
-            geo = None
+            geo, scale = None, None
             if back is not None:
-                p1, p2 = consistent_points(flow[b], back[b])
+                p1, p2 = consistent_points(flow[b], back[b], step=4)
                 geo = refine_essential(p1, p2, intrinsics, v)
-            out[b], used = fuse_with_essential(v, geo, self.mode, self.gate)
+                speed = float(np.linalg.norm(v[:3]))
+                if geo is not None and self.mode == "geometric" and height and speed > 0:
+                    scale = ground_scale(p1, p2, intrinsics, geo[0], geo[1], speed, height)
+            out[b], used = fuse_with_essential(v, geo, self.mode, self.gate, scale)
             self.stats.geometric += int(used)
         t3 = time.perf_counter()
         self.stats.pairs += len(vecs)

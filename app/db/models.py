@@ -85,6 +85,8 @@ class DriveSession(Base):
     cy: Mapped[float] = mapped_column(Double)
     width: Mapped[int] = mapped_column(Integer)
     height: Mapped[int] = mapped_column(Integer)
+    # The camera's height above the road (m): the metric scale of geometric VO; NULL: the service default.
+    mount_height_m: Mapped[float | None] = mapped_column(Double, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     # Alignment of this session into the map frame (multi-session alignment); identity for now.
     T_map_session: Mapped[PoseArray] = mapped_column("t_map_session", PoseType, default=identity_pose)

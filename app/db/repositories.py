@@ -167,6 +167,7 @@ def create_session(
     cy: float,
     width: int,
     height: int,
+    mount_height_m: float | None = None,
     T_map_session: npt.ArrayLike | None = None,
     closed: bool = False,
     next_index: int = 0,
@@ -179,6 +180,8 @@ def create_session(
     _check_text("vehicle id", vehicle_id, NAME_LEN)
     if width <= 0 or height <= 0:
         raise InvalidInput(f"image size must be positive, got {width}x{height}")
+    if mount_height_m is not None and not 0 < mount_height_m <= 10:
+        raise InvalidInput(f"camera mount height must be in (0, 10] m, got {mount_height_m}")
     row = DriveSession(
         map_id=map_id,
         vehicle_id=vehicle_id,
@@ -188,6 +191,7 @@ def create_session(
         cy=cy,
         width=width,
         height=height,
+        mount_height_m=mount_height_m,
         T_map_session=identity_pose() if T_map_session is None else pose_to_3x4(T_map_session),
         next_index=next_index,
         closed=closed,

@@ -35,7 +35,7 @@ from app.db import repositories as repo
 from app.db.engine import begin_write
 from app.services.container import Services
 from app.services.images import image_format
-from app.services.maps import map_out, pose12
+from app.services.maps import camera_out, map_out, pose12
 from models.bundle import BUNDLE_FORMAT, BUNDLE_VERSION
 from models.data.kitti import format_kitti_poses, format_tum_trajectory
 from models.geometry import to_homogeneous
@@ -71,7 +71,7 @@ def _keyframe_rows(services: Services, map_id: int) -> tuple[dict[str, Any], lis
             {
                 "id": s.id,
                 "vehicle_id": s.vehicle_id,
-                "camera": {"fx": s.fx, "fy": s.fy, "cx": s.cx, "cy": s.cy, "width": s.width, "height": s.height},
+                "camera": camera_out(s),
                 "T_map_session": pose12(s.T_map_session),
                 "frames": s.next_index,
             }
@@ -231,6 +231,7 @@ def import_bundle(services: Services, *, bundle: IO[bytes], name: str | None = N
                 cy=float(cam["cy"]),
                 width=int(cam["width"]),
                 height=int(cam["height"]),
+                mount_height_m=None if cam.get("mount_height_m") is None else float(cam["mount_height_m"]),
                 T_map_session=np.asarray(s["T_map_session"], dtype=np.float64),
                 closed=True,
                 next_index=int(s.get("frames", 0)),

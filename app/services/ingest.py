@@ -132,6 +132,7 @@ def _ingest(
         map_row = repo.get_map(db, map_id=drive.map_id)
         encoder_version = map_row.encoder_version
         camera = Intrinsics(drive.fx, drive.fy, drive.cx, drive.cy, drive.width, drive.height)
+        mount_height_m = drive.mount_height_m
         tail_png = drive.tail_image
         tail_pose = drive.tail_pose
         T_map_session = to_homogeneous(drive.T_map_session)
@@ -163,6 +164,7 @@ def _ingest(
     out = pipeline.process_batch(
         images=images,
         intrinsics=camera.scaled(*net_size),
+        camera_height_m=mount_height_m,
         tail_image=tail,
         tail_pose=None if tail_pose is None else to_homogeneous(tail_pose),
         selector=selector,

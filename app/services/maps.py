@@ -38,13 +38,26 @@ def map_out(summary: repo.MapSummary) -> dict[str, Any]:
     }
 
 
+def camera_out(s: DriveSession) -> dict[str, Any]:
+    """A session's camera as the API and the exports spell it."""
+    return {
+        "fx": s.fx,
+        "fy": s.fy,
+        "cx": s.cx,
+        "cy": s.cy,
+        "width": s.width,
+        "height": s.height,
+        "mount_height_m": s.mount_height_m,
+    }
+
+
 def session_out(summary: repo.SessionSummary) -> dict[str, Any]:
     s: DriveSession = summary.session
     return {
         "id": s.id,
         "map_id": s.map_id,
         "vehicle_id": s.vehicle_id,
-        "camera": {"fx": s.fx, "fy": s.fy, "cx": s.cx, "cy": s.cy, "width": s.width, "height": s.height},
+        "camera": camera_out(s),
         "frame_count": summary.frame_count,
         "keyframe_count": summary.keyframe_count,
         "next_index": s.next_index,

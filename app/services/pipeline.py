@@ -101,12 +101,14 @@ class Pipeline:
         vo_weights: Path = DEFAULT_WEIGHTS_DIR / "vo.pt",
         mapper_weights: Path = DEFAULT_WEIGHTS_DIR / "mapper.pt",
         vo_mode: VOMode = "net",
+        camera_height_m: float | None = 1.65,
         keyframes: KeyframeConfig | None = None,
         device: str = "cpu",
     ) -> None:
         self.vo_weights = vo_weights
         self.mapper_weights = mapper_weights
         self.vo_mode: VOMode = vo_mode
+        self.camera_height_m = camera_height_m
         self.keyframe_config = keyframes or KeyframeConfig()
         self.device = device
         self.encoders = EncoderStore(data_dir / "encoders", device)
@@ -121,7 +123,9 @@ class Pipeline:
     def vo(self) -> VisualOdometry:
         with self._lock:
             if self._vo is None:
-                self._vo = VisualOdometry.from_checkpoint(self.vo_weights, device=self.device, mode=self.vo_mode)
+                self._vo = VisualOdometry.from_checkpoint(
+                    self.vo_weights, device=self.device, mode=self.vo_mode, camera_height_m=self.camera_height_m
+                )
             return self._vo
 
     @property
@@ -159,16 +163,19 @@ class Pipeline:
             self.times.add("encoder", time.perf_counter() - t0, len(images))
         return out
 
-    def relative_pose(self, image1: np.ndarray, image2: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    def relative_pose(
+        self, image1: np.ndarray, image2: np.ndarray, intrinsics: Intrinsics, camera_height_m: float | None = None
+    ) -> np.ndarray:
         """T_1_2 (4, 4) between two RGB images at :attr:`image_size`."""
         with self._lock:
-            return self.vo.estimate(image1[None], image2[None], intrinsics)[0]
+            return self.vo.estimate(image1[None], image2[None], intrinsics, camera_height_m)[0]
 
     def process_batch(
         self,
         *,
         images: np.ndarray,
         intrinsics: Intrinsics,
+        camera_height_m: float | None = None,
         tail_image: np.ndarray | None,
         tail_pose: np.ndarray | None,
         selector: KeyframeSelector,
@@ -184,11 +191,17 @@ class Pipeline:
         with self._lock:
             t0 = time.perf_counter()
             if tail_image is None:
-                rel = self.vo.estimate(images[:-1], images[1:], intrinsics) if n > 1 else np.zeros((0, 4, 4))
+                rel = (
+                    self.vo.estimate(images[:-1], images[1:], intrinsics, camera_height_m)
+                    if n > 1
+                    else np.zeros((0, 4, 4))
+                )
                 start = np.eye(4)
                 chain = [start]
             else:
-                rel = self.vo.estimate(np.concatenate([tail_image[None], images[:-1]]), images, intrinsics)
+                rel = self.vo.estimate(
+                    np.concatenate([tail_image[None], images[:-1]]), images, intrinsics, camera_height_m
+                )
                 start = np.asarray(tail_pose, dtype=np.float64)
                 chain = []
             t1 = time.perf_counter()

@@ -159,6 +159,7 @@ def relocalize(
     k: int = 5,
     method: str = "loose",
     camera: Intrinsics | None = None,
+    mount_height_m: float | None = None,
     pose_cache: KeyframePoseCache,
     heads: RelocHeads,
 ) -> tuple[dict[str, Any], dict[str, float]]:
@@ -200,12 +201,14 @@ def relocalize(
         with services.sessions() as db:
             s = repo.get_session(db, session_id=session_id)
         camera = Intrinsics(s.fx, s.fy, s.cx, s.cy, s.width, s.height).scaled(rgb.shape[1], rgb.shape[0])
+        if mount_height_m is None:
+            mount_height_m = s.mount_height_m
     net_camera = camera.scaled(*net_size)
 
     def vo(kf_image: np.ndarray, query_image: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
         try:
-            return pipeline.relative_pose(kf_image, query_image, net_camera)
+            return pipeline.relative_pose(kf_image, query_image, net_camera, mount_height_m)
         finally:
             vo_seconds[0] += time.perf_counter() - t0
 

@@ -49,6 +49,7 @@ def upgrade() -> None:
         sa.Column("cy", sa.Double(), nullable=False),
         sa.Column("width", sa.Integer(), nullable=False),
         sa.Column("height", sa.Integer(), nullable=False),
+        sa.Column("mount_height_m", sa.Double(), nullable=True),
         sa.Column("created_at", TIMESTAMP, nullable=False),
         sa.Column("t_map_session", sa.LargeBinary(), nullable=False),
         sa.Column("next_index", sa.Integer(), nullable=False),

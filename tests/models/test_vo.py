@@ -11,8 +11,10 @@ from models.vo import (
     PoseRegressor,
     VisualOdometry,
     VOConfig,
+    consistent_points,
     essential_from_flow,
     fuse_with_essential,
+    ground_scale,
     load_vo_checkpoint,
     mirror_flow,
     mirror_intrinsics,
@@ -112,6 +114,42 @@ def test_essential_from_analytic_flow_recovers_the_motion():
     assert share > 0.9
     assert np.degrees(G.rotation_angle(R.T @ T[:3, :3])) < 0.01
     np.testing.assert_allclose(t_dir, v[:3] / np.linalg.norm(v[:3]), atol=2e-3)
+
+
+@pytest.mark.parametrize("height", [1.65, 2.2])
+def test_ground_scale_recovers_the_metric_step_from_the_camera_height(height):
+    depth = street_depth(416, 128, INTR, camera_height=height)
+    v = np.array([0.03, -0.005, 0.9, 0.002, 0.015, -0.001])  # 0.9 m forward, turning
+    T = G.vec_to_pose(v)
+    p1, p2 = consistent_points(analytic_flow(depth, INTR, T), None, step=4)
+    t_unit = v[:3] / np.linalg.norm(v[:3])
+    # the net's guess of the speed only selects the road points: 20% off must not matter
+    for prior in (0.75, 0.9, 1.1):
+        scale = ground_scale(p1, p2, INTR, T[:3, :3], t_unit, prior, height)
+        assert scale == pytest.approx(np.linalg.norm(v[:3]), rel=0.01)
+    # the wrong height gives the scale in proportion: it is the only metric cue
+    wrong = ground_scale(p1, p2, INTR, T[:3, :3], t_unit, 0.9, 1.3 * height)
+    assert wrong == pytest.approx(1.3 * np.linalg.norm(v[:3]), rel=0.02)
+
+
+def test_ground_scale_declines_without_a_road():
+    depth = np.full((128, 416), 15.0)  # a wall ahead, no road below
+    v = np.array([0.0, 0.0, 1.0, 0.0, 0.01, 0.0])
+    T = G.vec_to_pose(v)
+    p1, p2 = consistent_points(analytic_flow(depth, INTR, T), None, step=4)
+    assert ground_scale(p1, p2, INTR, T[:3, :3], np.array([0.0, 0.0, 1.0]), 1.0, 1.65) is None
+
+
+def test_geometric_fusion_takes_the_road_scale_only_near_the_nets():
+    v_net = np.array([0.0, 0.0, 1.0, 0.0, 0.01, 0.0])
+    geo = (G.so3_exp(np.array([0.0, 0.01, 0.0])), np.array([0.0, 0.0, 1.0]), 0.9)
+    gate = EssentialGate(max_scale_ratio=1.6)
+    T, _ = fuse_with_essential(v_net, geo, "geometric", gate, scale_m=1.3)
+    assert np.linalg.norm(T[:3, 3]) == pytest.approx(1.3)
+    T, _ = fuse_with_essential(v_net, geo, "geometric", gate, scale_m=2.0)  # implausible: the net's
+    assert np.linalg.norm(T[:3, 3]) == pytest.approx(1.0)
+    T, _ = fuse_with_essential(v_net, geo, "hybrid", gate, scale_m=1.3)  # hybrid keeps the net's
+    assert np.linalg.norm(T[:3, 3]) == pytest.approx(1.0)
 
 
 def test_fusion_modes_and_gate():

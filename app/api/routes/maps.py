@@ -64,17 +64,22 @@ def relocalize_image(
     k: Annotated[int, Form(ge=1, le=relocalize.MAX_K)] = 5,
     method: Annotated[Literal["loose", "tight"], Form()] = "loose",
     camera: Annotated[
-        str | None, Form(description='Optional JSON {"fx","fy","cx","cy","width","height"} of the query camera.')
+        str | None,
+        Form(
+            description='Optional JSON {"fx","fy","cx","cy","width","height"} of the query camera, '
+            'with "mount_height_m" if known.'
+        ),
     ] = None,
 ) -> Response:
     """Where was this image taken? Stage timings come back in the Server-Timing header."""
-    intr = None
+    intr, mount = None, None
     if camera is not None:
         try:
             cam = Camera.model_validate(json.loads(camera))
         except (ValueError, TypeError) as exc:
             raise InvalidInput(f"camera is not valid: {exc}") from None
         intr = Intrinsics(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
+        mount = cam.mount_height_m
     data = image.file.read()
     body, timings = relocalize.relocalize(
         services,
@@ -84,6 +89,7 @@ def relocalize_image(
         k=k,
         method=method,
         camera=intr,
+        mount_height_m=mount,
         pose_cache=pose_cache,
         heads=heads,
     )

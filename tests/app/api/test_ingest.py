@@ -235,3 +235,23 @@ def test_keyframes_listing_and_images(client: TestClient, session_id: int, drive
     decoded = cv2.imdecode(np.frombuffer(img.content, np.uint8), cv2.IMREAD_COLOR)
     assert decoded.shape == (128, 416, 3)
     assert client.get("/v1/keyframes/99999999/image").status_code == 404
+
+
+def test_the_sessions_mount_height_sets_the_geometric_scale(client: TestClient, drive: Drive) -> None:
+    """The drive's camera is 1.65 m above the road; told 1.2x that, geometric VO drives 1.2x as far."""
+    assert client.app.state.services.settings.vo_mode == "geometric"  # type: ignore[attr-defined]
+    m = client.post("/v1/maps", json={"name": "mounts"}).json()
+    lengths = []
+    for height in (1.65, 1.98):
+        camera = {**drive.camera, "mount_height_m": height}
+        r = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": f"car-{height}", "camera": camera})
+        assert r.status_code == 201
+        assert r.json()["camera"]["mount_height_m"] == height
+        poses = poses_of(upload(client, r.json()["id"], drive, 0, 16).json())
+        lengths.append(float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()))
+    assert lengths[1] / lengths[0] == pytest.approx(1.2, abs=0.06)
+    for bad in (0, -1.0, 11.0, "high"):
+        camera = {**drive.camera, "mount_height_m": bad}
+        r = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "v", "camera": camera})
+        assert r.status_code == 422, bad
+        assert "mount_height_m" in json.dumps(r.json()["detail"])

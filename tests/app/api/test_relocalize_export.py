@@ -130,6 +130,8 @@ def test_bundle_round_trip_answers_as_the_original(client: TestClient, mapped: d
         )
     # an imported session is closed: its drive ended where it was exported
     sid = client.get(f"/v1/maps/{copy['id']}/keyframes").json()["data"][0]["session_id"]
+    original = client.get(f"/v1/sessions/{mapped['session_id']}").json()
+    assert client.get(f"/v1/sessions/{sid}").json()["camera"] == original["camera"]
     files, data = frames_form(drive, 0, 1)
     assert client.post(f"/v1/sessions/{sid}/frames", files=files, data=data).status_code == 409
 
