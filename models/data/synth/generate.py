@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from models.data.kitti import KITTI_00_INTRINSICS, read_kitti_poses, write_calib, write_kitti_poses, write_times
+from models.data.synth.ground import CAMERA_HEIGHT_M, GroundField
 from models.data.synth.photometric import PhotometricModel
 from models.data.synth.render import Renderer
 from models.data.synth.routes import FRAME_DT_S, make_procedural_drive
@@ -79,7 +80,8 @@ def generate_sequence(
     out/poses/<sequence>.txt; returns the sequence folder.
 
     ``route=None`` drives a procedural route from ``seed`` (``frames`` poses, default 600);
-    otherwise exactly the poses of that KITTI pose file (its first ``frames``, or all).
+    otherwise the poses of that KITTI pose file (its first ``frames``, or all), exactly, except
+    where its passes disagree in height: there the camera rides on the road (:func:`ride_on_ground`).
     ``seed`` fixes the world (buildings, textures, colours, procedural route); ``photo_seed``
     (default: ``seed``) fixes only the exposure and noise of ``photometric``. ``vibration``
     shakes a procedural route's camera the way KITTI's does (``models.data.vibration``); a
@@ -96,6 +98,8 @@ def generate_sequence(
         poses = add_vibration(poses, seed)
     intr = KITTI_00_INTRINSICS.scaled(width, height)
     world = World.build(poses, seed, streets=streets)
+    if route is not None:
+        poses = ride_on_ground(poses, world)
     photo = (
         PhotometricModel.for_sequence(seed if photo_seed is None else photo_seed, len(poses)) if photometric else None
     )
@@ -115,6 +119,27 @@ def generate_sequence(
     write_times(seq_dir / "times.txt", np.arange(len(poses)) * FRAME_DT_S)
     write_kitti_poses(pose_file, poses)
     return seq_dir
+
+
+def ride_on_ground(
+    poses: np.ndarray, world: World | GroundField, free_m: float = 0.01, blend_m: float = 0.02
+) -> np.ndarray:
+    """The poses with each camera moved vertically to ride ``CAMERA_HEIGHT_M`` above the world's road.
+
+    A camera on a car keeps its height above the road. Real ground truth breaks that where it
+    revisits a street: KITTI-00's passes disagree in height by up to 0.8 m, and no one road lies
+    under both (``ground._revisit_conflict``), so rendered as given the camera would ride 1.0 to
+    2.5 m above the road there, and every monocular scale cue (the net's, the road plane's) would
+    see a scene scaled by that much. Where the world meets the route within ``free_m`` the pose
+    is kept exactly; past that the vertical offset is taken over, blended in over ``blend_m``.
+    The pose file records the poses rendered, so the ground truth is what the images show.
+    """
+    c = poses[:, :3, 3]
+    delta = world.ground_y(c[:, 0], c[:, 2]) - CAMERA_HEIGHT_M - c[:, 1]
+    weight = np.clip((np.abs(delta) - free_m) / blend_m, 0.0, 1.0)
+    out = poses.copy()
+    out[:, 1, 3] += weight * delta
+    return out
 
 
 def _remove_stale_frames(image_dir: Path, frames: int) -> None:

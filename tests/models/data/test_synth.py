@@ -246,3 +246,28 @@ def test_bad_inputs_raise_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(ConfigError):
         generate_sequence(tmp_path / "out", width=0, progress=False)
     assert not (tmp_path / "out" / "poses").exists()
+
+
+def test_the_camera_rides_on_the_road_where_kitti00_passes_disagree_in_height() -> None:
+    from models.data.synth.generate import ride_on_ground
+    from models.data.synth.ground import build_ground, route_centreline
+
+    if not (KITTI00 / "KITTI_00_gt.txt").is_file():
+        pytest.skip(f"shared KITTI-00 ground truth not found at {KITTI00}")
+    gt = read_kitti_poses(KITTI00 / "KITTI_00_gt.txt")
+    ground = build_ground(gt, route_centreline(gt))
+    c = gt[:, :3, 3]
+    before = ground.ground_y(c[:, 0], c[:, 2]) - c[:, 1]
+    assert np.abs(before - CAMERA_HEIGHT_M).max() > 0.5  # the revisits the route cannot meet
+    ridden = ride_on_ground(gt, ground)
+    r = ridden[:, :3, 3]
+    after = ground.ground_y(r[:, 0], r[:, 2]) - r[:, 1]
+    assert np.abs(after - CAMERA_HEIGHT_M).max() < 0.012  # free_m, and a little in the blend
+    # only the height moves, and only where the route and the road disagree
+    np.testing.assert_array_equal(ridden[:, :, [0, 1, 2]], gt[:, :, [0, 1, 2]])
+    np.testing.assert_array_equal(ridden[:, [0, 2], 3], gt[:, [0, 2], 3])
+    kept = np.abs(before - CAMERA_HEIGHT_M) < 0.01
+    np.testing.assert_array_equal(ridden[kept], gt[kept])
+    assert kept.mean() > 0.5
+    # and the road stays a road: no step between frames beyond the ground truth's own
+    assert np.abs(np.diff(r[:, 1])).max() < np.abs(np.diff(c[:, 1])).max() + 0.05
