@@ -32,8 +32,14 @@ demo: $(STAMP)
 weights: $(STAMP)
 	$(PY) -m models.train.default_weights --shared $(SHARED)
 
+# every figure of BENCHMARKS.md; the numbers land in runs/bench/*.json
 bench: $(STAMP)
-	$(PY) -m bench.run_all
+	$(PY) -m bench.synth_speed
+	$(PY) -m bench.vo_accuracy --shared $(SHARED)
+	$(PY) -m bench.reloc --shared $(SHARED)
+	$(PY) -m bench.speed
+	$(PY) -m bench.ingest
+	$(PY) -m bench.reloc_latency
 
 clean:
 	rm -rf .venv .pytest_cache .mypy_cache .ruff_cache

@@ -44,7 +44,7 @@ class Recipe:
     vo_samples_per_epoch: int = 19_200
     vo_channels: tuple[int, ...] = (32, 64, 128, 192, 256)
     vo_hidden: int = 512
-    mapper_epochs: int = 10
+    mapper_epochs: int = 3
     seed: int = 0
 
     @classmethod
@@ -156,8 +156,25 @@ class Timings:
             print(f"[make weights] {name}: {self.seconds[name]} s", file=sys.stderr, flush=True)
 
 
-def build_weights(recipe: Recipe, shared: Path, work: Path, out: Path, heldout: bool = True) -> Path:
-    """Run the whole recipe; returns the manifest path."""
+def build_weights(
+    recipe: Recipe,
+    shared: Path,
+    work: Path,
+    out: Path,
+    heldout: bool = True,
+    reuse_vo: bool = False,
+    reuse_mapper: bool = False,
+) -> Path:
+    """Run the whole recipe; returns the manifest path.
+
+    ``reuse_vo`` keeps an existing ``out/vo.pt`` (trained by this recipe: its own metadata
+    says how) instead of training it again, and records so in the manifest; ``reuse_mapper``
+    the same for ``out/mapper.pt``. The training seconds of a reused stage are carried over
+    from the manifest already there.
+    """
+    earlier: dict[str, Any] = {}
+    if (out / "manifest.json").is_file():
+        earlier = json.loads((out / "manifest.json").read_text()).get("seconds", {})
     from models.mapper import read_mapper_checkpoint
     from models.train.mapper import MapperTrainConfig, train_mapper
     from models.train.vo import Stage, VOTrainConfig, train_vo
@@ -174,11 +191,23 @@ def build_weights(recipe: Recipe, shared: Path, work: Path, out: Path, heldout: 
     net_conf = VOConfig(
         image_width=recipe.width, image_height=recipe.height, channels=recipe.vo_channels, hidden=recipe.vo_hidden
     )
-    vo_result = t.run(
-        "train VO", train_vo, data, train, val, out / "vo.pt", vo_conf, net_conf, cache_dir=work / "flow_cache"
-    )
+    if reuse_vo:
+        _, meta = load_vo_checkpoint(out / "vo.pt")
+        vo_best, vo_source = meta.get("val"), "reused: trained earlier by this recipe (see its train_config)"
+    else:
+        vo_result = t.run(
+            "train VO", train_vo, data, train, val, out / "vo.pt", vo_conf, net_conf, cache_dir=work / "flow_cache"
+        )
+        vo_best, vo_source = vo_result.best, "trained in this run"
     mapper_conf = MapperTrainConfig(epochs=recipe.mapper_epochs, val_sequences=(val,), seed=recipe.seed)
-    t.run("train mapper", train_mapper, mapper_conf, data, train, out / "mapper.pt")
+    if reuse_mapper:
+        mapper_source = "reused: trained earlier by this recipe (see its train_config)"
+    else:
+        t.run("train mapper", train_mapper, mapper_conf, data, train, out / "mapper.pt")
+        mapper_source = "trained in this run"
+    for stage, reused in (("train VO", reuse_vo), ("train mapper", reuse_mapper)):
+        if reused and stage in earlier:
+            t.seconds[stage] = earlier[stage]
 
     figures: dict[str, Any] = {}
     if heldout:
@@ -205,11 +234,17 @@ def build_weights(recipe: Recipe, shared: Path, work: Path, out: Path, heldout: 
         "vo": {
             "file": "vo.pt",
             "version": weights_version(vo_model),
-            "val": vo_result.best,
+            "val": vo_best,
+            "source": vo_source,
             "config": dataclasses.asdict(vo_model.config),
             "train_frames": vo_meta.get("training_data", {}).get("train_frames"),
         },
-        "mapper": {"file": "mapper.pt", "version": mapper.version, "val": mapper.metadata.get("val")},
+        "mapper": {
+            "file": "mapper.pt",
+            "version": mapper.version,
+            "val": mapper.metadata.get("val"),
+            "source": mapper_source,
+        },
         "heldout_figures": figures,
         "seconds": t.seconds,
         "total_seconds": round(sum(t.seconds.values()), 1),
@@ -225,12 +260,25 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--work", type=Path, default=REPO / "runs" / "weights", help="rendered data and caches")
     parser.add_argument("--out", type=Path, default=REPO / "models" / "weights", help="where the weights go")
     parser.add_argument("--quick", action="store_true", help="a minutes-long smoke run (not the bundled weights)")
+    parser.add_argument("--reuse-vo", action="store_true", help="keep the existing vo.pt; train the mapper only")
+    parser.add_argument("--reuse-mapper", action="store_true", help="keep the existing mapper.pt")
     parser.add_argument("--no-heldout", action="store_true", help="skip the held-out KITTI-00 evaluation")
     args = parser.parse_args(argv)
     recipe = Recipe.quick() if args.quick else Recipe()
     if not args.no_heldout and not (args.shared / "data" / "kitti00" / "KITTI_00_gt.txt").is_file():
         parser.error(f"{args.shared}/data/kitti00/KITTI_00_gt.txt not found (pass --shared, or --no-heldout)")
-    manifest = build_weights(recipe, args.shared, args.work, args.out, heldout=not args.no_heldout)
+    for flag, name in ((args.reuse_vo, "vo.pt"), (args.reuse_mapper, "mapper.pt")):
+        if flag and not (args.out / name).is_file():
+            parser.error(f"--reuse-{name[:-3]}: {args.out / name} not found")
+    manifest = build_weights(
+        recipe,
+        args.shared,
+        args.work,
+        args.out,
+        heldout=not args.no_heldout,
+        reuse_vo=args.reuse_vo,
+        reuse_mapper=args.reuse_mapper,
+    )
     print(manifest.read_text())
 
 

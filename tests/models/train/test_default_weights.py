@@ -24,3 +24,15 @@ def test_quick_recipe_builds_loadable_weights_and_a_manifest(tmp_path):
     # the rendered drives are reused by a second run, not rendered again
     again = build_weights(Recipe.quick(), tmp_path / "shared", tmp_path / "work", tmp_path / "out2", heldout=False)
     assert json.loads(again.read_text())["seconds"]["render training drives"] < 5
+    # --reuse-vo keeps the VO weights byte for byte and says so; the mapper is trained again
+    vo_bytes = (tmp_path / "out" / "vo.pt").read_bytes()
+    reused = json.loads(
+        build_weights(
+            Recipe.quick(), tmp_path / "shared", tmp_path / "work", tmp_path / "out", heldout=False, reuse_vo=True
+        ).read_text()
+    )
+    assert (tmp_path / "out" / "vo.pt").read_bytes() == vo_bytes
+    assert reused["vo"]["source"].startswith("reused")
+    assert reused["seconds"]["train VO"] == manifest["seconds"]["train VO"]  # carried over, not re-run
+    assert reused["mapper"]["source"] == "trained in this run"
+    assert reused["vo"]["version"] == manifest["vo"]["version"]

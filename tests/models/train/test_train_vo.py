@@ -24,7 +24,7 @@ def drives(tmp_path_factory):
 
 
 def test_sampler_windows_match_ground_truth(drives, tmp_path):
-    conf = VOTrainConfig(max_gap=3, reverse_share=0.5, mirror=False, progress=False)
+    conf = VOTrainConfig(max_gap=3, reverse_share=0.5, mirror=False, static_share=0.0, progress=False)
     data = [prepare_sequence(drives, "01", TINY, [1, -1, 2, -2, 3, -3], FlowCache(tmp_path), False)]
     poses = KittiSequence.open(drives, "01").require_poses()
     sampler = WindowSampler(data, conf, np.random.default_rng(0))
@@ -49,6 +49,15 @@ def test_sampler_windows_match_ground_truth(drives, tmp_path):
         seen_reverse |= g < 0
         seen_gap |= abs(g) > 1
     assert seen_reverse and seen_gap
+
+
+def test_static_windows_are_near_zero_flow_with_identity_targets(drives, tmp_path):
+    conf = VOTrainConfig(static_share=1.0, static_noise_px=0.05, mirror=False, progress=False)
+    data = [prepare_sequence(drives, "01", TINY, [1, -1], FlowCache(tmp_path), False)]
+    flows, targets, _ = WindowSampler(data, conf, np.random.default_rng(0)).window(3)
+    assert flows.shape == (3, 2, 32, 64)
+    np.testing.assert_array_equal(targets, np.zeros((3, 6), np.float32))
+    assert 0.02 < float(flows.std()) < 0.1  # the stated sensor noise, not real motion
 
 
 def test_tiny_training_run_lowers_the_loss(drives, tmp_path):

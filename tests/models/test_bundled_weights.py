@@ -1,0 +1,67 @@
+"""Accuracy floors of the bundled weights (models/weights) on a short held-out clip.
+
+The clip is the start of the KITTI-00 route, rendered with the held-out world seed: no frame
+of it was trained on. The floors sit well below what the weights measured on it (figures in
+the comments, from ``python -m bench.vo_accuracy`` on the whole route and this clip), so they
+catch a broken model or pipeline, not noise. This is an accuracy check, not a timing.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from models.data.kitti import KittiSequence, load_image, read_kitti_poses, write_kitti_poses
+from models.data.synth.generate import generate_sequence
+from models.keyframes import select_keyframes
+from models.mapper import embed_images, load_mapper
+from models.metrics import segment_errors
+from models.reloc import BruteForceIndex
+from models.train.default_weights import HELDOUT_WORLD_SEED
+from models.vo import VisualOdometry
+from tests.utils.paths import require_kitti00
+from tests.utils.service import weights_dir
+
+CLIP = 260  # frames: about 200 m of the route
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory: pytest.TempPathFactory) -> tuple[KittiSequence, np.ndarray]:
+    root = require_kitti00()
+    out = tmp_path_factory.mktemp("heldout")
+    route = out / "route.txt"
+    write_kitti_poses(route, read_kitti_poses(root / "KITTI_00_gt.txt")[:CLIP])
+    generate_sequence(out, "00", route=route, seed=HELDOUT_WORLD_SEED, photometric=True, workers=2, progress=False)
+    seq = KittiSequence.open(out, "00")
+    return seq, np.stack([load_image(p) for p in seq.image_paths])
+
+
+def _errors(gt: np.ndarray, est: np.ndarray) -> tuple[float, float]:
+    seg = segment_errors(gt, est, lengths_m=(50.0, 100.0))
+    return float(np.mean(seg.t_err) * 100), float(np.degrees(np.mean(seg.r_err_rad)))
+
+
+# measured on this clip (50 and 100 m segments): net 18.7 %, 0.065 deg/m; geometric 5.8 %, 0.024 deg/m
+@pytest.mark.parametrize(("mode", "t_max", "r_max"), [("net", 25.0, 0.1), ("geometric", 10.0, 0.05)])
+def test_vo_accuracy_floor(clip, mode: str, t_max: float, r_max: float) -> None:
+    seq, images = clip
+    vo = VisualOdometry.from_checkpoint(Path(weights_dir()) / "vo.pt", mode=mode)  # type: ignore[arg-type]
+    traj = vo.run(images, seq.intrinsics)
+    t_err, r_err = _errors(seq.require_poses(), traj)
+    print(f"{mode}: t_err {t_err:.2f} %, r_err {r_err:.4f} deg/m")
+    assert t_err < t_max, (t_err, r_err)
+    assert r_err < r_max, (t_err, r_err)
+
+
+def test_mapper_recognises_places_floor(clip) -> None:
+    """Measured: recall@1 within 5 m of 1.0 on this clip."""
+    seq, images = clip
+    poses = seq.require_poses()
+    encoder = load_mapper(Path(weights_dir()) / "mapper.pt")
+    emb = embed_images(encoder, images)
+    kf = select_keyframes(poses)
+    queries = np.setdiff1d(np.arange(len(poses)), kf)
+    _, ids = BruteForceIndex(emb[kf]).search(emb[queries], 1)
+    hit = np.linalg.norm(poses[kf[ids[:, 0]], :3, 3] - poses[queries, :3, 3], axis=1) <= 5.0
+    print(f"mapper recall@1 within 5 m: {hit.mean():.3f}")
+    assert hit.mean() > 0.8, hit.mean()
