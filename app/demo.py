@@ -117,20 +117,28 @@ def main(argv: list[str] | None = None) -> None:
             _say("4. relocalize held-out frames (the second pass: other exposure and noise, never uploaded)")
             gt = seq.require_poses()
             gt_map = np.stack([G.relative_pose(gt[0], p) for p in gt])  # the map frame is the session's first frame
+            # the map's own belief of where each place is: the VO pose of the uploaded frame there
+            # (the revisit drives the same poses); against the truth the answer also carries the
+            # map's drift
+            (out / "trajectory.txt").write_text(client.trajectory(session.id, "kitti"))
+            vo_map = read_kitti_poses(out / "trajectory.txt")
             revisit = KittiSequence.open(drives, "02")
-            errors, outliers = [], 0
+            errors, drift_errors, outliers = [], [], 0
+            print("  frame  keyframe  confidence  off the map's pose  off the truth")
             for i in range(7, args.frames, max(1, args.frames // 24)):
                 ans = client.relocalize(m.id, revisit.image_paths[i])
                 pose = G.to_homogeneous(np.array(ans.pose))
-                err = float(np.linalg.norm(pose[:3, 3] - gt_map[i][:3, 3]))
+                err = float(np.linalg.norm(pose[:3, 3] - vo_map[i][:3, 3]))
+                err_gt = float(np.linalg.norm(pose[:3, 3] - gt_map[i][:3, 3]))
                 errors.append(err)
+                drift_errors.append(err_gt)
                 outliers += int(ans.is_outlier)
-                print(f"  frame {i:4d}: keyframe {ans.keyframe_id}, confidence {ans.confidence:.2f}, {err:5.2f} m off")
-            errs = np.array(errors)
+                flag = "  outlier" if ans.is_outlier else ""
+                print(f"  {i:5d}  {ans.keyframe_id:8d}  {ans.confidence:10.2f}  {err:15.2f} m  {err_gt:10.2f} m{flag}")
+            errs, errs_gt = np.array(errors), np.array(drift_errors)
 
             _say("5. export the map bundle and the KITTI trajectory")
             bundle = client.export_map(m.id, "bundle", dest=out / "map.atdn.zip")
-            (out / "trajectory.txt").write_text(client.trajectory(session.id, "kitti"))
             print(f"wrote {bundle} and {out / 'trajectory.txt'}")
 
         _say("6. evaluate the trajectory with atdn eval odometry")
@@ -166,8 +174,9 @@ def main(argv: list[str] | None = None) -> None:
             f"ATE {metrics['ate_rmse_m']:.2f} m"
         )
         print(
-            f"relocalization   {len(errs)} held-out queries: median {np.median(errs):.2f} m, "
-            f"{np.mean(errs < 5):.0%} within 5 m, {outliers} flagged as outliers"
+            f"relocalization   {len(errs)} held-out queries: median {np.median(errs):.2f} m from the map's pose "
+            f"({np.mean(errs < 5):.0%} within 5 m), {np.median(errs_gt):.2f} m from the truth (map drift included), "
+            f"{outliers} flagged as outliers"
         )
         print(f"files            {out}: map.atdn.zip, trajectory.txt, trajectory.png, service.log")
         print(f"took             {time.time() - t_start:.0f} s")
