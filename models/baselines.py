@@ -55,7 +55,10 @@ def orb_odometry(
             if len(matches) >= 8:
                 p1 = np.array([kp_prev[m.queryIdx].pt for m in matches], dtype=np.float64)
                 p2 = np.array([kp[m.trainIdx].pt for m in matches], dtype=np.float64)
-                E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.RANSAC, prob=0.999, threshold=threshold_px)
+                try:
+                    E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.RANSAC, prob=0.999, threshold=threshold_px)
+                except cv2.error:  # degenerate samples (e.g. no parallax): OpenCV's solver asserts
+                    E = None
                 if E is not None and E.shape == (3, 3):
                     _, R, t, _ = cv2.recoverPose(E, p1, p2, K, mask=mask)
                     # recoverPose returns T_2_1; the KITTI relative pose is its inverse
