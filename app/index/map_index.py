@@ -107,6 +107,7 @@ class MapIndex:
         self._kind: IndexKind = kind
         self._index = self._new_index(kind)
         self._ids: Ids = np.zeros(0, dtype=np.int64)  # in insertion order, which is id order
+        self._sq_norms: npt.NDArray[np.float64] = np.zeros(0)  # |x|^2 of the stored vectors, lazily
 
     # ------------------------------------------------------------------ state
 
@@ -206,10 +207,21 @@ class MapIndex:
             ids = self._ids.copy()
             if n == 0:
                 return np.zeros((q.shape[0], 0), dtype=np.float32), ids
-            distances, positions = self._storage().search(q, n)
-        out = np.empty((q.shape[0], n), dtype=np.float32)
-        np.put_along_axis(out, positions, distances, axis=1)
-        return out, ids
+            # one matrix product over FAISS's own vector storage (a view, no copy): |x|^2 - 2 x.q + |q|^2.
+            # A search with k = N would sort every distance: measured 10x slower at 100k keyframes.
+            vectors = self._vectors()
+            if self._sq_norms.shape[0] != n:
+                self._sq_norms = np.einsum("nd,nd->n", vectors, vectors, dtype=np.float64)
+            cross = vectors @ q.T  # (N, Q) float32
+            out = self._sq_norms[None, :] - 2.0 * cross.T.astype(np.float64)
+        out += np.einsum("qd,qd->q", q, q, dtype=np.float64)[:, None]
+        return np.maximum(out, 0.0).astype(np.float32), ids
+
+    def _vectors(self) -> npt.NDArray[np.float32]:
+        """The stored vectors (N, dim), in insertion order: a view of FAISS's memory, valid under the lock."""
+        storage = self._storage()
+        flat = faiss.rev_swig_ptr(storage.get_xb(), self.ntotal * self.dim)
+        return np.asarray(flat, dtype=np.float32).reshape(self.ntotal, self.dim)
 
     # ------------------------------------------------------------------ file format
 
