@@ -491,30 +491,33 @@ def refine_essential(
     v = np.cross(t0, u)
     focal = float(intrinsics.fx)
 
-    def residual(p: np.ndarray) -> np.ndarray:
-        t = t0 + p[3] * u + p[4] * v
-        t = t / np.linalg.norm(t)
+    def residuals(P: np.ndarray) -> np.ndarray:
+        """Sampson distances in pixels (K, N) of K parameter vectors (K, 5) at once."""
+        t = t0 + P[:, 3:4] * u + P[:, 4:5] * v
+        t = t / np.linalg.norm(t, axis=1, keepdims=True)
         # X1 = R X2 + t: the epipolar constraint of T_1_2 is x1^T [t]x R x2 = 0
-        E = hat(t) @ so3_exp(p[:3])
+        E = hat(t) @ so3_exp(P[:, :3])
         Ex2 = E @ x2
-        Etx1 = E.T @ x1
-        err = np.einsum("ij,ij->j", x1, Ex2)
-        denom = Ex2[0] ** 2 + Ex2[1] ** 2 + Etx1[0] ** 2 + Etx1[1] ** 2
+        Etx1 = np.transpose(E, (0, 2, 1)) @ x1
+        err = np.einsum("in,kin->kn", x1, Ex2)
+        denom = Ex2[:, 0] ** 2 + Ex2[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
         return err / np.sqrt(denom + 1e-18) * focal
 
     p = np.concatenate([init[3:], [0.0, 0.0]])
     steps = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
-    r = residual(p)
+    probes = np.vstack([np.zeros(5), np.diag(steps)])  # p, then p nudged along each parameter
     for _ in range(iterations):
+        R = residuals(p[None] + probes)  # one batched evaluation: the residual and its Jacobian
+        r = R[0]
         w = 1.0 / (1.0 + (r / scale_px) ** 2)
-        J = np.stack([(residual(p + np.eye(5)[k] * steps[k]) - r) / steps[k] for k in range(5)], 1)
+        J = ((R[1:] - r) / steps[:, None]).T
         JtW = J.T * w
         H = JtW @ J
         dp = -np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(5), JtW @ r)
         p = p + dp
-        r = residual(p)
         if np.abs(dp[:3]).max() < 1e-7 and np.abs(dp[3:]).max() < 1e-6:
             break
+    r = residuals(p[None])[0]
     t = t0 + p[3] * u + p[4] * v
     if not np.all(np.isfinite(p)):
         return None
