@@ -205,9 +205,16 @@ def build_weights(
     else:
         t.run("train mapper", train_mapper, mapper_conf, data, train, out / "mapper.pt")
         mapper_source = "trained in this run"
-    for stage, reused in (("train VO", reuse_vo), ("train mapper", reuse_mapper)):
+    for stage, reused, log in (
+        ("train VO", reuse_vo, "vo.log.jsonl"),
+        ("train mapper", reuse_mapper, "mapper.log.jsonl"),
+    ):
         if reused and stage in earlier:
             t.seconds[stage] = earlier[stage]
+        elif reused and (out / log).is_file():  # no earlier manifest: the training log's own clock
+            lines = (out / log).read_text().splitlines()
+            if lines:
+                t.seconds[stage] = float(json.loads(lines[-1]).get("elapsed_s", 0.0))
 
     figures: dict[str, Any] = {}
     if heldout:
