@@ -77,10 +77,19 @@ def main() -> None:
         known += (MapClientError,)
     except ImportError:
         pass
+    from pydantic import ValidationError
+
     try:
         cli()
     except known as exc:
         typer.secho(f"error: {exc}", err=True, fg=typer.colors.RED)
+        sys.exit(1)
+    except ValidationError as exc:
+        if exc.title != "Settings":
+            raise
+        for err in exc.errors():
+            name = "ATDN_" + "_".join(str(part) for part in err["loc"]).upper()
+            typer.secho(f"error: {name}={err.get('input')!r}: {err['msg']}", err=True, fg=typer.colors.RED)
         sys.exit(1)
 
 

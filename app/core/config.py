@@ -49,12 +49,12 @@ class Settings(BaseSettings):
     vo_mode: Literal["net", "hybrid", "geometric"] = Field(
         default="geometric", description="net: the regressor; hybrid/geometric: rotation (and direction) from E."
     )
-    camera_height_m: float | None = Field(
+    camera_height_m: float = Field(
         default=1.65,
         gt=0,
         le=10,
         description="Camera height above the road for geometric-mode scale (KITTI: 1.65 m); a session's own "
-        "camera.mount_height_m overrides it. None: scale from the net.",
+        "camera.mount_height_m overrides it. (hybrid mode keeps the net's scale.)",
     )
     device: str = Field(default="cpu", description="torch device for the networks: cpu or cuda.")
     keyframe_min_translation_m: float = Field(default=1.5, gt=0, description="New keyframe after this distance.")
