@@ -45,6 +45,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812  (the universal spelling)
 from torch import nn
 
+from models.checkpoint import read_checkpoint
 from models.errors import ConfigError, ShapeError, WeightsError
 
 # The image size every network of the service sees (W, H); the mapper downsamples from it.
@@ -361,17 +362,7 @@ def read_mapper_checkpoint(path: str | Path) -> MapperCheckpoint:
         WeightsError: the file is missing, unreadable, not a mapper checkpoint, or its
             weights do not hash to the version recorded in it.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise WeightsError(f"{path}: mapper checkpoint not found")
-    try:
-        # weights_only: a checkpoint is data, never code
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several unrelated types for a bad file
-        raise WeightsError(f"{path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(payload, dict) or payload.get("kind") != CHECKPOINT_KIND:
-        kind = payload.get("kind") if isinstance(payload, dict) else type(payload).__name__
-        raise WeightsError(f"{path}: not a mapper checkpoint (kind {kind!r}, expected {CHECKPOINT_KIND!r})")
+    payload = read_checkpoint(path, CHECKPOINT_KIND, "mapper")
     if payload.get("format") != CHECKPOINT_FORMAT:
         raise WeightsError(f"{path}: mapper checkpoint format {payload.get('format')!r}, expected {CHECKPOINT_FORMAT}")
     try:

@@ -52,6 +52,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812  (the universal spelling)
 from torch import nn
 
+from models.checkpoint import read_checkpoint
 from models.errors import ConfigError, ShapeError, WeightsError
 
 if TYPE_CHECKING:
@@ -555,16 +556,7 @@ def save_reloc_head(head: RelocHead, path: str | Path, metadata: Mapping[str, An
 
 def load_reloc_head(path: str | Path, device: str | torch.device = "cpu") -> RelocHead:
     """Rebuild a :class:`RelocHead` from its checkpoint alone, in eval mode."""
-    path = Path(path)
-    if not path.is_file():
-        raise WeightsError(f"{path}: reloc head checkpoint not found")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several unrelated types for a bad file
-        raise WeightsError(f"{path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(payload, dict) or payload.get("kind") != RELOC_HEAD_KIND:
-        kind = payload.get("kind") if isinstance(payload, dict) else type(payload).__name__
-        raise WeightsError(f"{path}: not a reloc head checkpoint (kind {kind!r}, expected {RELOC_HEAD_KIND!r})")
+    payload = read_checkpoint(path, RELOC_HEAD_KIND, "reloc head")
     try:
         head = RelocHead(RelocHeadConfig.from_dict(payload["config"]))
         head.load_state_dict(payload["state_dict"])

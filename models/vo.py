@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from models.checkpoint import read_checkpoint
 from models.data.kitti import Intrinsics
 from models.errors import ConfigError, ShapeError, WeightsError
 from models.flow import FlowEstimator, downsample_flow, make_flow, parse_flow_key
@@ -355,20 +356,15 @@ def save_vo_checkpoint(path: str | Path, model: PoseRegressor, meta: dict[str, A
 
 def load_vo_checkpoint(path: str | Path, device: str = "cpu") -> tuple[PoseRegressor, dict[str, Any]]:
     """Rebuild the regressor from the checkpoint alone; returns (model in eval mode, meta)."""
-    path = Path(path)
-    if not path.is_file():
-        raise WeightsError(f"{path}: VO checkpoint not found")
+    payload = read_checkpoint(path, CHECKPOINT_KIND, "VO", device)
     try:
-        payload = torch.load(path, map_location=device, weights_only=True)
-    except Exception as exc:
-        raise WeightsError(f"{path}: not a readable checkpoint ({exc.__class__.__name__})") from None
-    if not isinstance(payload, dict) or payload.get("kind") != CHECKPOINT_KIND:
-        raise WeightsError(f"{path}: not an atdn VO checkpoint")
-    cfg = dict(payload["config"])
-    for key in ("channels", "output_scale"):
-        cfg[key] = tuple(cfg[key])
-    model = PoseRegressor(VOConfig(**cfg))
-    model.load_state_dict(payload["state_dict"])
+        cfg = dict(payload["config"])
+        for key in ("channels", "output_scale"):
+            cfg[key] = tuple(cfg[key])
+        model = PoseRegressor(VOConfig(**cfg))
+        model.load_state_dict(payload["state_dict"])
+    except (KeyError, TypeError, RuntimeError, ConfigError) as exc:
+        raise WeightsError(f"{path}: malformed VO checkpoint ({exc})") from None
     return model.to(device).eval(), dict(payload.get("meta", {}))
 
 

@@ -96,13 +96,16 @@ def test_checkpoint_round_trip(tmp_path):
         torch.testing.assert_close(back(x), model(x))
     assert weights_version(back) == weights_version(model)
     (tmp_path / "bad.pt").write_bytes(b"junk")
-    with pytest.raises(WeightsError, match="not a readable checkpoint"):
+    with pytest.raises(WeightsError, match="not a readable torch checkpoint"):
         load_vo_checkpoint(tmp_path / "bad.pt")
     torch.save({"kind": "something-else"}, tmp_path / "other.pt")
-    with pytest.raises(WeightsError, match="not an atdn VO checkpoint"):
+    with pytest.raises(WeightsError, match="not a VO checkpoint"):
         load_vo_checkpoint(tmp_path / "other.pt")
     with pytest.raises(WeightsError, match="not found"):
         load_vo_checkpoint(tmp_path / "missing.pt")
+    torch.save({"kind": torch.load(path, weights_only=True)["kind"], "config": {}}, tmp_path / "hollow.pt")
+    with pytest.raises(WeightsError, match="malformed VO checkpoint"):
+        load_vo_checkpoint(tmp_path / "hollow.pt")
 
 
 def test_essential_from_analytic_flow_recovers_the_motion():
