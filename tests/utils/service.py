@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import json
 import os
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -53,3 +59,26 @@ def frames_form(drive: Drive, start: int, stop: int) -> tuple[list[tuple[str, tu
     files = [("images", (f"{i:06d}.png", drive.pngs[i], "image/png")) for i in range(start, stop)]
     meta = {"frames": [{"index": i, "timestamp": float(drive.times[i])} for i in range(start, stop)]}
     return files, {"meta": json.dumps(meta)}
+
+
+@contextmanager
+def loopback_server(app: Any, start_timeout_s: float = 30.0) -> Iterator[str]:
+    """A real uvicorn serving ``app`` on a free loopback port, in a thread; yields its base URL."""
+    import uvicorn
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + start_timeout_s
+        while not server.started:
+            if time.monotonic() > deadline or not thread.is_alive():
+                raise RuntimeError(f"uvicorn did not start on 127.0.0.1:{port}")
+            time.sleep(0.05)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)

@@ -1,19 +1,15 @@
 """The vehicle client against the real service: in-process (ASGITransport) and over loopback TCP."""
 
 import asyncio
-import socket
-import threading
-import time
 
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 
 from app.main import create_app
 from clients import AsyncMapClient, Camera, ConflictError, FrameMeta, MapClient, NotFoundError, pose_matrix
 from models.data.kitti import KittiSequence
-from tests.utils.service import Drive, service_settings
+from tests.utils.service import Drive, loopback_server, service_settings
 
 
 def _camera(drive: Drive) -> Camera:
@@ -46,25 +42,11 @@ def test_async_client_in_process(make_client, drive: Drive) -> None:
     asyncio.run(scenario())
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_sync_client_over_a_real_uvicorn(migrated_url: str, data_dir, pipeline, drive: Drive, tmp_path) -> None:
-    port = _free_port()
     app = create_app(service_settings(data_dir, migrated_url), pipeline=pipeline)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    try:
-        deadline = time.monotonic() + 30
-        while not server.started:
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+    with loopback_server(app) as url:
         paths = list(KittiSequence.open(drive.root, drive.sequence).image_paths)
-        with MapClient(base_url=f"http://127.0.0.1:{port}", timeout=60, backoff_s=0.01) as client:
+        with MapClient(base_url=url, timeout=60, backoff_s=0.01) as client:
             m = client.create_map("tcp map")
             s = client.create_session(m.id, vehicle_id="car", camera=_camera(drive))
             summary = client.upload_sequence(s, paths, batch_size=16, timestamps=list(drive.times), progress=False)
@@ -83,6 +65,3 @@ def test_sync_client_over_a_real_uvicorn(migrated_url: str, data_dir, pipeline, 
             np.testing.assert_allclose(b.pose, a.pose, atol=1e-5)
             with pytest.raises(ConflictError, match="expects frame index 32"):
                 client.upload_frames(s.id, [drive.pngs[0]], [FrameMeta(index=0, timestamp=0.0)])
-    finally:
-        server.should_exit = True
-        thread.join(timeout=30)

@@ -1,16 +1,11 @@
 """The index survives restarts and losses (the database is the truth), and a real server runs."""
 
-import socket
-import threading
-import time
-
 import httpx
 import pytest
-import uvicorn
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from tests.utils.service import Drive, frames_form, service_settings
+from tests.utils.service import Drive, frames_form, loopback_server, service_settings
 
 
 def _upload(client: TestClient, drive: Drive, name: str) -> tuple[int, dict]:
@@ -63,37 +58,17 @@ def test_keyframes_committed_after_the_last_save_are_caught_up(make_client, data
     assert index.index(map_id).ntotal == total
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_real_uvicorn_on_loopback(migrated_url: str, data_dir, pipeline, drive: Drive) -> None:
-    port = _free_port()
     app = create_app(service_settings(data_dir, migrated_url), pipeline=pipeline)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    try:
-        deadline = time.monotonic() + 30
-        while not server.started:
-            assert time.monotonic() < deadline, "uvicorn did not start"
-            time.sleep(0.05)
-        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as http:
-            assert http.get("/health").json()["status"] == "ok"
-            m = http.post("/v1/maps", json={"name": "live"}).json()
-            sid = http.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "v", "camera": drive.camera}).json()[
-                "id"
-            ]
-            files, data = frames_form(drive, 0, 8)
-            r = http.post(f"/v1/sessions/{sid}/frames", files=files, data=data, headers={"Idempotency-Key": "a"})
-            assert r.status_code == 200
-            assert len(r.json()["frames"]) == 8
-            too_big = http.post(
-                f"/v1/sessions/{sid}/frames", content=b"x" * (65 << 20), headers={"content-type": "multipart/form-data"}
-            )
-            assert too_big.status_code == 413
-    finally:
-        server.should_exit = True
-        thread.join(timeout=30)
+    with loopback_server(app) as url, httpx.Client(base_url=url, timeout=30) as http:
+        assert http.get("/health").json()["status"] == "ok"
+        m = http.post("/v1/maps", json={"name": "live"}).json()
+        sid = http.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "v", "camera": drive.camera}).json()["id"]
+        files, data = frames_form(drive, 0, 8)
+        r = http.post(f"/v1/sessions/{sid}/frames", files=files, data=data, headers={"Idempotency-Key": "a"})
+        assert r.status_code == 200
+        assert len(r.json()["frames"]) == 8
+        too_big = http.post(
+            f"/v1/sessions/{sid}/frames", content=b"x" * (65 << 20), headers={"content-type": "multipart/form-data"}
+        )
+        assert too_big.status_code == 413
