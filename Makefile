@@ -36,6 +36,7 @@ weights: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m bench.synth_speed
 	$(PY) -m bench.vo_accuracy --shared $(SHARED)
+	$(PY) -m bench.vo_scale --shared $(SHARED)
 	$(PY) -m bench.reloc --shared $(SHARED)
 	$(PY) -m bench.speed
 	$(PY) -m bench.ingest
