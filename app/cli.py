@@ -40,6 +40,41 @@ def serve(
     uvicorn.run(create_app(), host=host, port=port, log_level=log_level)
 
 
+@cli.command("worker")
+def worker(
+    once: Annotated[bool, typer.Option(help="Run jobs until no map has work left, then exit.")] = False,
+) -> None:
+    """Run the map-building worker (loop closure, pose graph, alignment) on its own process.
+
+    It works on the database ATDN_DATABASE_URL / ATDN_DATA_DIR name, beside any number of
+    `atdn serve` replicas; per-map work is claimed in the database, so workers never collide.
+    """
+    import logging
+    import signal
+    import threading
+
+    from app.core.config import get_settings
+    from app.services.container import build_services
+    from app.services.mapbuilder import MapBuilder
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    services = build_services(get_settings())
+    builder = MapBuilder(services)
+    try:
+        if once:
+            reports = builder.run_until_idle()
+            typer.echo(f"{len(reports)} jobs, {sum(r.keyframes for r in reports)} keyframes")
+            return
+        done = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: done.set())
+        builder.start()
+        done.wait()
+        builder.stop()
+    finally:
+        services.close()
+
+
 @db_app.command("upgrade")
 def db_upgrade(revision: Annotated[str, typer.Option(help="Target revision.")] = "head") -> None:
     """Run the Alembic migrations on ATDN_DATABASE_URL (or the SQLite file in ATDN_DATA_DIR)."""

@@ -29,10 +29,24 @@ def create_app(settings: Settings | None = None, *, pipeline: Pipeline | None = 
         app.state.services = services
         app.state.pose_cache = KeyframePoseCache()
         app.state.heads = RelocHeads(settings.data_dir / "heads")
-        log.info("atdn up: %s, models %s", services.database_kind, services.pipeline.versions())
+        builder = None
+        if settings.worker:
+            from app.services.mapbuilder import MapBuilder
+
+            builder = MapBuilder(services)
+            builder.start()
+        app.state.builder = builder
+        log.info(
+            "atdn up: %s, models %s, map-building worker %s",
+            services.database_kind,
+            services.pipeline.versions(),
+            "in-process" if builder else "off (run `atdn worker`)",
+        )
         try:
             yield
         finally:
+            if builder is not None:
+                builder.stop()
             services.close()
 
     app = FastAPI(

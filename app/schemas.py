@@ -31,6 +31,11 @@ class MapOut(BaseModel):
     frame_count: int
     keyframe_count: int
     encoder_version: str
+    revision: int = Field(description="bumped by every pose-graph optimisation of the map")
+    optimised_at: datetime | None
+    components: int = Field(description="groups of sessions joined by verified edges; 1 = one shared frame")
+    loop_edges: int = Field(description="accepted loop and inter-session edges")
+    worker_lag_keyframes: int = Field(description="keyframes the map-building worker has not processed yet")
 
 
 class MapList(BaseModel):
@@ -66,6 +71,7 @@ class SessionOut(BaseModel):
     keyframe_count: int
     next_index: int
     created_at: datetime
+    aligned: bool = Field(description="in the map's frame (its main component); false: in the session's own frame")
 
 
 class FrameMeta(_Strict):
@@ -93,6 +99,7 @@ class FrameResult(BaseModel):
 class IngestResponse(BaseModel):
     frames: list[FrameResult]
     keyframes_added: int
+    aligned: bool = Field(description="whether the poses are in the map frame yet (else the session's own)")
 
 
 class TrajectoryFrame(BaseModel):
@@ -103,6 +110,8 @@ class TrajectoryFrame(BaseModel):
 
 class TrajectoryOut(BaseModel):
     session_id: int
+    aligned: bool
+    revision: int
     frames: list[TrajectoryFrame]
 
 
@@ -112,6 +121,7 @@ class KeyframeOut(BaseModel):
     frame_index: int
     timestamp: float
     pose: Pose
+    pose_session: Pose = Field(description="the raw VO pose in the session's own frame, never optimised")
 
 
 class KeyframeList(BaseModel):
@@ -133,7 +143,39 @@ class RelocResponse(BaseModel):
     is_outlier: bool
     method: Literal["loose", "tight"]
     refined: bool = Field(description="loose: the keyframe pose was refined by VO to the query")
+    session_id: int | None = Field(description="the session of the matched keyframe")
+    aligned: bool = Field(description="false: the pose is in that session's own frame, not the map's")
     candidates: list[RelocCandidate]
+
+
+class GraphNode(BaseModel):
+    id: int
+    session_id: int
+    frame_index: int
+    pose: Pose
+
+
+class GraphEdgeOut(BaseModel):
+    id: int
+    kind: Literal["odometry", "loop", "inter_session"]
+    status: Literal["accepted", "pending", "outlier"]
+    source: int
+    target: int
+    T: Pose = Field(description="T_source_target, 12 floats row-major")
+    sigmas: list[float] = Field(description="rotation (rad) x3, translation (m) x3")
+    stats: dict[str, float]
+
+
+class GraphOut(BaseModel):
+    map_id: int
+    revision: int
+    components: list[list[int]] = Field(description="session ids per component, the main (map-frame) one first")
+    nodes: list[GraphNode]
+    edges: list[GraphEdgeOut]
+
+
+class MergeRequest(_Strict):
+    source_map_id: int
 
 
 class HealthOut(BaseModel):

@@ -382,3 +382,44 @@ def compose_window(rel: torch.Tensor) -> torch.Tensor:
     for k in range(1, rel.shape[-3]):
         outs.append(outs[-1] @ rel[..., k, :, :])
     return torch.stack(outs, -3)
+
+
+# --------------------------------------------------------------------------- following keyframes
+
+
+def interpolate_corrections(
+    frame_index: Array, keyframe_index: Array, corrections: Array, after_last: Array | None = None
+) -> Array:
+    """The correction of every frame of a drive, from the corrections of its keyframes.
+
+    A pose-graph optimisation moves keyframes; the frames between two keyframes follow them
+    with a correction ``C = T_optimised · inv(T_raw)`` interpolated along the geodesic between
+    the two keyframes' (rotation by so(3), translation linearly, by frame index). Frames
+    before the first keyframe take its correction; frames after the last take ``after_last``
+    (default: the last keyframe's).
+
+    Shape: frame_index (N,), keyframe_index (K,) ascending, corrections (K, 4, 4) -> (N, 4, 4).
+    """
+    f = np.asarray(frame_index, dtype=np.float64)
+    k = np.asarray(keyframe_index, dtype=np.float64)
+    C = np.asarray(corrections, dtype=np.float64)
+    if C.ndim != 3 or C.shape[1:] != (4, 4) or C.shape[0] != k.shape[0]:
+        raise ShapeError(f"interpolate_corrections: corrections {C.shape} for {k.shape[0]} keyframes")
+    out = np.empty((len(f), 4, 4))
+    if len(k) == 0:
+        out[:] = np.eye(4) if after_last is None else np.asarray(after_last)
+        return out
+    tail = C[-1] if after_last is None else np.asarray(after_last, dtype=np.float64)
+    hi = np.searchsorted(k, f, side="right")  # keyframes at or before each frame: hi of them
+    for i, (fi, h) in enumerate(zip(f, hi, strict=True)):
+        if h == 0:
+            out[i] = C[0]
+        elif h == len(k):
+            out[i] = C[-1] if fi == k[-1] else tail
+        else:
+            a, b = h - 1, h
+            alpha = (fi - k[a]) / (k[b] - k[a])
+            Ra, Rb = C[a, :3, :3], C[b, :3, :3]
+            R = Ra @ so3_exp(alpha * so3_log(Ra.T @ Rb))
+            out[i] = make_pose(R, (1 - alpha) * C[a, :3, 3] + alpha * C[b, :3, 3])
+    return out

@@ -63,6 +63,16 @@ class Settings(BaseSettings):
         default=500, ge=1, description="Save a map's FAISS index after this many new keyframes (and at shutdown)."
     )
     migrate_on_start: bool = Field(default=True, description="Run the Alembic migrations when the service starts.")
+    # The map-building worker (loop closure, pose graph, multi-session alignment).
+    worker: bool = Field(default=True, description="Run the map-building worker inside `atdn serve`.")
+    worker_poll_s: float = Field(default=1.0, gt=0, description="How often an idle worker looks for new keyframes.")
+    worker_lease_s: float = Field(
+        default=60.0, gt=0, description="A worker's claim on a map; a dead worker's map is taken over after it."
+    )
+    worker_batch_keyframes: int = Field(default=200, ge=1, description="New keyframes one worker job takes on.")
+    pose_graph: Literal["pose3", "sim3"] = Field(
+        default="pose3", description="Pose-graph nodes: rigid Pose3, or Sim3 with a scale per keyframe."
+    )
 
     @property
     def effective_database_url(self) -> str:

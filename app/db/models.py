@@ -2,7 +2,8 @@
 
     maps ─┬─< sessions ─┬─< frames >─┐ (frames.keyframe_id, nullable)
           │             └─< keyframes ┘
-          └─< keyframes
+          ├─< keyframes ─< graph_edges (source, target: two keyframes of the map)
+          └── map_builder_state (one row per map: the worker's high-water mark and lease)
     idempotency_records   (stand-alone: the stored responses of Idempotency-Key requests)
 
 Deleting a map deletes its sessions, frames and keyframes in the database (ON DELETE CASCADE;
@@ -13,9 +14,13 @@ sequences on Postgres). Keyframe ids of one map grow in commit order (ingest loc
 see ``repositories.lock_map_for_ingest``), which is what lets a FAISS index catch up from the
 keyframes table by a high-water mark.
 
-Poses are float64 (3, 4) arrays (``T`` in KITTI's 3x4 row-major convention, see ``types``);
-``Frame.pose`` is in the session's frame, ``Keyframe.pose`` in the map's frame, and
-``DriveSession.T_map_session`` maps the first into the second.
+Poses are float64 (3, 4) arrays (``T`` in KITTI's 3x4 row-major convention, see ``types``).
+``Frame.pose`` and ``Keyframe.pose_session`` are the raw VO poses in the session's frame, and
+are never changed; ``Keyframe.pose`` is the keyframe's pose in the map's frame, which the
+map-building worker's pose-graph optimisation rewrites (bumping ``Map.revision``).
+``DriveSession.T_map_session`` is the correction of the session's newest optimised keyframe,
+``pose @ inv(pose_session)``: ingest maps a new keyframe's VO pose into the map frame with it,
+so a drive continues from where the last optimisation put it.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy.orm import Mapped, mapped_column
 
@@ -61,6 +67,9 @@ class Map(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     # The mapping-encoder weights whose embeddings this map's index holds (swapped atomically later).
     encoder_version: Mapped[str] = mapped_column(String(VERSION_LEN))
+    # Bumped by every pose-graph optimisation (keyframe poses in the map frame changed).
+    revision: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    optimised_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
 
 class DriveSession(Base):
@@ -88,8 +97,11 @@ class DriveSession(Base):
     # The camera's height above the road (m): the metric scale of geometric VO; NULL: the service default.
     mount_height_m: Mapped[float | None] = mapped_column(Double, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
-    # Alignment of this session into the map frame (multi-session alignment); identity for now.
+    # The session's VO frame into the map frame (see the module docstring). A session starts
+    # unaligned, in its own frame (identity), unless it is the first of its map; it becomes
+    # aligned when verified inter-session edges join it to the map's main component.
     T_map_session: Mapped[PoseArray] = mapped_column("t_map_session", PoseType, default=identity_pose)
+    aligned: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     next_index: Mapped[int] = mapped_column(Integer, default=0)
     # A closed session takes no more frames (an imported session: its drive ended elsewhere).
     closed: Mapped[bool] = mapped_column(Boolean, default=False)
@@ -110,6 +122,7 @@ class Keyframe(Base):
         CheckConstraint("embedding_dim > 0", name="embedding_dim_positive"),
         CheckConstraint("length(embedding) = 4 * embedding_dim", name="embedding_is_f32_of_dim"),
         CheckConstraint("length(pose) = 96", name="pose_is_3x4_f64"),
+        CheckConstraint("length(pose_session) = 96", name="pose_session_is_3x4_f64"),
         _AUTOINCREMENT,
     )
 
@@ -118,7 +131,8 @@ class Keyframe(Base):
     session_id: Mapped[int] = mapped_column(IdType, ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
     frame_index: Mapped[int] = mapped_column(Integer)
     timestamp: Mapped[float] = mapped_column(Double)
-    pose: Mapped[PoseArray] = mapped_column(PoseType)
+    pose: Mapped[PoseArray] = mapped_column(PoseType)  # map frame, optimised
+    pose_session: Mapped[PoseArray] = mapped_column(PoseType)  # raw VO, session frame
     embedding: Mapped[bytes] = mapped_column(LargeBinary)
     embedding_dim: Mapped[int] = mapped_column(Integer)
     image_jpeg: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)
@@ -174,3 +188,68 @@ class IdempotencyRecord(Base):
     status_code: Mapped[int | None] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+
+
+EDGE_ODOMETRY = "odometry"
+EDGE_LOOP = "loop"
+EDGE_INTER_SESSION = "inter_session"
+EDGE_ACCEPTED = "accepted"
+EDGE_PENDING = "pending"
+EDGE_OUTLIER = "outlier"
+
+
+class GraphEdge(Base):
+    """A relative-pose measurement between two keyframes of one map: the pose graph's factors.
+
+    ``kind``: ``odometry`` (VO between consecutive keyframes of a session), ``loop`` (a verified
+    revisit within one session) or ``inter_session`` (a verified match across sessions).
+    ``status``: ``accepted`` (in the graph), ``pending`` (verified, waiting for the temporal
+    consistency of its neighbours) or ``outlier`` (in the graph, but the robust kernel gave up
+    on it at the last optimisation). ``T`` is T_source_target; ``sigmas`` six float64 standard
+    deviations (rotation in rad, then translation in m) whose inverse squares are its
+    information; ``stats`` the verification's figures as JSON.
+    """
+
+    __tablename__ = "graph_edges"
+    __table_args__ = (
+        Index("ix_graph_edges_map_id_id", "map_id", "id"),
+        UniqueConstraint("source_id", "target_id", "kind"),
+        CheckConstraint(
+            f"kind IN ('{EDGE_ODOMETRY}', '{EDGE_LOOP}', '{EDGE_INTER_SESSION}')",
+            name="kind_known",
+        ),
+        CheckConstraint(f"status IN ('{EDGE_ACCEPTED}', '{EDGE_PENDING}', '{EDGE_OUTLIER}')", name="status_known"),
+        CheckConstraint("length(t) = 96", name="t_is_3x4_f64"),
+        CheckConstraint("length(sigmas) = 48", name="sigmas_are_6_f64"),
+        _AUTOINCREMENT,
+    )
+
+    id: Mapped[int] = mapped_column(IdType, primary_key=True)
+    map_id: Mapped[int] = mapped_column(IdType, ForeignKey("maps.id", ondelete="CASCADE"))
+    kind: Mapped[str] = mapped_column(String(16))
+    status: Mapped[str] = mapped_column(String(16), default=EDGE_ACCEPTED)
+    source_id: Mapped[int] = mapped_column(IdType, ForeignKey("keyframes.id", ondelete="CASCADE"), index=True)
+    target_id: Mapped[int] = mapped_column(IdType, ForeignKey("keyframes.id", ondelete="CASCADE"), index=True)
+    T: Mapped[PoseArray] = mapped_column("t", PoseType)
+    sigmas: Mapped[bytes] = mapped_column(LargeBinary)
+    stats: Mapped[str] = mapped_column(Text, default="{}")
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class MapBuilderState(Base):
+    """The map-building worker's progress on one map, and who holds the map's work now.
+
+    ``keyframe_hwm``: every keyframe of the map with a smaller or equal id has been through
+    place recognition (its edges are in ``graph_edges``). ``lease_owner``/``lease_until``: the
+    worker that claimed the map and until when; ``lease_token`` grows at every claim and fences
+    the claim's final write, so a worker whose lease was taken over cannot commit.
+    """
+
+    __tablename__ = "map_builder_state"
+
+    map_id: Mapped[int] = mapped_column(IdType, ForeignKey("maps.id", ondelete="CASCADE"), primary_key=True)
+    keyframe_hwm: Mapped[int] = mapped_column(IdType, default=0)
+    lease_owner: Mapped[str | None] = mapped_column(String(NAME_LEN), nullable=True)
+    lease_until: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    lease_token: Mapped[int] = mapped_column(Integer, default=0)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -35,7 +35,7 @@ from app.db import repositories as repo
 from app.db.engine import begin_write
 from app.services.container import Services
 from app.services.images import image_format
-from app.services.maps import camera_out, map_out, pose12
+from app.services.maps import camera_out, graph_fields, map_out, pose12
 from models.bundle import BUNDLE_FORMAT, BUNDLE_VERSION
 from models.data.kitti import format_kitti_poses, format_tum_trajectory
 from models.geometry import to_homogeneous
@@ -63,6 +63,7 @@ def _keyframe_rows(services: Services, map_id: int) -> tuple[dict[str, Any], lis
                 "frame_index": k.frame_index,
                 "timestamp": k.timestamp,
                 "pose": pose12(k.pose),
+                "pose_session": pose12(k.pose_session),
                 "encoder_version": k.encoder_version,
             }
             for k in rows
@@ -73,11 +74,12 @@ def _keyframe_rows(services: Services, map_id: int) -> tuple[dict[str, Any], lis
                 "vehicle_id": s.vehicle_id,
                 "camera": camera_out(s),
                 "T_map_session": pose12(s.T_map_session),
+                "aligned": bool(s.aligned),
                 "frames": s.next_index,
             }
             for s in sessions
         ]
-        return {"summary": summary, "sessions": sess}, keyframes
+        return {"summary": summary, "sessions": sess, "graph": graph_fields(db, map_id)}, keyframes
 
 
 def export_text(services: Services, *, map_id: int, fmt: str) -> tuple[str, str]:
@@ -92,7 +94,7 @@ def export_text(services: Services, *, map_id: int, fmt: str) -> tuple[str, str]
         body = format_tum_trajectory(stamps, to_homogeneous(poses)) if len(poses) else ""
         return body, f"map_{map_id}_keyframes.tum"
     if fmt == "json":
-        m = map_out(info["summary"])
+        m = map_out(info["summary"], info["graph"])
         m["created_at"] = m["created_at"].isoformat()
         return json.dumps({"map": m, "sessions": info["sessions"], "keyframes": keyframes}), f"map_{map_id}.json"
     raise InvalidInput(f"unknown export format {fmt!r}; use bundle, kitti, tum or json ({name})")
@@ -131,7 +133,7 @@ def export_bundle(services: Services, *, map_id: int) -> tuple[IO[bytes], str]:
                 name = f"images/{kid}.jpg"
                 checksums[name] = hashlib.sha256(jpeg).hexdigest()
                 z.writestr(name, jpeg, compress_type=zipfile.ZIP_STORED)
-        m = map_out(summary)
+        m = map_out(summary, info["graph"])
         manifest = {
             "format": BUNDLE_FORMAT,
             "format_version": BUNDLE_VERSION,
@@ -235,6 +237,7 @@ def import_bundle(services: Services, *, bundle: IO[bytes], name: str | None = N
                 T_map_session=np.asarray(s["T_map_session"], dtype=np.float64),
                 closed=True,
                 next_index=int(s.get("frames", 0)),
+                aligned=None if s.get("aligned") is None else bool(s["aligned"]),
             )
             session_ids[int(s["id"])] = new.id
         try:
@@ -244,6 +247,9 @@ def import_bundle(services: Services, *, bundle: IO[bytes], name: str | None = N
                     frame_index=int(kf["frame_index"]),
                     timestamp=float(kf["timestamp"]),
                     pose=np.asarray(kf["pose"], dtype=np.float64),
+                    pose_session=None
+                    if kf.get("pose_session") is None
+                    else np.asarray(kf["pose_session"], dtype=np.float64),
                     embedding=embeddings[r],
                     image_jpeg=images[int(kf["id"])],
                 )
@@ -260,4 +266,4 @@ def import_bundle(services: Services, *, bundle: IO[bytes], name: str | None = N
 
 def map_out_by_id(services: Services, map_id: int) -> dict[str, Any]:
     with services.sessions() as db:
-        return map_out(repo.get_map_summary(db, map_id=map_id))
+        return map_out(repo.get_map_summary(db, map_id=map_id), graph_fields(db, map_id))

@@ -31,6 +31,8 @@ class Services:
     # keyframes added per map since its index was last saved
     unsaved: dict[int, int] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    # set after an ingest commits keyframes: wakes the in-process map-building worker
+    worker_wake: threading.Event = field(default_factory=threading.Event)
 
     @property
     def database_kind(self) -> str:

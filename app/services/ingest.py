@@ -135,7 +135,6 @@ def _ingest(
         mount_height_m = drive.mount_height_m
         tail_png = drive.tail_image
         tail_pose = drive.tail_pose
-        T_map_session = to_homogeneous(drive.T_map_session)
         last_kf = repo.last_keyframe_of_session(db, session_id=session_id)
         map_id = drive.map_id
         next_index = drive.next_index
@@ -177,7 +176,6 @@ def _ingest(
             timestamp=f.timestamp,
             pose=out.poses[k],
             keyframe=repo.NewKeyframe(
-                pose_map=T_map_session @ out.poses[k],
                 embedding=out.embeddings[k],
                 image_jpeg=encode_jpeg(images[k]),
             )
@@ -192,12 +190,15 @@ def _ingest(
             db, session_id=session_id, frames=new_frames, tail_image=encode_png(images[-1]), tail_pose=out.poses[-1]
         )
         kf_of = {k.frame_index: k.id for k in result.keyframes}
+        # poses in the map frame as of this commit (the session's own frame while unaligned)
+        T_map_session = to_homogeneous(result.session.T_map_session)
         body = {
             "frames": [
-                {"index": f.index, "pose": pose12(out.poses[k]), "keyframe_id": kf_of.get(f.index)}
+                {"index": f.index, "pose": pose12(T_map_session @ out.poses[k]), "keyframe_id": kf_of.get(f.index)}
                 for k, f in enumerate(meta.frames)
             ],
             "keyframes_added": len(result.keyframes),
+            "aligned": bool(result.session.aligned),
         }
         if record is not None:
             # the claim was made (and committed) in another session: complete it in this one,
@@ -212,4 +213,5 @@ def _ingest(
         order = sorted(is_keyframe)
         services.index.add(map_id, kf_ids, out.embeddings[order])
         services.note_added(map_id, len(kf_ids))
+        services.worker_wake.set()
     return 200, body

@@ -16,7 +16,7 @@ from app.db.engine import begin_write
 from app.db.models import DriveSession, Keyframe
 from app.services.container import Services
 from models.data.kitti import format_kitti_poses, format_tum_trajectory
-from models.geometry import to_homogeneous
+from models.geometry import interpolate_corrections, se3_inverse, to_homogeneous
 
 
 def pose12(pose: np.ndarray) -> list[float]:
@@ -24,9 +24,53 @@ def pose12(pose: np.ndarray) -> list[float]:
     return [float(v) for v in np.asarray(pose)[:3, :4].reshape(12)]
 
 
-def map_out(summary: repo.MapSummary) -> dict[str, Any]:
+def session_components(sessions: list[tuple[int, bool]], links: list[tuple[int, int]]) -> list[list[int]]:
+    """Sessions grouped by the inter-session edges that join them, the main component first.
+
+    ``sessions`` are (id, aligned) pairs. The main component holds the aligned sessions (the
+    map frame); the others follow by their oldest session.
+    """
+    parent = {sid: sid for sid, _ in sessions}
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b in links:
+        if a in parent and b in parent:
+            ra, rb = find(a), find(b)
+            parent[max(ra, rb)] = min(ra, rb)
+    groups: dict[int, list[int]] = {}
+    for sid, _ in sorted(sessions):
+        groups.setdefault(find(sid), []).append(sid)
+    aligned = {sid for sid, ok in sessions if ok}
+    return sorted(groups.values(), key=lambda g: (not (set(g) & aligned), g[0]))
+
+
+def _components(db: Any, map_id: int) -> list[list[int]]:
+    """The map's components over the sessions that hold keyframes (an empty session is no place)."""
+    placed = repo.sessions_with_keyframes(db, map_id=map_id)
+    drives = [d for d in repo.list_sessions(db, map_id=map_id) if d.id in placed]
+    return session_components([(d.id, bool(d.aligned)) for d in drives], repo.session_links(db, map_id=map_id))
+
+
+def graph_fields(db: Any, map_id: int) -> dict[str, Any]:
+    comps = _components(db, map_id)
+    return {
+        "components": len(comps),
+        "loop_edges": repo.graph_counts(db, map_id=map_id).loop_edges,
+        "worker_lag_keyframes": repo.builder_lag(db, map_id=map_id).pending_keyframes,
+    }
+
+
+def map_out(summary: repo.MapSummary, graph: dict[str, Any]) -> dict[str, Any]:
     m = summary.map
     return {
+        **graph,
+        "revision": m.revision,
+        "optimised_at": m.optimised_at,
         "id": m.id,
         "name": m.name,
         "description": m.description,
@@ -62,6 +106,7 @@ def session_out(summary: repo.SessionSummary) -> dict[str, Any]:
         "keyframe_count": summary.keyframe_count,
         "next_index": s.next_index,
         "created_at": s.created_at,
+        "aligned": bool(s.aligned),
     }
 
 
@@ -72,6 +117,7 @@ def keyframe_out(k: Keyframe) -> dict[str, Any]:
         "frame_index": k.frame_index,
         "timestamp": k.timestamp,
         "pose": pose12(k.pose),
+        "pose_session": pose12(k.pose_session),
     }
 
 
@@ -81,13 +127,13 @@ def create_map(services: Services, *, name: str, description: str = "", encoder_
         begin_write(db)
         row = repo.create_map(db, name=name.strip(), description=description, encoder_version=version)
         db.commit()
-        return map_out(repo.get_map_summary(db, map_id=row.id))
+        return map_out(repo.get_map_summary(db, map_id=row.id), graph_fields(db, row.id))
 
 
 def list_maps(services: Services, *, offset: int = 0, limit: int = 100) -> dict[str, Any]:
     """A page of maps; ``count`` is the number of maps in all, for paging."""
     with services.sessions() as db:
-        data = [map_out(s) for s in repo.list_maps(db, offset=offset, limit=limit)]
+        data = [map_out(s, graph_fields(db, s.map.id)) for s in repo.list_maps(db, offset=offset, limit=limit)]
         return {"data": data, "count": repo.count_maps(db)}
 
 
@@ -98,7 +144,7 @@ def count_maps(services: Services) -> int:
 
 def get_map(services: Services, *, map_id: int) -> dict[str, Any]:
     with services.sessions() as db:
-        return map_out(repo.get_map_summary(db, map_id=map_id))
+        return map_out(repo.get_map_summary(db, map_id=map_id), graph_fields(db, map_id))
 
 
 def delete_map(services: Services, *, map_id: int) -> None:
@@ -125,22 +171,76 @@ def get_session(services: Services, *, session_id: int) -> dict[str, Any]:
 TrajectoryFormat = Literal["kitti", "tum", "json"]
 
 
+def map_frame_trajectory(db: Any, *, session_id: int) -> tuple[repo.Trajectory, np.ndarray, bool, int]:
+    """A session's frames with their poses in the map frame (N, 4, 4), its ``aligned``, the revision.
+
+    Frames follow their keyframes: each frame's raw VO pose is moved by its keyframes'
+    correction (optimised pose times inverse raw pose), interpolated between the two keyframes
+    around it; frames after the last keyframe take the session's ``T_map_session``.
+    """
+    traj = repo.session_trajectory(db, session_id=session_id)
+    drive = repo.get_session(db, session_id=session_id)
+    revision = int(repo.get_map(db, map_id=drive.map_id).revision)
+    if not len(traj):
+        return traj, np.zeros((0, 4, 4)), bool(drive.aligned), revision
+    kfs = repo.session_keyframe_poses(db, session_id=session_id)
+    corrections = to_homogeneous(kfs.poses) @ se3_inverse(to_homogeneous(kfs.raw)) if len(kfs.frame_index) else None
+    C = interpolate_corrections(
+        traj.index,
+        kfs.frame_index,
+        corrections if corrections is not None else np.zeros((0, 4, 4)),
+        to_homogeneous(traj.T_map_session),
+    )
+    return traj, C @ to_homogeneous(traj.pose), bool(drive.aligned), revision
+
+
 def trajectory(services: Services, *, session_id: int, fmt: TrajectoryFormat) -> str | dict[str, Any]:
-    """Every frame's session-frame pose, as KITTI text, TUM text or JSON."""
+    """Every frame's pose in the map frame (the session's own while unaligned): KITTI, TUM or JSON."""
+    if fmt not in ("kitti", "tum", "json"):
+        raise InvalidInput(f"unknown trajectory format {fmt!r}; use kitti, tum or json")
     with services.sessions() as db:
-        traj = repo.session_trajectory(db, session_id=session_id)
+        traj, poses, aligned, revision = map_frame_trajectory(db, session_id=session_id)
     if fmt == "json":
         frames = [
             {"index": int(i), "timestamp": float(t), "pose": pose12(p)}
-            for i, t, p in zip(traj.index, traj.timestamp, traj.pose, strict=True)
+            for i, t, p in zip(traj.index, traj.timestamp, poses, strict=True)
         ]
-        return {"session_id": session_id, "frames": frames}
-    poses = to_homogeneous(traj.pose) if len(traj) else np.zeros((0, 4, 4))
+        return {"session_id": session_id, "aligned": aligned, "revision": revision, "frames": frames}
     if fmt == "kitti":
         return format_kitti_poses(poses) if len(traj) else ""
-    if fmt == "tum":
-        return format_tum_trajectory(traj.timestamp, poses) if len(traj) else ""
-    raise InvalidInput(f"unknown trajectory format {fmt!r}; use kitti, tum or json")
+    return format_tum_trajectory(traj.timestamp, poses) if len(traj) else ""
+
+
+def graph(services: Services, *, map_id: int) -> dict[str, Any]:
+    """The map's pose graph: keyframes as nodes, every stored edge, and the components."""
+    with services.sessions() as db:
+        map_row = repo.get_map(db, map_id=map_id)
+        comps = _components(db, map_id)
+        kfs = repo.graph_keyframes(db, map_id=map_id)
+        edges = repo.graph_edges(db, map_id=map_id)
+        nodes = [
+            {"id": int(k), "session_id": int(s), "frame_index": int(f), "pose": pose12(p)}
+            for k, s, f, p in zip(kfs.ids, kfs.sessions, kfs.frame_index, kfs.poses, strict=True)
+        ]
+        return {
+            "map_id": map_id,
+            "revision": int(map_row.revision),
+            "components": comps,
+            "nodes": nodes,
+            "edges": [
+                {
+                    "id": e.id,
+                    "kind": e.kind,
+                    "status": e.status,
+                    "source": e.source_id,
+                    "target": e.target_id,
+                    "T": pose12(e.T),
+                    "sigmas": [float(v) for v in e.sigmas],
+                    "stats": e.stats,
+                }
+                for e in edges
+            ],
+        }
 
 
 def keyframe_page(services: Services, *, map_id: int, offset: int, limit: int) -> dict[str, Any]:

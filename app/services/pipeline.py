@@ -154,6 +154,11 @@ class Pipeline:
 
     # ------------------------------------------------------------------ inference
 
+    def inference(self) -> threading.RLock:
+        """The lock every inference runs under (``with pipeline.inference(): ...``), for callers
+        such as the map-building worker that use :attr:`vo` directly; hold it briefly."""
+        return self._lock
+
     def embed(self, images: np.ndarray, encoder_version: str) -> np.ndarray:
         """Embeddings (N, D) of RGB images (N, H, W, 3) uint8 by the given encoder."""
         encoder = self.encoders.get(encoder_version)

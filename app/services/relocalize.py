@@ -14,9 +14,10 @@ the candidates need), caught up from the database by keyframe id like the FAISS 
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -74,26 +75,42 @@ class _MapPoses:
     ids: np.ndarray  # (N,) int64 ascending
     poses: np.ndarray  # (N, 4, 4)
     sessions: np.ndarray  # (N,) int64
+    revision: int = -1
+    aligned: dict[int, bool] = field(default_factory=dict)  # session id -> aligned
 
 
 class KeyframePoseCache:
-    """Keyframe poses per map, in memory, caught up from the database by id."""
+    """Keyframe poses per map, in memory, caught up from the database by id.
+
+    A pose-graph optimisation rewrites poses below the high-water mark, so the cache also
+    keeps the map's ``revision`` and reloads the map whole when the database's has moved on
+    (the worker may be another process: the revision is the signal, not a call).
+    """
 
     def __init__(self) -> None:
         self._maps: dict[int, _MapPoses] = {}
         self._lock = threading.Lock()
 
-    def get(self, services: Services, map_id: int) -> _MapPoses:
+    def get(self, services: Services, map_id: int, revision: int) -> _MapPoses:
+        empty = _MapPoses(np.zeros(0, np.int64), np.zeros((0, 4, 4)), np.zeros(0, np.int64))
         with self._lock:
-            cur = self._maps.get(map_id) or _MapPoses(np.zeros(0, np.int64), np.zeros((0, 4, 4)), np.zeros(0, np.int64))
+            cur = self._maps.get(map_id)
+            if cur is None or cur.revision != revision:
+                cur = dataclasses.replace(empty, revision=revision)
             after = int(cur.ids[-1]) if len(cur.ids) else -1
             with services.sessions() as db:
                 rows = repo.keyframe_poses_after(db, map_id=map_id, after_id=after)
-            if len(rows.ids):
+                if len(rows.ids) or not cur.aligned:
+                    aligned = {s.id: bool(s.aligned) for s in repo.list_sessions(db, map_id=map_id)}
+                else:
+                    aligned = cur.aligned
+            if len(rows.ids) or aligned is not cur.aligned:
                 cur = _MapPoses(
                     np.concatenate([cur.ids, rows.ids]),
                     np.concatenate([cur.poses, to_homogeneous(rows.poses)]),
                     np.concatenate([cur.sessions, rows.session_ids]),
+                    revision,
+                    aligned,
                 )
             self._maps[map_id] = cur
             return cur
@@ -178,7 +195,8 @@ def relocalize(
     with services.sessions() as db:
         map_row = repo.get_map(db, map_id=map_id)
         version = map_row.encoder_version
-    kf = pose_cache.get(services, map_id)
+        revision = int(map_row.revision)
+    kf = pose_cache.get(services, map_id, revision)
     if len(kf.ids) == 0:
         raise NotFound(f"map {map_id} has no keyframes to relocalize against")
     net_size = pipeline.image_size
@@ -230,9 +248,15 @@ def relocalize(
         "vo": vo_seconds[0] * 1000,
         "total": (time.perf_counter() - t_start) * 1000,
     }
+    matched_session = None
+    if result.keyframe_id is not None:
+        matched_session = int(kf.sessions[int(np.searchsorted(kf.ids, result.keyframe_id))])
     return {
         "pose": pose12(pose),
         "keyframe_id": result.keyframe_id,
+        "session_id": matched_session,
+        # the pose is in the map frame only if the matched keyframe's session is aligned
+        "aligned": bool(kf.aligned.get(matched_session, False)) if matched_session is not None else False,
         "distance": result.distance,
         "confidence": result.confidence,
         "is_outlier": result.is_outlier,

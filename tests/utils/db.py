@@ -116,7 +116,6 @@ def make_frames(*, start: int, count: int, dim: int = 16, keyframe_every: int = 
         keyframe = None
         if (index - start) % keyframe_every == 0:
             keyframe = NewKeyframe(
-                pose_map=random_pose(rng),
                 embedding=rng.normal(size=dim).astype(np.float32),
                 image_jpeg=b"\xff\xd8jpeg-" + str(index).encode() + b"\xff\xd9",
             )

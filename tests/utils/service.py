@@ -49,6 +49,9 @@ def service_settings(data_dir: Path, database_url: str, **overrides: object) -> 
     values: dict[str, object] = {
         "vo_weights": weights_dir() / "vo.pt",
         "mapper_weights": weights_dir() / "mapper.pt",
+        # tests run the map-building worker explicitly (MapBuilder.run_until_idle), so that what
+        # they assert does not race a background thread; the shared-map tests also run it live
+        "worker": False,
         **overrides,
     }
     return Settings.explicit(data_dir=data_dir, database_url=database_url, **values)

@@ -5,13 +5,13 @@ from __future__ import annotations
 import json
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, File, Form, Query, Response, UploadFile, status
+from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile, status
 from fastapi.responses import JSONResponse
 
 from app.api.deps import Access, HeadsDep, PoseCacheDep, ServicesDep
 from app.core.errors import InvalidInput
-from app.schemas import Camera, KeyframeList, MapCreate, MapList, MapOut, RelocResponse
-from app.services import maps, relocalize
+from app.schemas import Camera, GraphOut, KeyframeList, MapCreate, MapList, MapOut, MergeRequest, RelocResponse
+from app.services import maps, merge, relocalize
 from models.data.kitti import Intrinsics
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"], dependencies=[Access])
@@ -42,6 +42,18 @@ def delete_map(map_id: int, services: ServicesDep, pose_cache: PoseCacheDep, hea
     pose_cache.drop(map_id)
     heads.drop(map_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.get("/{map_id}/graph", response_model=GraphOut)
+def get_graph(map_id: int, services: ServicesDep) -> dict[str, Any]:
+    """The pose graph: keyframes (map-frame poses), edges (odometry, loop, inter-session) and components."""
+    return maps.graph(services, map_id=map_id)
+
+
+@router.post("/{map_id}/merge", response_model=MapOut)
+def merge_map(map_id: int, body: MergeRequest, services: ServicesDep, request: Request) -> dict[str, Any]:
+    """Merge another map into this one. 409 when no verified overlap is found (nothing changes)."""
+    return merge.merge_maps(services, target_id=map_id, source_id=body.source_map_id, builder=request.app.state.builder)
 
 
 @router.get("/{map_id}/keyframes", response_model=KeyframeList)

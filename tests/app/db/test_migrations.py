@@ -12,7 +12,7 @@ from app.db import migrate
 from app.db.base import Base
 from app.db.engine import make_engine
 
-TABLES = {"maps", "sessions", "frames", "keyframes", "idempotency_records"}
+TABLES = {"maps", "sessions", "frames", "keyframes", "idempotency_records", "graph_edges", "map_builder_state"}
 
 
 def _diffs(url: str, metadata: sa.MetaData) -> list[object]:

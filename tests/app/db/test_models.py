@@ -40,6 +40,7 @@ def test_pose_and_embedding_round_trip_bit_exactly(session_factory: sessionmaker
             frame_index=0,
             timestamp=timestamp,
             pose=pose,
+            pose_session=pose,
             embedding=pack_embedding(embedding),
             embedding_dim=64,
             image_jpeg=b"\x00\xffjpeg",
@@ -147,13 +148,14 @@ def test_check_constraints_reject_malformed_blobs(session_factory: sessionmaker[
         "frame_index": 0,
         "timestamp": 0.0,
         "pose": pack_pose(np.eye(3, 4)),
+        "pose_session": pack_pose(np.eye(3, 4)),
         "embedding": pack_embedding(np.ones(8)),
         "embedding_dim": 8,
         "image_jpeg": b"j",
         "encoder_version": "v1",
         "created_at": datetime.now(UTC),
     }
-    for bad in ({"embedding_dim": 9}, {"pose": b"\x00" * 95}):
+    for bad in ({"embedding_dim": 9}, {"pose": b"\x00" * 95}, {"pose_session": b"\x00" * 97}):
         with session_factory() as db, pytest.raises(IntegrityError, match="ck_keyframes"):
             _raw_insert(db, "keyframes", **{**good, **bad})
     with session_factory() as db:

@@ -150,7 +150,7 @@ def test_append_frames_stores_frames_keyframes_and_tail(
         np.testing.assert_array_equal(traj.pose, np.stack([np.asarray(f.pose) for f in frames]))
         np.testing.assert_allclose(traj.timestamp, [0.0, 0.1, 0.2, 0.3, 0.4])
         stored = repo.keyframes_by_ids(db, map_id=map_id, ids=kf_ids)
-        np.testing.assert_array_equal(stored[1].pose, np.asarray(frames[2].keyframe.pose_map))  # type: ignore[union-attr]
+        np.testing.assert_array_equal(stored[1].pose, np.asarray(frames[2].pose))
         assert stored[2].image_jpeg == frames[4].keyframe.image_jpeg  # type: ignore[union-attr]
 
 
@@ -184,7 +184,7 @@ def test_a_failed_batch_stores_nothing(session_factory: sessionmaker[Session], d
     map_id, sid = drive
     ingest(session_factory, session_id=sid, count=2, dim=8)
     frames = make_frames(start=2, count=3, dim=8)
-    bad = NewKeyframe(pose_map=np.eye(3, 4), embedding=np.zeros(9, dtype=np.float32), image_jpeg=b"j")
+    bad = NewKeyframe(embedding=np.zeros(9, dtype=np.float32), image_jpeg=b"j")
     frames[2] = NewFrame(index=4, timestamp=0.4, pose=np.eye(3, 4), keyframe=bad)  # wrong dim, last in batch
     with session_factory() as db:
         begin_write(db)

@@ -1,0 +1,452 @@
+"""The shared map on the held-out KITTI-00 route: loop closure, two vehicles, their cost.
+
+    python -m bench.shared_map [--shared ../shared] [--database-url URL]
+
+Everything runs the service's own code in-process (``build_services``, ``ingest_frames``,
+``MapBuilder``, ``relocalize``) on a fresh SQLite file (or ``--database-url``), with the
+bundled weights, on the route rendered with a world seed nothing was trained on. All ATE
+figures are keyframe ATE after one rigid SE(3) alignment of the whole map to the rendered
+truth, with no scale; relocalization errors are against the truth, under that same alignment.
+
+1. **One drive of the whole route** (4541 frames, 3.7 km): ATE before and after the worker;
+   loop detection precision and recall against the truth (a revisit is a keyframe within 5 m
+   of one more than 100 frames earlier, facing the same way; an accepted edge is true when
+   its relative pose is within 1 m and 3 degrees of the truth); relocalization of frames of a
+   second drive (other exposure and noise) before and after the optimisation.
+2. **Two vehicles**: A drives frames 0-899, B frames 600-1499 of another pass, each in its own
+   frame; the in-process worker runs during the uploads, as in ``atdn serve``. Map ATE over
+   both, seconds from B's last upload to ``aligned: true``, relocalization of a third pass.
+3. **Cost**: worker seconds per keyframe; ingest frames/s with the worker thread on and off
+   in the same run (in-process, batch 32).
+4. **The pose graph's design choices** on the one-drive graph: Pose3 against Sim3, the robust
+   kernels, batch LM against incremental iSAM2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench._common import REPO, command_line, machine, set_threads, write_json
+
+FRAME_BATCH = 32
+
+
+def _rigid(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(R, t, rmse) of the rigid alignment of positions ``est`` onto ``gt`` (N, 3)."""
+    from models.geometry import umeyama_alignment
+
+    R, t, _ = umeyama_alignment(est, gt, with_scale=False)
+    rmse = float(np.sqrt(np.mean(np.sum((est @ R.T + t - gt) ** 2, axis=1))))
+    return R, t, rmse
+
+
+class Harness:
+    """One service (database, index, pipeline) and the drives, for the experiments below."""
+
+    def __init__(self, work: Path, database_url: str | None, weights: Path) -> None:
+        from app.core.config import Settings
+        from app.services.container import build_services
+
+        self.work = work
+        settings = Settings.explicit(
+            data_dir=work / "data",
+            database_url=database_url,
+            vo_weights=weights / "vo.pt",
+            mapper_weights=weights / "mapper.pt",
+            worker=False,
+        )
+        self.services = build_services(settings)
+
+    def map(self, name: str) -> int:
+        from app.services import maps
+
+        return int(maps.create_map(self.services, name=name)["id"])
+
+    def upload(self, map_id: int, seq: Any, start: int, stop: int, vehicle: str) -> tuple[int, float]:
+        """A session of frames start..stop-1 of ``seq`` (indices from 0); returns (id, seconds)."""
+        from app.services import maps
+        from app.services.ingest import Upload, ingest_frames
+
+        k = seq.intrinsics
+        camera = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height}
+        sid = int(maps.create_session(self.services, map_id=map_id, vehicle_id=vehicle, camera=camera)["id"])
+        t0 = time.perf_counter()
+        for i in range(start, stop, FRAME_BATCH):
+            j = min(stop, i + FRAME_BATCH)
+            uploads = [Upload(p.name, p.read_bytes()) for p in seq.image_paths[i:j]]
+            meta = {"frames": [{"index": n - start, "timestamp": float(seq.times[n])} for n in range(i, j)]}
+            ingest_frames(self.services, session_id=sid, uploads=uploads, meta=json.dumps(meta))
+        return sid, time.perf_counter() - t0
+
+    def keyframes(self, map_id: int) -> Any:
+        from app.db import repositories as repo
+
+        with self.services.sessions() as db:
+            return repo.graph_keyframes(db, map_id=map_id)
+
+    def edges(self, map_id: int) -> list[Any]:
+        from app.db import repositories as repo
+
+        with self.services.sessions() as db:
+            return repo.graph_edges(db, map_id=map_id)
+
+    def relocalize(self, map_id: int, seq: Any, frames: range, R: np.ndarray, t: np.ndarray) -> dict[str, Any]:
+        """Relocalize frames of ``seq``; errors against the truth under the map's alignment (R, t)."""
+        from app.services.relocalize import KeyframePoseCache, RelocHeads, relocalize
+
+        cache, heads = KeyframePoseCache(), RelocHeads(self.work / "heads")
+        gt = seq.require_poses()
+        errors, ms = [], []
+        for i in frames:
+            t0 = time.perf_counter()
+            body, _ = relocalize(
+                self.services,
+                map_id=map_id,
+                image=seq.image_paths[i].read_bytes(),
+                pose_cache=cache,
+                heads=heads,
+            )
+            ms.append((time.perf_counter() - t0) * 1000)
+            pos = np.reshape(body["pose"], (3, 4))[:, 3] @ R.T + t
+            errors.append(float(np.linalg.norm(pos - gt[i][:3, 3])))
+        e = np.asarray(errors)
+        return {
+            "queries": len(e),
+            "median_m": round(float(np.median(e)), 3),
+            "p90_m": round(float(np.percentile(e, 90)), 3),
+            "recall_5m": round(float(np.mean(e <= 5.0)), 4),
+            "recall_1m": round(float(np.mean(e <= 1.0)), 4),
+            "ms_p50": round(float(np.median(ms)), 1),
+        }
+
+
+def _truth_of(kfs: Any, truth: dict[int, tuple[np.ndarray, int]]) -> np.ndarray:
+    return np.array(
+        [truth[int(s)][0][truth[int(s)][1] + int(f)][:3, 3] for s, f in zip(kfs.sessions, kfs.frame_index, strict=True)]
+    )
+
+
+def loop_quality(kfs: Any, edges: list[Any], gt: np.ndarray) -> dict[str, Any]:
+    """Precision of accepted loop edges and recall of revisits, against the truth."""
+    from models.geometry import rotation_angle, se3_inverse, to_homogeneous
+
+    frame = {int(k): int(f) for k, f in zip(kfs.ids, kfs.frame_index, strict=True)}
+    poses = gt[kfs.frame_index]
+    revisits = set()
+    for r in range(len(kfs.ids)):
+        earlier = kfs.frame_index < kfs.frame_index[r] - 100
+        if not earlier.any():
+            continue
+        d = np.linalg.norm(poses[earlier][:, :3, 3] - poses[r][:3, 3], axis=1)
+        j = int(np.argmin(d))
+        if d[j] < 5.0 and poses[earlier][j][:3, 2] @ poses[r][:3, 2] > 0.9:
+            revisits.add(int(kfs.ids[r]))
+    loops = [e for e in edges if e.kind != "odometry" and e.status != "pending"]
+    true_edges, errors = 0, []
+    detected = set()
+    for e in loops:
+        a, b = frame[e.source_id], frame[e.target_id]
+        truth = se3_inverse(gt[a]) @ gt[b]
+        T = to_homogeneous(e.T)
+        dt = float(np.linalg.norm(T[:3, 3] - truth[:3, 3]))
+        dr = float(np.degrees(rotation_angle(T[:3, :3].T @ truth[:3, :3])))
+        errors.append(dt)
+        if dt <= 1.0 and dr <= 3.0:
+            true_edges += 1
+            detected.add(e.target_id)
+    return {
+        "revisit_keyframes": len(revisits),
+        "loop_edges": len(loops),
+        "outlier_flagged": sum(e.status == "outlier" for e in loops),
+        "precision": round(true_edges / len(loops), 4) if loops else None,
+        "recall": round(len(detected & revisits) / len(revisits), 4) if revisits else None,
+        "edge_error_median_m": round(float(np.median(errors)), 3) if errors else None,
+        "edge_error_max_m": round(float(np.max(errors)), 3) if errors else None,
+    }
+
+
+def one_drive(h: Harness, base: Any, revisit: Any, query_stride: int) -> tuple[dict[str, Any], int]:
+    from app.services.mapbuilder import MapBuilder
+
+    map_id = h.map("one-drive")
+    sid, seconds = h.upload(map_id, base, 0, len(base.image_paths), "A")
+    gt = base.require_poses()
+    kfs = h.keyframes(map_id)
+    G = _truth_of(kfs, {sid: (gt, 0)})
+    R0, t0, ate_before = _rigid(kfs.poses[:, :3, 3], G)
+    queries = range(5, len(revisit.image_paths), query_stride)
+    reloc_before = h.relocalize(map_id, revisit, queries, R0, t0)
+    builder = MapBuilder(h.services)
+    w0 = time.perf_counter()
+    reports = builder.run_until_idle()
+    worker_s = time.perf_counter() - w0
+    kfs = h.keyframes(map_id)
+    R1, t1, ate_after = _rigid(kfs.poses[:, :3, 3], G)
+    reloc_after = h.relocalize(map_id, revisit, queries, R1, t1)
+    out = {
+        "frames": len(base.image_paths),
+        "keyframes": len(kfs.ids),
+        "ingest_frames_per_s": round(len(base.image_paths) / seconds, 1),
+        "ate_before_m": round(ate_before, 2),
+        "ate_after_m": round(ate_after, 2),
+        "loops": loop_quality(kfs, h.edges(map_id), gt),
+        "worker_seconds": round(worker_s, 1),
+        "worker_ms_per_keyframe": round(1000 * worker_s / len(kfs.ids), 1),
+        "worker_jobs": len(reports),
+        "optimisations": sum(r.optimised for r in reports),
+        "optimise_seconds": round(sum(r.seconds.get("optimise", 0.0) for r in reports), 2),
+        "verify_seconds": round(sum(r.seconds.get("verify", 0.0) for r in reports), 2),
+        "reloc_second_drive_before": reloc_before,
+        "reloc_second_drive_after": reloc_after,
+    }
+    return out, map_id
+
+
+def two_vehicles(h: Harness, base: Any, second: Any, third: Any, query_stride: int) -> dict[str, Any]:
+    from app.db import repositories as repo
+    from app.services.mapbuilder import MapBuilder
+
+    map_id = h.map("two-vehicles")
+    builder = MapBuilder(h.services)
+    builder.start()  # as `atdn serve` runs it: during the uploads
+    try:
+        a, _ = h.upload(map_id, base, 0, 900, "A")
+        b, _ = h.upload(map_id, second, 600, 1500, "B")
+        t_last = time.perf_counter()
+        aligned_after = None
+        while time.perf_counter() - t_last < 600:
+            with h.services.sessions() as db:
+                if repo.get_session(db, session_id=b).aligned:
+                    aligned_after = time.perf_counter() - t_last
+                    break
+            time.sleep(0.1)
+        while True:  # let the worker finish the map before judging it
+            with h.services.sessions() as db:
+                lag = repo.builder_lag(db, map_id=map_id)
+            if lag.pending_keyframes == 0 and lag.lease_owner is None:
+                break
+            time.sleep(0.2)
+    finally:
+        builder.stop()
+    kfs = h.keyframes(map_id)
+    truth = {a: (base.require_poses(), 0), b: (second.require_poses(), 600)}
+    G = _truth_of(kfs, truth)
+    _, _, ate_raw = _rigid(kfs.raw[:, :3, 3], G)
+    R, t, ate = _rigid(kfs.poses[:, :3, 3], G)
+    per_session = {}
+    for sid, name in ((a, "A"), (b, "B")):
+        m = kfs.sessions == sid
+        per_session[name] = round(_rigid(kfs.poses[m, :3, 3], G[m])[2], 2)
+    reloc = h.relocalize(map_id, third, range(3, 1500, query_stride), R, t)
+    return {
+        "keyframes": len(kfs.ids),
+        "ate_before_m": round(ate_raw, 2),
+        "ate_after_m": round(ate, 2),
+        "ate_each_alone_m": per_session,
+        "seconds_from_last_upload_to_aligned": None if aligned_after is None else round(aligned_after, 2),
+        "reloc_third_drive": reloc,
+    }
+
+
+def ingest_cost(h: Harness, base: Any) -> dict[str, Any]:
+    """Ingest frames/s of the same 480 frames with the worker thread off, on, off, on."""
+    from app.services.mapbuilder import MapBuilder
+
+    out: dict[str, list[float]] = {"off": [], "on": []}
+    for k, mode in enumerate(("off", "on", "off", "on")):
+        map_id = h.map(f"cost-{k}")
+        builder = MapBuilder(h.services) if mode == "on" else None
+        if builder:
+            builder.start()
+        try:
+            # the first 480 frames hold no revisit of themselves: the worker verifies and stores
+            # edges but, as on any street driven once, has nothing to optimise
+            _, seconds = h.upload(map_id, base, 0, 480, "A")
+        finally:
+            if builder:
+                builder.stop()
+        out[mode].append(round(480 / seconds, 1))
+    off, on = float(np.median(out["off"])), float(np.median(out["on"]))
+    return {"frames_per_s": out, "median_off": off, "median_on": on, "slowdown": round(1 - on / off, 3)}
+
+
+def graph_choices(h: Harness, map_id: int, gt: np.ndarray) -> dict[str, Any]:
+    """The one-drive graph solved every way: Pose3/Sim3, kernels, LM/iSAM2 (ATE after each)."""
+    from app.services.mapbuilder import odometry_edge
+    from models.geometry import to_homogeneous
+    from models.posegraph import GraphEdge, IncrementalPoseGraph, PoseGraphConfig, optimise_pose_graph
+
+    kfs = h.keyframes(map_id)
+    raw = to_homogeneous(kfs.raw)
+    G = gt[kfs.frame_index][:, :3, 3]
+    order = np.argsort(kfs.frame_index)
+    odometry = [odometry_edge(int(kfs.ids[a]), int(kfs.ids[b]), raw[a], raw[b]) for a, b in itertools.pairwise(order)]
+    loops = [
+        GraphEdge(e.kind, e.source_id, e.target_id, to_homogeneous(e.T), e.sigmas)
+        for e in h.edges(map_id)
+        if e.kind != "odometry" and e.status != "pending"
+    ]
+    initial = {int(k): raw[r] for r, k in enumerate(kfs.ids)}
+    anchor = [int(kfs.ids[order[0]])]
+    out: dict[str, Any] = {"raw_ate_m": round(_rigid(raw[:, :3, 3], G)[2], 2), "batch": {}}
+    for name, conf in (
+        ("pose3_gnc", PoseGraphConfig(robust_kernel="gnc")),
+        ("pose3_cauchy", PoseGraphConfig(robust_kernel="cauchy")),
+        ("pose3_huber", PoseGraphConfig(robust_kernel="huber")),
+        ("pose3_none", PoseGraphConfig(robust_kernel="none")),
+        ("sim3_cauchy", PoseGraphConfig(robust_kernel="cauchy", similarity=True)),
+        ("sim3_none", PoseGraphConfig(robust_kernel="none", similarity=True)),
+    ):
+        res = optimise_pose_graph(initial, odometry + loops, anchor, conf)
+        P = np.array([res.poses[int(k)][:3, 3] for k in kfs.ids])
+        out["batch"][name] = {
+            "ate_m": round(_rigid(P, G)[2], 2),
+            "seconds": round(res.seconds, 3),
+            "outliers": len(res.outlier_edges),
+        }
+    # iSAM2: keyframes arrive in id order, 32 at a time, each loop with its newer keyframe
+    isam = IncrementalPoseGraph(PoseGraphConfig(robust_kernel="huber"))
+    row = {int(k): r for r, k in enumerate(kfs.ids)}
+    seen: set[int] = set()
+    pending = sorted(odometry + loops, key=lambda e: max(e.source, e.target))
+    updates, t_updates = 0, 0.0
+    p = 0
+    for start in range(0, len(kfs.ids), 32):
+        ids = [int(k) for k in kfs.ids[start : start + 32]]
+        new = {k: raw[row[k]] for k in ids}
+        seen.update(ids)
+        batch = []
+        while p < len(pending) and max(pending[p].source, pending[p].target) in seen:
+            batch.append(pending[p])
+            p += 1
+        t0 = time.perf_counter()
+        isam.add(new, batch, anchor if start == 0 else ())
+        t_updates += time.perf_counter() - t0
+        updates += 1
+    est = isam.estimate()
+    P = np.array([est[int(k)][:3, 3] for k in kfs.ids])
+    out["isam2_huber"] = {
+        "ate_m": round(_rigid(P, G)[2], 2),
+        "updates": updates,
+        "ms_per_update": round(1000 * t_updates / updates, 1),
+    }
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--shared", type=Path, default=REPO.parent / "shared")
+    parser.add_argument("--work", type=Path, default=REPO / "runs" / "weights" / "heldout")
+    parser.add_argument("--weights", type=Path, default=REPO / "models" / "weights")
+    parser.add_argument("--database-url", default=None, help="default: a fresh SQLite file")
+    parser.add_argument("--query-stride", type=int, default=10, help="relocalize every N-th frame of a pass")
+    parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "shared_map.json")
+    parser.add_argument("--plot", type=Path, default=REPO / "runs" / "bench" / "shared_map.png")
+    args = parser.parse_args(argv)
+    set_threads(2)
+    import logging
+
+    logging.getLogger("app.index.manager").setLevel(logging.ERROR)
+
+    from models.data.kitti import KittiSequence
+    from models.train.default_weights import render_heldout
+
+    names = [render_heldout(args.shared, args.work, photo_seed=p) for p in (None, 7, 8)]
+    base, second, third = (KittiSequence.open(args.work, n) for n in names)
+    tmp = Path(tempfile.mkdtemp(prefix="atdn-bench-shared-"))
+    try:
+        h = Harness(tmp, args.database_url, args.weights)
+        print("1. one drive of the whole route", flush=True)
+        drive, drive_map = one_drive(h, base, second, args.query_stride)
+        print(json.dumps(drive, indent=1), flush=True)
+        print("4. pose-graph choices on that graph", flush=True)
+        choices = graph_choices(h, drive_map, base.require_poses())
+        print(json.dumps(choices, indent=1), flush=True)
+        print("2. two vehicles", flush=True)
+        pair = two_vehicles(h, base, second, third, args.query_stride // 2 or 1)
+        print(json.dumps(pair, indent=1), flush=True)
+        print("3. ingest with the worker on and off", flush=True)
+        cost = ingest_cost(h, base)
+        print(json.dumps(cost, indent=1), flush=True)
+        plot_maps(h, args.plot, drive_map, base)
+        h.services.close()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    write_json(
+        args.json,
+        {
+            "command": command_line("bench.shared_map", argv),
+            "machine": machine(),
+            "database": "sqlite" if args.database_url is None else args.database_url.split("://")[0],
+            "one_drive": drive,
+            "two_vehicles": pair,
+            "ingest_cost": cost,
+            "graph_choices": choices,
+        },
+    )
+    print(f"wrote {args.json} and {args.plot}")
+
+
+def plot_maps(h: Harness, path: Path, drive_map: int, base: Any) -> None:
+    """Bird's-eye view: the one-drive map before and after, and the two-vehicle map, beside the truth."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from app.db import repositories as repo
+
+    fig, axes = plt.subplots(1, 2, figsize=(14, 6.5))
+    gt = base.require_poses()
+    kfs = h.keyframes(drive_map)
+    G = gt[kfs.frame_index][:, :3, 3]
+    ax = axes[0]
+    ax.plot(G[:, 0], G[:, 2], color="0.6", lw=3, label="truth")
+    for label, P, colour in (
+        ("VO alone", kfs.raw[:, :3, 3], "tab:red"),
+        ("optimised", kfs.poses[:, :3, 3], "tab:blue"),
+    ):
+        R, t, rmse = _rigid(P, G)
+        Q = P @ R.T + t
+        ax.plot(Q[:, 0], Q[:, 2], color=colour, lw=1, label=f"{label} (ATE {rmse:.1f} m)")
+    ax.set_title("one drive of the held-out KITTI-00 route")
+    with h.services.sessions() as db:
+        maps = {m.map.name: m.map.id for m in repo.list_maps(db)}
+    ax = axes[1]
+    pair = maps.get("two-vehicles")
+    if pair is not None:
+        kfs = h.keyframes(pair)
+        sessions = sorted(set(kfs.sessions.tolist()))
+        starts = {sessions[0]: 0, sessions[1]: 600}
+        G = np.array([gt[starts[int(s)] + int(f)][:3, 3] for s, f in zip(kfs.sessions, kfs.frame_index, strict=True)])
+        ax.plot(G[:, 0], G[:, 2], color="0.6", lw=3, label="truth")
+        R, t, _ = _rigid(kfs.poses[:, :3, 3], G)
+        for s, colour, name in zip(sessions, ("tab:blue", "tab:orange"), ("A", "B"), strict=True):
+            m = kfs.sessions == s
+            raw = kfs.raw[m, :3, 3] @ R.T + t
+            opt = kfs.poses[m, :3, 3] @ R.T + t
+            ax.plot(raw[:, 0], raw[:, 2], color=colour, lw=0.8, ls="--", label=f"{name}, own frame (before)")
+            ax.plot(opt[:, 0], opt[:, 2], color=colour, lw=1.2, label=f"{name}, aligned (after)")
+        ax.set_title("two vehicles, B starting where A is midway")
+    for ax in axes:
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("z (m)")
+        ax.set_aspect("equal")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

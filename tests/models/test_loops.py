@@ -1,0 +1,154 @@
+"""Loop closure's three stages on real renders: candidates, geometric verification, consistency."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from models.data.kitti import KittiSequence
+from models.data.synth.generate import generate_sequence
+from models.geometry import make_pose, rotation_angle, se3_inverse, so3_exp
+from models.loops import (
+    KeyframeTable,
+    LoopConfig,
+    LoopHypothesis,
+    consistent_groups,
+    place_candidates,
+    verify_relative_pose,
+)
+from models.vo import VisualOdometry
+from tests.utils.service import weights_dir
+
+
+@pytest.fixture(scope="module")
+def two_passes(tmp_path_factory: pytest.TempPathFactory) -> tuple[KittiSequence, KittiSequence]:
+    """A procedural street driven twice through one world, with other exposure and noise."""
+    root = tmp_path_factory.mktemp("passes")
+    for seq, photo in (("00", None), ("01", 5)):
+        generate_sequence(
+            root, seq, frames=80, width=416, height=128, seed=12, photometric=True, photo_seed=photo, progress=False
+        )
+    return KittiSequence.open(root, "00"), KittiSequence.open(root, "01")
+
+
+@pytest.fixture(scope="module")
+def flow():  # type: ignore[no-untyped-def]
+    return VisualOdometry.from_checkpoint(weights_dir() / "vo.pt", mode="geometric").flow
+
+
+def _rgb(seq: KittiSequence, i: int) -> np.ndarray:
+    import cv2
+
+    return np.ascontiguousarray(cv2.imread(str(seq.image_paths[i]))[:, :, ::-1])
+
+
+def test_verification_recovers_the_metric_pose_of_a_revisit(two_passes, flow) -> None:  # type: ignore[no-untyped-def]
+    first, second = two_passes
+    gt1, gt2 = first.require_poses(), second.require_poses()
+    errors = []
+    for i, j in ((20, 21), (40, 42), (55, 54), (30, 30)):
+        v = verify_relative_pose(flow, _rgb(first, i), _rgb(second, j), first.intrinsics, 1.65, LoopConfig())
+        assert v.accepted, (i, j, v.reason, v.stats)
+        truth = se3_inverse(gt1[i]) @ gt2[j]
+        baseline = float(np.linalg.norm(truth[:3, 3]))
+        errors.append(float(np.linalg.norm(v.T_a_b[:3, 3] - truth[:3, 3])) / (0.1 + 0.1 * baseline))
+        assert np.degrees(rotation_angle(v.T_a_b[:3, :3].T @ truth[:3, :3])) < 0.5
+    # metric: the road plane gives the scale, within 10 cm + 10 % of the baseline
+    assert max(errors) < 1.0, errors
+
+
+def test_verification_rejects_look_alike_places(two_passes, flow) -> None:  # type: ignore[no-untyped-def]
+    first, second = two_passes
+    gt = first.require_poses()
+    for i, j in ((5, 45), (10, 70), (25, 60)):
+        assert np.linalg.norm(gt[i][:3, 3] - gt[j][:3, 3]) > 25  # different places of one procedural street
+        v = verify_relative_pose(flow, _rgb(first, i), _rgb(second, j), first.intrinsics, 1.65, LoopConfig())
+        assert not v.accepted, (i, j, v.stats)
+        assert v.reason != "ok" and v.T_a_b is None
+
+
+def _table(n: int, sessions: np.ndarray) -> KeyframeTable:
+    positions = np.stack([np.zeros(n), np.zeros(n), np.arange(n) * 1.5], 1)
+    return KeyframeTable(
+        ids=np.arange(1, n + 1),
+        sessions=sessions,
+        frame_index=np.arange(n) * 2,
+        component=sessions,
+        positions=positions,
+    )
+
+
+def test_candidates_skip_the_temporal_neighbourhood_and_unremarkable_matches() -> None:
+    n = 120
+    table = _table(n, np.ones(n, dtype=np.int64))
+    rng = np.random.default_rng(0)
+    dist = 1.0 + 0.05 * rng.standard_normal(n)
+    dist[100:110] = 0.1  # the query's own recent keyframes: always close, never a loop
+    conf = LoopConfig()
+    assert (
+        place_candidates(query_id=111, query_session=1, query_frame=220, table=table, distances=dist, conf=conf) == []
+    )
+    dist[10] = 0.3  # a place 200 frames back that stands out from the rest of the map
+    got = place_candidates(query_id=111, query_session=1, query_frame=220, table=table, distances=dist, conf=conf)
+    assert [c.keyframe_id for c in got] == [11]
+    dist[10] = 0.95  # as close as everything else: not evidence of a revisit
+    assert (
+        place_candidates(query_id=111, query_session=1, query_frame=220, table=table, distances=dist, conf=conf) == []
+    )
+    # another session's keyframe is a candidate however recent, and newer ids never are
+    other = _table(n, np.r_[np.ones(100, dtype=np.int64), np.full(20, 2)])
+    dist = 1.0 + 0.05 * rng.standard_normal(n)
+    dist[105] = 0.2
+    got = place_candidates(query_id=100, query_session=1, query_frame=198, table=other, distances=dist, conf=conf)
+    assert got == []  # id 106 is newer than the query
+    got = place_candidates(query_id=119, query_session=1, query_frame=198, table=other, distances=dist, conf=conf)
+    assert [c.keyframe_id for c in got] == [106]
+
+
+def _hypothesis(q: int, ordinal: int, offset: np.ndarray, yaw: float = 0.0) -> LoopHypothesis:
+    """Query keyframe ``q`` driving along z, matched to a pass whose frame is shifted by ``offset``."""
+    raw = make_pose(np.eye(3), np.array([0.0, 0.0, 1.5 * ordinal]))
+    shift = make_pose(so3_exp(np.array([0.0, yaw, 0.0])), offset)
+    return LoopHypothesis(
+        query_id=q,
+        query_session=2,
+        query_ordinal=ordinal,
+        match_id=1000 + q,
+        match_session=1,
+        T_match_query=np.eye(4),
+        predicted=shift @ raw,
+        query_raw=raw,
+    )
+
+
+def test_consistency_needs_several_agreeing_keyframes() -> None:
+    conf = LoopConfig()
+    offset = np.array([3.0, 0.0, 40.0])
+    agreeing = [_hypothesis(q, q, offset + 0.05 * q) for q in range(3)]
+    assert consistent_groups(agreeing, conf) == [[0, 1, 2]]
+    assert consistent_groups(agreeing[:2], conf) == []  # two are not enough
+    # a look-alike: one keyframe's match implies a frame 8 m away from its neighbours'
+    liar = _hypothesis(3, 3, offset + np.array([8.0, 0.0, 0.0]))
+    groups = consistent_groups([*agreeing, liar], conf)
+    assert groups == [[0, 1, 2]]
+    # a rotated alternative is not consistent either, and far-apart keyframes are not compared
+    turned = [_hypothesis(q, q, offset, yaw=0.1 * q) for q in range(3)]
+    assert consistent_groups(turned, conf) == []
+    spread = [_hypothesis(q, 10 * q, offset) for q in range(3)]
+    assert consistent_groups(spread, conf) == []
+
+
+def test_loop_config_rejects_nonsense() -> None:
+    with pytest.raises(ValueError, match="LoopConfig"):
+        LoopConfig(consistency=0)
+
+
+def test_table_checks_shapes() -> None:
+    with pytest.raises(ValueError, match="positions"):
+        KeyframeTable(
+            ids=np.arange(3),
+            sessions=np.zeros(3),
+            frame_index=np.zeros(3),
+            component=np.zeros(3),
+            positions=np.zeros(3),
+        )
