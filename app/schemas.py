@@ -183,6 +183,9 @@ class HealthOut(BaseModel):
     database: Literal["sqlite", "postgresql"]
     models: dict[str, str]
     maps: int
+    worker: Literal["in-process", "external"] = Field(
+        description="in-process: `atdn serve` runs the map-building worker; external: `atdn worker` must"
+    )
 
 
 class ErrorOut(BaseModel):

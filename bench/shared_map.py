@@ -279,24 +279,51 @@ def ingest_cost(h: Harness, base: Any) -> dict[str, Any]:
     return {"frames_per_s": out, "median_off": off, "median_on": on, "slowdown": round(1 - on / off, 3)}
 
 
+def _step(T: np.ndarray) -> tuple[float, float]:
+    from models.geometry import rotation_angle
+
+    return float(np.linalg.norm(T[:3, 3])), float(rotation_angle(T[:3, :3]))
+
+
+def _solved(res: Any, kfs: Any, G: np.ndarray) -> dict[str, Any]:
+    P = np.array([res.poses[int(k)][:3, 3] for k in kfs.ids])
+    return {"ate_m": round(_rigid(P, G)[2], 2), "seconds": round(res.seconds, 3), "outliers": len(res.outlier_edges)}
+
+
 def graph_choices(h: Harness, map_id: int, gt: np.ndarray) -> dict[str, Any]:
     """The one-drive graph solved every way: Pose3/Sim3, kernels, LM/iSAM2 (ATE after each)."""
     from app.services.mapbuilder import odometry_edge
     from models.geometry import to_homogeneous
-    from models.posegraph import GraphEdge, IncrementalPoseGraph, PoseGraphConfig, optimise_pose_graph
+    from models.posegraph import (
+        GraphEdge,
+        IncrementalPoseGraph,
+        PoseGraphConfig,
+        odometry_sigmas,
+        optimise_pose_graph,
+    )
 
     kfs = h.keyframes(map_id)
     raw = to_homogeneous(kfs.raw)
     G = gt[kfs.frame_index][:, :3, 3]
-    order = np.argsort(kfs.frame_index)
-    odometry = [odometry_edge(int(kfs.ids[a]), int(kfs.ids[b]), raw[a], raw[b]) for a, b in itertools.pairwise(order)]
+    order = np.lexsort((kfs.frame_index, kfs.sessions))
+    odometry = [
+        odometry_edge(int(kfs.ids[a]), int(kfs.ids[b]), raw[a], raw[b])
+        for a, b in itertools.pairwise(order)
+        if kfs.sessions[a] == kfs.sessions[b]
+    ]
+    firsts = {int(kfs.ids[r]) for r in order if r == order[kfs.sessions[order] == kfs.sessions[r]][0]}
     loops = [
         GraphEdge(e.kind, e.source_id, e.target_id, to_homogeneous(e.T), e.sigmas)
         for e in h.edges(map_id)
         if e.kind != "odometry" and e.status != "pending"
     ]
     initial = {int(k): raw[r] for r, k in enumerate(kfs.ids)}
-    anchor = [int(kfs.ids[order[0]])]
+    anchor = sorted(firsts)  # the first keyframe of each session
+    # the sigmas the devkit's t_err would suggest (2 % of the step) against the measured 8 %
+    overconfident = [
+        GraphEdge(e.kind, e.source, e.target, e.T_source_target, odometry_sigmas(*_step(e.T_source_target)))
+        for e in odometry
+    ]
     out: dict[str, Any] = {"raw_ate_m": round(_rigid(raw[:, :3, 3], G)[2], 2), "batch": {}}
     for name, conf in (
         ("pose3_gnc", PoseGraphConfig(robust_kernel="gnc")),
@@ -307,11 +334,21 @@ def graph_choices(h: Harness, map_id: int, gt: np.ndarray) -> dict[str, Any]:
         ("sim3_none", PoseGraphConfig(robust_kernel="none", similarity=True)),
     ):
         res = optimise_pose_graph(initial, odometry + loops, anchor, conf)
-        P = np.array([res.poses[int(k)][:3, 3] for k in kfs.ids])
-        out["batch"][name] = {
-            "ate_m": round(_rigid(P, G)[2], 2),
-            "seconds": round(res.seconds, 3),
-            "outliers": len(res.outlier_edges),
+        out["batch"][name] = _solved(res, kfs, G)
+    res = optimise_pose_graph(initial, overconfident + loops, anchor, PoseGraphConfig(robust_kernel="cauchy"))
+    out["batch"]["pose3_cauchy_odometry_2pct"] = _solved(res, kfs, G)
+    # one false loop let through: two keyframes half a drive apart claimed to be 1 m apart,
+    # with the tight sigmas of a verified edge; what each kernel makes of it
+    a, b = int(kfs.ids[order[len(order) // 10]]), int(kfs.ids[order[len(order) * 6 // 10]])
+    T_false = np.eye(4)
+    T_false[2, 3] = 1.0
+    false = GraphEdge("loop", a, b, T_false, loops[0].sigmas if loops else np.full(6, 0.01))
+    out["false_loop"] = {}
+    for kernel in ("gnc", "cauchy", "huber", "none"):
+        res = optimise_pose_graph(initial, odometry + loops + [false], anchor, PoseGraphConfig(robust_kernel=kernel))
+        out["false_loop"][kernel] = {
+            **_solved(res, kfs, G),
+            "false_edge_flagged": len(odometry) + len(loops) in res.outlier_edges,
         }
     # iSAM2: keyframes arrive in id order, 32 at a time, each loop with its newer keyframe
     isam = IncrementalPoseGraph(PoseGraphConfig(robust_kernel="huber"))
@@ -329,7 +366,7 @@ def graph_choices(h: Harness, map_id: int, gt: np.ndarray) -> dict[str, Any]:
             batch.append(pending[p])
             p += 1
         t0 = time.perf_counter()
-        isam.add(new, batch, anchor if start == 0 else ())
+        isam.add(new, batch, [k for k in ids if k in firsts])
         t_updates += time.perf_counter() - t0
         updates += 1
     est = isam.estimate()
@@ -406,7 +443,7 @@ def plot_maps(h: Harness, path: Path, drive_map: int, base: Any) -> None:
     from app.db import repositories as repo
 
     fig, axes = plt.subplots(1, 2, figsize=(14, 6.5))
-    gt = base.require_poses()
+    gt = base.require_poses()  # every pass of the route drives these same poses
     kfs = h.keyframes(drive_map)
     G = gt[kfs.frame_index][:, :3, 3]
     ax = axes[0]
@@ -428,7 +465,7 @@ def plot_maps(h: Harness, path: Path, drive_map: int, base: Any) -> None:
         sessions = sorted(set(kfs.sessions.tolist()))
         starts = {sessions[0]: 0, sessions[1]: 600}
         G = np.array([gt[starts[int(s)] + int(f)][:3, 3] for s, f in zip(kfs.sessions, kfs.frame_index, strict=True)])
-        ax.plot(G[:, 0], G[:, 2], color="0.6", lw=3, label="truth")
+        ax.plot(gt[:1500, 0, 3], gt[:1500, 2, 3], color="0.6", lw=3, label="truth (frames 0-1499)")
         R, t, _ = _rigid(kfs.poses[:, :3, 3], G)
         for s, colour, name in zip(sessions, ("tab:blue", "tab:orange"), ("A", "B"), strict=True):
             m = kfs.sessions == s

@@ -68,9 +68,10 @@ class RetryPolicy:
 
     What is retried: errors whose ``retriable`` is true (transport failures, 409 in-flight, 429,
     5xx), on requests that are safe to repeat: reads, deletes, relocalization and uploads that
-    carry an Idempotency-Key. Other requests (creating a map, a session, an import) are retried
-    only when the service cannot have seen them (``ConnectError``) or refused them unprocessed
-    (429), since repeating them after a lost answer could create a duplicate.
+    carry an Idempotency-Key. Other requests (creating a map, a session, an import, a merge) are
+    retried only when the service cannot have seen them (``ConnectError``) or refused them
+    unprocessed (429), since repeating them after a lost answer could create a duplicate (or,
+    for a merge, meet a 404 for the source map it already deleted).
     """
 
     retries: int = 5
@@ -454,6 +455,19 @@ class BaseMapClient:
     @staticmethod
     def _req_delete_map(map_id: int) -> RequestSpec:
         return RequestSpec("DELETE", f"/v1/maps/{_check_id(map_id, 'map_id')}", idempotent=True)
+
+    @staticmethod
+    def _req_graph(map_id: int) -> RequestSpec:
+        return RequestSpec("GET", f"/v1/maps/{_check_id(map_id, 'map_id')}/graph", idempotent=True)
+
+    @staticmethod
+    def _req_merge(target_map_id: int, source_map_id: int) -> RequestSpec:
+        """``POST /v1/maps/{target}/merge``: not idempotent. The service deletes the source map in
+        the merge's transaction, so a retry after a lost answer would meet a 404 for a merge that
+        succeeded; it is repeated only when the service cannot have seen it (``RetryPolicy``)."""
+        target = _check_id(target_map_id, "target_map_id")
+        source = _check_id(source_map_id, "source_map_id")
+        return RequestSpec("POST", f"/v1/maps/{target}/merge", idempotent=False, json={"source_map_id": source})
 
     @staticmethod
     def _req_create_session(map_id: int, vehicle_id: str, camera: Camera) -> RequestSpec:

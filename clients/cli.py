@@ -23,7 +23,7 @@ from clients.client import MapClient
 from clients.exceptions import MapClientError
 
 client_app = typer.Typer(
-    help="Talk to a map service: upload a drive, relocalize an image, export and import maps.",
+    help="Talk to a map service: upload a drive, relocalize an image, export, import and merge maps.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
@@ -149,6 +149,56 @@ def import_(
     with _client(url, api_key, timeout, retries) as client:
         the_map = client.import_map(bundle, name=name)
     typer.echo(f"imported map {the_map.name!r} (id {the_map.id}): {the_map.keyframe_count} keyframes")
+
+
+@client_app.command("merge")
+def merge(
+    map_: Annotated[str, typer.Option("--map", help="The map to merge into (it is kept): name, or numeric id.")],
+    source: Annotated[str, typer.Option("--source", help="The map merged in, then removed: name, or numeric id.")],
+    url: UrlOpt = DEFAULT_BASE_URL,
+    api_key: ApiKeyOpt = None,
+    timeout: TimeoutOpt = 600.0,
+    retries: RetriesOpt = 5,
+) -> None:
+    """Merge one map into another where they overlap; refused (nothing changes) where they do not."""
+    with _client(url, api_key, timeout, retries) as client:
+        target = client.resolve_map(map_)
+        src = client.resolve_map(source)
+        merged = client.merge_maps(target.id, source_map_id=src.id)
+    typer.echo(
+        f"merged map {src.name!r} (id {src.id}) into {merged.name!r} (id {merged.id}): {merged.session_count} "
+        f"sessions, {merged.keyframe_count} keyframes, {merged.components} components, {merged.loop_edges} loop edges"
+    )
+
+
+@client_app.command("graph")
+def graph(
+    map_: MapOpt,
+    url: UrlOpt = DEFAULT_BASE_URL,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="File to write the JSON to (default: stdout).", show_default=False)
+    ] = None,
+    api_key: ApiKeyOpt = None,
+    timeout: TimeoutOpt = 120.0,
+    retries: RetriesOpt = 5,
+) -> None:
+    """A map's pose graph (nodes, edges, components) as JSON."""
+    with _client(url, api_key, timeout, retries) as client:
+        the_graph = client.graph(client.resolve_map(map_).id)
+    text = json.dumps(_jsonable(the_graph), indent=2)
+    if out is None:
+        typer.echo(text)
+        return
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")
+    except OSError as exc:
+        typer.secho(f"error: {out}: cannot write ({exc.strerror})", err=True, fg=typer.colors.RED)
+        raise typer.Exit(1) from None
+    typer.echo(
+        f"wrote {out}: {len(the_graph.nodes)} nodes, {len(the_graph.edges)} edges, "
+        f"{len(the_graph.components)} components (revision {the_graph.revision})"
+    )
 
 
 if __name__ == "__main__":

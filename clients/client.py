@@ -54,6 +54,7 @@ from clients.schemas import (
     Keyframe,
     KeyframePage,
     Map,
+    MapGraph,
     RelocMethod,
     RelocResult,
     Session,
@@ -217,6 +218,31 @@ class MapClient(BaseMapClient):
 
     def delete_map(self, map_id: int) -> None:
         self._send(self._req_delete_map(map_id))
+
+    def graph(self, map_id: int) -> MapGraph:
+        """The map's pose graph: its keyframes as nodes (map-frame poses), every stored edge
+        (odometry, loop, inter-session, with status and noise model) and its components."""
+        return MapGraph.from_json(parse_json(self._send(self._req_graph(map_id))))
+
+    def merge_maps(self, target_map_id: int, *, source_map_id: int) -> Map:
+        """Merge map ``source_map_id`` into ``target_map_id`` and return the target afterwards.
+
+        The service searches every source keyframe among the target's (cross-map place
+        recognition), verifies the matches geometrically and for temporal consistency, moves
+        the source's sessions, keyframes and edges into the target (keyframe ids are kept),
+        stores the verified matches as inter-session edges, runs one pose-graph optimisation
+        and removes the source map. It can take a while on large maps: give the client a
+        ``timeout`` to match.
+
+        Raises ``ConflictError`` when no verified overlap is found and nothing changed (the
+        service answers the same when the maps' encoders differ or one has no keyframes; its
+        ``detail`` says which), ``ValidationError`` for a map merged into itself and
+        ``NotFoundError`` when either map is missing. It is not retried after a lost answer
+        (``TransportError``): the merge may have happened, which a 404 from
+        ``get_map(source_map_id)`` then shows.
+        """
+        spec = self._req_merge(target_map_id, source_map_id)
+        return Map.from_json(parse_json(self._send(spec)))
 
     def resolve_map(self, name_or_id: str | int, *, create: bool = False, description: str = "") -> Map:
         """The map with this id (an int or a string of digits) or, failing that, this name.
@@ -494,6 +520,15 @@ class AsyncMapClient(BaseMapClient):
 
     async def delete_map(self, map_id: int) -> None:
         await self._send(self._req_delete_map(map_id))
+
+    async def graph(self, map_id: int) -> MapGraph:
+        """See ``MapClient.graph``."""
+        return MapGraph.from_json(parse_json(await self._send(self._req_graph(map_id))))
+
+    async def merge_maps(self, target_map_id: int, *, source_map_id: int) -> Map:
+        """See ``MapClient.merge_maps``."""
+        spec = self._req_merge(target_map_id, source_map_id)
+        return Map.from_json(parse_json(await self._send(spec)))
 
     async def resolve_map(self, name_or_id: str | int, *, create: bool = False, description: str = "") -> Map:
         """See ``MapClient.resolve_map``."""

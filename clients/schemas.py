@@ -2,7 +2,8 @@
 
 Poses are ``Pose``: a tuple of 12 floats, the 3x4 row-major ``T_world_camera`` of the KITTI
 convention, exactly as the API sends them (``pose_matrix`` turns one into a (3, 4) array).
-Tuples keep the client free of numpy and keep every value hashable and comparable.
+Tuples keep the client free of numpy and keep values hashable and comparable (all but the two
+that carry a dict of names: ``Health.models`` and ``GraphEdge.stats``, and so ``MapGraph``).
 
 Each ``from_json`` raises ``ResponseFormatError`` naming the missing or malformed field, so a
 service that drifts from the contract fails loudly at the boundary, not later in caller code.
@@ -27,11 +28,14 @@ __all__ = [
     "Camera",
     "FrameMeta",
     "FrameResult",
+    "GraphEdge",
+    "GraphNode",
     "Health",
     "IngestResult",
     "Keyframe",
     "KeyframePage",
     "Map",
+    "MapGraph",
     "Pose",
     "RelocCandidate",
     "RelocMethod",
@@ -130,15 +134,37 @@ class _Fields:
         except ValueError:
             raise self._fail(key, "an ISO 8601 date-time", value) from None
 
+    def opt_when(self, key: str) -> datetime | None:
+        return None if self.data.get(key) is None else self.when(key)
+
     def pose(self, key: str) -> Pose:
         value = self._get(key)
-        if (
-            not isinstance(value, list)
-            or len(value) != 12
-            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-        ):
+        if not isinstance(value, list) or len(value) != 12 or not all(_is_number(v) for v in value):
             raise self._fail(key, "a list of 12 numbers", value)
         return tuple(float(v) for v in value)
+
+    def opt_pose(self, key: str) -> Pose | None:
+        return None if self.data.get(key) is None else self.pose(key)
+
+    def numbers(self, key: str) -> tuple[float, ...]:
+        value = self._get(key)
+        if not isinstance(value, list) or not all(_is_number(v) for v in value):
+            raise self._fail(key, "a list of numbers", value)
+        return tuple(float(v) for v in value)
+
+    def integer_lists(self, key: str) -> tuple[tuple[int, ...], ...]:
+        value = self._get(key)
+        if not isinstance(value, list) or not all(
+            isinstance(group, list) and all(_is_integer(v) for v in group) for group in value
+        ):
+            raise self._fail(key, "a list of lists of integers", value)
+        return tuple(tuple(group) for group in value)
+
+    def number_map(self, key: str) -> dict[str, float]:
+        value = self._get(key)
+        if not isinstance(value, Mapping) or not all(_is_number(v) for v in value.values()):
+            raise self._fail(key, "an object of numbers", value)
+        return {str(k): float(v) for k, v in value.items()}
 
     def obj(self, key: str) -> _Fields:
         return _Fields(self._get(key), f"{self.what}.{key}")
@@ -148,6 +174,14 @@ class _Fields:
         if not isinstance(value, list):
             raise self._fail(key, "a list", value)
         return tuple(parse(item, f"{self.what}.{key}[{i}]") for i, item in enumerate(value))
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _is_integer(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 # --------------------------------------------------------------------------- values
@@ -204,6 +238,17 @@ class Health:
 
 @dataclass(frozen=True)
 class Map:
+    """A map, and the state of its shared-map pose graph.
+
+    - ``revision``: bumped by every pose-graph optimisation; ``optimised_at`` the last one's time.
+    - ``components``: groups of sessions (those holding keyframes) joined by verified edges;
+      1 means every session is in the map's one frame.
+    - ``loop_edges``: accepted loop and inter-session edges.
+    - ``worker_lag_keyframes``: keyframes the service's map-building worker has not processed.
+
+    An older service sends none of these; they parse as 0 and None.
+    """
+
     id: int
     name: str
     description: str
@@ -213,6 +258,11 @@ class Map:
     keyframe_count: int
     # Not in the contract's table, but sent by the service: the encoder the map's embeddings use.
     encoder_version: str | None = None
+    revision: int = 0
+    components: int = 0
+    loop_edges: int = 0
+    optimised_at: datetime | None = None
+    worker_lag_keyframes: int = 0
 
     @classmethod
     def from_json(cls, data: object, what: str = "map") -> Map:
@@ -226,12 +276,21 @@ class Map:
             frame_count=f.integer("frame_count"),
             keyframe_count=f.integer("keyframe_count"),
             encoder_version=f.text("encoder_version", None),
+            revision=f.integer("revision", 0),
+            components=f.integer("components", 0),
+            loop_edges=f.integer("loop_edges", 0),
+            optimised_at=f.opt_when("optimised_at"),
+            worker_lag_keyframes=f.integer("worker_lag_keyframes", 0),
         )
 
 
 @dataclass(frozen=True)
 class Session:
-    """One drive of one vehicle in a map; ``next_index`` is the frame index it expects next."""
+    """One drive of one vehicle in a map; ``next_index`` is the frame index it expects next.
+
+    ``aligned``: its poses are in the map's frame (its main component); false while they are
+    still in the session's own frame, until a verified edge joins it to the map.
+    """
 
     id: int
     map_id: int
@@ -241,6 +300,7 @@ class Session:
     keyframe_count: int
     created_at: datetime
     next_index: int
+    aligned: bool = True
 
     @classmethod
     def from_json(cls, data: object, what: str = "session") -> Session:
@@ -256,6 +316,8 @@ class Session:
             created_at=f.when("created_at"),
             # The create answer may leave it out; frames are contiguous from 0, so it is frame_count.
             next_index=f.integer("next_index", frame_count),
+            # An older service had one frame per map, so every session was in it.
+            aligned=f.flag("aligned", True),
         )
 
 
@@ -292,13 +354,21 @@ class FrameResult:
 
 @dataclass(frozen=True)
 class IngestResult:
+    """One batch's results; ``aligned``: whether its poses are in the map's frame yet (else the
+    session's own), None from an older service."""
+
     frames: tuple[FrameResult, ...]
     keyframes_added: int
+    aligned: bool | None = None
 
     @classmethod
     def from_json(cls, data: object, what: str = "ingest") -> IngestResult:
         f = _Fields(data, what)
-        return cls(frames=f.items("frames", FrameResult.from_json), keyframes_added=f.integer("keyframes_added"))
+        return cls(
+            frames=f.items("frames", FrameResult.from_json),
+            keyframes_added=f.integer("keyframes_added"),
+            aligned=f.flag("aligned", None),
+        )
 
 
 @dataclass(frozen=True)
@@ -315,13 +385,16 @@ class TrajectoryFrame:
 
 @dataclass(frozen=True)
 class Keyframe:
-    """A frame kept in the map; ``pose`` is in the map's frame."""
+    """A frame kept in the map; ``pose`` is in the map's frame (optimised by the pose graph),
+    ``pose_session`` the raw VO pose in the session's own frame, never optimised (None from an
+    older service)."""
 
     id: int
     session_id: int
     frame_index: int
     timestamp: float
     pose: Pose
+    pose_session: Pose | None = None
 
     @classmethod
     def from_json(cls, data: object, what: str = "keyframe") -> Keyframe:
@@ -332,6 +405,7 @@ class Keyframe:
             frame_index=f.integer("frame_index"),
             timestamp=f.number("timestamp"),
             pose=f.pose("pose"),
+            pose_session=f.opt_pose("pose_session"),
         )
 
 
@@ -364,7 +438,11 @@ class RelocCandidate:
 
 @dataclass(frozen=True)
 class RelocResult:
-    """Where a query image is in the map: the pose, the matched keyframe and the candidates."""
+    """Where a query image is in the map: the pose, the matched keyframe and the candidates.
+
+    ``session_id`` is the matched keyframe's session; ``aligned`` false means ``pose`` is in that
+    session's own frame, not the map's. Both are None from an older service.
+    """
 
     pose: Pose
     keyframe_id: int | None
@@ -375,6 +453,8 @@ class RelocResult:
     candidates: tuple[RelocCandidate, ...]
     # Sent by the service, not in the contract table: whether VO refined the keyframe pose.
     refined: bool | None = None
+    session_id: int | None = None
+    aligned: bool | None = None
 
     @classmethod
     def from_json(cls, data: object, what: str = "relocalize") -> RelocResult:
@@ -388,6 +468,86 @@ class RelocResult:
             method=f.text("method"),
             candidates=f.items("candidates", RelocCandidate.from_json),
             refined=f.flag("refined", None),
+            session_id=f.opt_integer("session_id"),
+            aligned=f.flag("aligned", None),
+        )
+
+
+@dataclass(frozen=True)
+class GraphNode:
+    """A keyframe as a node of the pose graph; ``pose`` is in the map's frame."""
+
+    id: int
+    session_id: int
+    frame_index: int
+    pose: Pose
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "node") -> GraphNode:
+        f = _Fields(data, what)
+        return cls(
+            id=f.integer("id"),
+            session_id=f.integer("session_id"),
+            frame_index=f.integer("frame_index"),
+            pose=f.pose("pose"),
+        )
+
+
+@dataclass(frozen=True)
+class GraphEdge:
+    """A relative-pose constraint between two keyframes (``source``, ``target``: node ids).
+
+    - ``kind``: ``odometry``, ``loop`` or ``inter_session``; ``status``: ``accepted``,
+      ``pending`` or ``outlier`` (strings, so a newer service's values still parse).
+    - ``T``: ``T_source_target``, 12 floats row-major like every pose.
+    - ``sigmas``: the noise model, rotation (rad) x3 then translation (m) x3.
+    - ``stats``: the verification's figures (inliers, ...), by name.
+    """
+
+    id: int
+    kind: str
+    status: str
+    source: int
+    target: int
+    T: Pose
+    sigmas: tuple[float, ...]
+    stats: Mapping[str, float]
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "edge") -> GraphEdge:
+        f = _Fields(data, what)
+        return cls(
+            id=f.integer("id"),
+            kind=f.text("kind"),
+            status=f.text("status"),
+            source=f.integer("source"),
+            target=f.integer("target"),
+            T=f.pose("T"),
+            sigmas=f.numbers("sigmas"),
+            stats=f.number_map("stats"),
+        )
+
+
+@dataclass(frozen=True)
+class MapGraph:
+    """A map's pose graph at ``revision``: keyframe nodes, every stored edge, and the components
+    (session ids per component, the main one, in the map's frame, first)."""
+
+    map_id: int
+    revision: int
+    components: tuple[tuple[int, ...], ...]
+    nodes: tuple[GraphNode, ...]
+    edges: tuple[GraphEdge, ...]
+
+    @classmethod
+    def from_json(cls, data: object, what: str = "graph") -> MapGraph:
+        f = _Fields(data, what)
+        return cls(
+            map_id=f.integer("map_id"),
+            revision=f.integer("revision"),
+            components=f.integer_lists("components"),
+            nodes=f.items("nodes", GraphNode.from_json),
+            edges=f.items("edges", GraphEdge.from_json),
         )
 
 

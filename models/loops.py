@@ -182,10 +182,16 @@ def verify_relative_pose(
     intrinsics: Intrinsics,
     camera_height_m: float,
     conf: LoopConfig,
+    intrinsics_b: Intrinsics | None = None,
 ) -> Verification:
     """The metric relative pose T_a_b between two keyframe images, or why there is none.
 
-    Shape: images (H, W, 3) uint8 at the flow's resolution; ``intrinsics`` at that size.
+    ``intrinsics`` and ``camera_height_m`` are camera a's (the road plane is fitted in its
+    frame); ``intrinsics_b`` is camera b's when another vehicle's camera took image b: its
+    pixels are then re-expressed in camera a's intrinsics (``K_a K_b⁻¹``, exact for pinhole
+    cameras), so one calibrated geometry serves both.
+
+    Shape: images (H, W, 3) uint8 at the flow's resolution; intrinsics at that size.
     """
     import cv2
 
@@ -194,6 +200,10 @@ def verify_relative_pose(
     fwd = flow(image_a[None], image_b[None])[0]
     bwd = flow(image_b[None], image_a[None])[0]
     p1, p2 = consistent_points(fwd, bwd, step=4)
+    if intrinsics_b is not None and intrinsics_b != intrinsics:
+        H = intrinsics.K @ np.linalg.inv(intrinsics_b.K)
+        q = H @ np.vstack([p2, np.ones(p2.shape[1])])
+        p2 = q[:2] / q[2]
     n = int(p1.shape[1])
     stats: dict[str, float] = {"points": float(n)}
     if n < conf.min_points:

@@ -4,6 +4,7 @@
     ├── NotFound                404  no such map, session or keyframe (or not visible to this key)
     ├── Conflict                409  the request clashes with the stored state (a duplicate name, a frame
     │   │                            index that is not the session's next one)
+    │   ├── NoOverlap           409  a merge found no verified overlap between the two maps
     │   └── IdempotencyInFlight 409  the same Idempotency-Key is still being processed
     ├── InvalidInput            422  the request is well formed but its content is not acceptable
     │   └── IdempotencyMismatch 422  an Idempotency-Key reused with a different payload
@@ -47,6 +48,12 @@ class Conflict(ServiceError):
 
     http_status = 409
     code = "conflict"
+
+
+class NoOverlap(Conflict):
+    """Two maps share no verified stretch of road: a merge would have nothing to join them by."""
+
+    code = "no_overlap"
 
 
 class IdempotencyInFlight(Conflict):

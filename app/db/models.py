@@ -252,4 +252,6 @@ class MapBuilderState(Base):
     lease_owner: Mapped[str | None] = mapped_column(String(NAME_LEN), nullable=True)
     lease_until: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     lease_token: Mapped[int] = mapped_column(Integer, default=0)
+    # set when the graph changed without new keyframes (a merge): the next job optimises
+    needs_optimise: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -24,6 +24,7 @@ import io
 import json
 import re
 import tempfile
+import uuid
 import zipfile
 from pathlib import Path
 from typing import IO, Any
@@ -35,7 +36,9 @@ from app.db import repositories as repo
 from app.db.engine import begin_write
 from app.services.container import Services
 from app.services.images import image_format
-from app.services.maps import camera_out, graph_fields, map_out, pose12
+from app.services.mapbuilder import MapBuilder
+from app.services.maps import camera_out, delete_map, get_map, graph_fields, map_out, pose12
+from app.services.merge import merge_maps
 from models.bundle import BUNDLE_FORMAT, BUNDLE_VERSION
 from models.data.kitti import format_kitti_poses, format_tum_trajectory
 from models.geometry import to_homogeneous
@@ -155,8 +158,35 @@ def _npy(arr: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def import_bundle(services: Services, *, bundle: IO[bytes], name: str | None = None, max_bytes: int) -> dict[str, Any]:
-    """Create a new map from a bundle; returns it (as ``GET /v1/maps/{id}`` would)."""
+def import_bundle(
+    services: Services,
+    *,
+    bundle: IO[bytes],
+    name: str | None = None,
+    max_bytes: int,
+    merge_into: int | None = None,
+    builder: MapBuilder | None = None,
+) -> dict[str, Any]:
+    """Create a new map from a bundle, or merge it into ``merge_into``; returns the resulting map.
+
+    A merge imports the bundle as a map of its own first, then merges it (``merge.merge_maps``);
+    when the two share no verified overlap the imported map is deleted again and the Conflict
+    goes to the caller: nothing is stored.
+    """
+    if merge_into is None:
+        return _import_bundle(services, bundle=bundle, name=name, max_bytes=max_bytes)
+    get_map(services, map_id=merge_into)  # 404 before reading anything
+    staged = _import_bundle(
+        services, bundle=bundle, name=f"{name or 'bundle'} (merging {uuid.uuid4().hex[:8]})", max_bytes=max_bytes
+    )
+    try:
+        return merge_maps(services, target_id=merge_into, source_id=staged["id"], builder=builder)
+    except BaseException:
+        delete_map(services, map_id=staged["id"])
+        raise
+
+
+def _import_bundle(services: Services, *, bundle: IO[bytes], name: str | None, max_bytes: int) -> dict[str, Any]:
     try:
         z = zipfile.ZipFile(bundle)
     except (zipfile.BadZipFile, OSError) as exc:

@@ -286,7 +286,9 @@ class MapBuilder:
                     raw=raw[r],
                     camera=sessions[int(kfs.sessions[r])],
                 )
-                found = self.hypotheses(index_map_id=claim.map_id, table=table, table_poses=poses, query=query)
+                found = self.hypotheses(
+                    index_map_id=claim.map_id, table=table, table_poses=poses, query=query, cameras=sessions
+                )
                 report.verified += found[1]
                 hyps.extend(found[0])
         t_verified = time.perf_counter()
@@ -297,16 +299,16 @@ class MapBuilder:
         groups = consistent_groups(hyps, self.loops)
         confirmed = {i for g in groups for i in g}
         promote = [pending_ids[i] for i in confirmed if i < len(pending_ids)]
+        # a pending hypothesis whose drive has moved on past the window can never be confirmed
         newest_ordinal: dict[int, int] = {}
-        for r in new_rows:
-            sid = int(kfs.sessions[r])
-            newest_ordinal[sid] = max(newest_ordinal.get(sid, -1), ordinal[r])
+        for r, kid in enumerate(kfs.ids):
+            if kid <= hwm:
+                sid = int(kfs.sessions[r])
+                newest_ordinal[sid] = max(newest_ordinal.get(sid, -1), ordinal[r])
         stale = [
             pending_ids[i]
             for i in range(len(pending_ids))
-            if i not in confirmed
-            and newest_ordinal.get(hyps[i].query_session, hyps[i].query_ordinal) - hyps[i].query_ordinal
-            > self.loops.window
+            if i not in confirmed and newest_ordinal[hyps[i].query_session] - hyps[i].query_ordinal > self.loops.window
         ]
         accepted: list[LoopHypothesis] = [hyps[i] for i in sorted(confirmed)]
         for i in range(len(pending_ids), len(hyps)):
@@ -349,7 +351,7 @@ class MapBuilder:
         new_outliers: set[int] = set()
         revived: list[int] = []
         t_opt = time.perf_counter()
-        if accepted or joined:
+        if accepted or joined or (claim.needs_optimise and graph_edges):
             init = self._initial_poses(kfs, poses, raw, sessions, old_uf, new_uf, graph_edges, session_of, row_of)
             result, edge_ids = self._optimise(kfs, init, raw, by_session, graph_edges, refs, new_uf, sessions)
             optimised = result.poses
@@ -436,12 +438,14 @@ class MapBuilder:
         table: KeyframeTable,
         table_poses: np.ndarray,
         query: Query,
+        cameras: dict[int, Any],
     ) -> tuple[list[LoopHypothesis], int]:
         """Place recognition and verification of one query keyframe against ``table``.
 
         ``table`` holds the keyframes of map ``index_map_id`` (whose FAISS index is searched),
-        ``table_poses`` (N, 4, 4) their map-frame poses. Returns the verified hypotheses and how
-        many candidates were verified.
+        ``table_poses`` (N, 4, 4) their map-frame poses, ``cameras`` their sessions' rows by id
+        (intrinsics and mount height of the matched keyframe's camera). Returns the verified
+        hypotheses and how many candidates were verified.
         """
         d2, ids = self.services.index.distances_to_all(index_map_id, query.embedding[None])
         dist = np.full(len(table.ids), np.inf)
@@ -459,15 +463,19 @@ class MapBuilder:
         )
         if not cands:
             return [], 0
-        camera, height = self._camera(query.camera)
+        query_camera, _ = self._camera(query.camera)
         query_image = self.keyframe_image(query.keyframe_id)
         pipeline = self.services.pipeline
         out = []
         for c in cands:
             m = int(np.searchsorted(table.ids, c.keyframe_id))
+            # the road plane is fitted in the matched camera's frame: its intrinsics and height
+            camera, height = self._camera(cameras[int(table.sessions[m])])
             match_image = self.keyframe_image(c.keyframe_id)
             with pipeline.inference():
-                v = verify_relative_pose(pipeline.vo.flow, match_image, query_image, camera, height, self.loops)
+                v = verify_relative_pose(
+                    pipeline.vo.flow, match_image, query_image, camera, height, self.loops, intrinsics_b=query_camera
+                )
             if not v.accepted or v.T_a_b is None:
                 continue
             out.append(

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from app.core.errors import Conflict, InvalidInput
+from app.core.errors import Conflict, InvalidInput, NoOverlap
 from app.db import repositories as repo
 from app.db.engine import begin_write
 from app.db.models import EDGE_ACCEPTED, EDGE_INTER_SESSION
@@ -46,6 +46,9 @@ def merge_maps(services: Services, *, target_id: int, source_id: int, builder: M
                 f"{target.encoder_version}: their keyframes cannot be compared"
             )
         tk = repo.graph_keyframes(db, map_id=target_id)
+        target_cameras = {s.id: s for s in repo.list_sessions(db, map_id=target_id)}
+        for s in target_cameras.values():
+            db.expunge(s)
         sk = repo.graph_keyframes(db, map_id=source_id)
         cameras = {s.id: s for s in repo.list_sessions(db, map_id=source_id)}
         for s in cameras.values():
@@ -53,9 +56,9 @@ def merge_maps(services: Services, *, target_id: int, source_id: int, builder: M
     if len(tk.ids) == 0 or len(sk.ids) == 0:
         raise Conflict(f"nothing to merge: map {target_id if len(tk.ids) == 0 else source_id} has no keyframes")
     builder = builder or MapBuilder(services)
-    edges = _cross_map_edges(services, builder, target_id, tk, sk, cameras)
+    edges = _cross_map_edges(services, builder, target_id, tk, sk, cameras, target_cameras)
     if not edges:
-        raise Conflict(
+        raise NoOverlap(
             f"no verified overlap between map {source_id} and map {target_id}: nothing was merged "
             "(the maps must share a stretch of road, seen by both)"
         )
@@ -65,16 +68,19 @@ def merge_maps(services: Services, *, target_id: int, source_id: int, builder: M
         repo.lock_map_for_ingest(db, map_id=max(target_id, source_id))
         repo.move_map_contents(db, source_id=source_id, target_id=target_id)
         repo.add_edges(db, map_id=target_id, edges=edges)
-        # the moved keyframes went through the source's worker: the target's mark covers them
+        # the moved keyframes went through the source's worker: the target's mark covers them;
+        # the target owes an optimisation (the new edges), whoever runs its next job
         src_state = repo.ensure_builder_state(db, map_id=source_id)
         if int(src_state.keyframe_hwm) >= int(sk.ids[-1]):
             repo.raise_builder_hwm(db, map_id=target_id, at_least=int(sk.ids[-1]))
+        repo.request_optimisation(db, map_id=target_id)
         db.expire_all()
         repo.delete_map(db, map_id=source_id)
         db.commit()
     services.index.drop(source_id)
     services.index.rebuild(target_id)
-    # one optimisation now; the in-process worker may hold the map's lease for a moment
+    # one optimisation now; the in-process worker may hold the map's lease for a moment (if
+    # it holds it longer, the map's pending optimisation is its next job)
     deadline = time.monotonic() + services.settings.worker_lease_s
     while builder.run_once(map_id=target_id, force=True) is None and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -88,6 +94,7 @@ def _cross_map_edges(
     tk: repo.GraphKeyframes,
     sk: repo.GraphKeyframes,
     cameras: dict[int, Any],
+    target_cameras: dict[int, Any],
 ) -> list[repo.NewEdge]:
     """Verified, temporally consistent edges (target keyframe -> source keyframe)."""
     conf = builder.loops
@@ -117,7 +124,11 @@ def _cross_map_edges(
             raw=s_raw[r],
             camera=cameras[int(sk.sessions[r])],
         )
-        hyps.extend(builder.hypotheses(index_map_id=target_id, table=table, table_poses=t_poses, query=query)[0])
+        hyps.extend(
+            builder.hypotheses(
+                index_map_id=target_id, table=table, table_poses=t_poses, query=query, cameras=target_cameras
+            )[0]
+        )
     groups = consistent_groups(hyps, conf)
     out = []
     for g in groups:

@@ -82,6 +82,7 @@ def upgrade() -> None:
         sa.Column("lease_owner", NAME, nullable=True),
         sa.Column("lease_until", TIMESTAMP, nullable=True),
         sa.Column("lease_token", sa.Integer(), nullable=False),
+        sa.Column("needs_optimise", sa.Boolean(), nullable=False, server_default=sa.false()),
         sa.Column("updated_at", TIMESTAMP, nullable=False),
         sa.PrimaryKeyConstraint("map_id", name="pk_map_builder_state"),
         sa.ForeignKeyConstraint(["map_id"], ["maps.id"], name="fk_map_builder_state_map_id_maps", ondelete="CASCADE"),

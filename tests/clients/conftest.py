@@ -161,16 +161,20 @@ def make_client(
 
 @pytest.fixture
 def make_pngs(tmp_path: Any) -> Callable[..., list[Any]]:
-    """``make_pngs(n)``: n distinct small PNG files 000000.png ... in a fresh folder."""
+    """``make_pngs(n)``: n distinct small PNG files 000000.png ... in a fresh folder.
+
+    Frame i is the same image in every call with the same ``seed`` (the same place, seen again),
+    and another one for another seed.
+    """
     counter = iter(range(1_000_000))
 
-    def make(n: int, *, folder: str | None = None, width: int = 32, height: int = 24) -> list[Any]:
+    def make(n: int, *, folder: str | None = None, width: int = 32, height: int = 24, seed: int = 0) -> list[Any]:
         out = tmp_path / (folder or f"images{next(counter)}")
         out.mkdir(parents=True, exist_ok=True)
         paths = []
         for i in range(n):
             path = out / f"{i:06d}.png"
-            path.write_bytes(png_bytes(i, width, height))
+            path.write_bytes(png_bytes(seed + i, width, height))
             paths.append(path)
         return paths
 

@@ -4,7 +4,14 @@ It implements the contract's shapes and ingest semantics (contiguous frame indic
 the expected index, Idempotency-Key replay / mismatch / in-flight) and lets a test inject
 faults: a queue of error answers per endpoint, a stall after an ingest commits, forgetting
 idempotency records, a download that breaks half way. Poses are synthetic (frame i sits at
-z = i); every third frame becomes a keyframe.
+z = i in the map frame, at x = 10, z = i in its session's own frame); every third frame
+becomes a keyframe.
+
+The shared map, in miniature: a map's first session is its frame (aligned), later ones are
+not; consecutive keyframes of a session are joined by odometry edges; place recognition is
+byte equality of images, so a merge finds an overlap where both maps hold the same image, adds
+an inter-session edge per such pair, aligns the moved sessions and bumps the revision.
+``legacy`` makes it answer as a service from before the shared map did (none of its fields).
 """
 
 from __future__ import annotations
@@ -19,9 +26,19 @@ from typing import Annotated, Any
 
 from fastapi import FastAPI, File, Form, Header, Query, Request, UploadFile
 from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 KEYFRAME_EVERY = 3
+ODOMETRY_SIGMAS = [0.01, 0.01, 0.01, 0.05, 0.05, 0.05]
+
+# What a service from before the shared map did not send, per shape.
+SHARED_MAP_FIELDS = {
+    "map": ("revision", "optimised_at", "components", "loop_edges", "worker_lag_keyframes"),
+    "session": ("aligned",),
+    "keyframe": ("pose_session",),
+    "relocalize": ("session_id", "aligned"),
+    "ingest": ("aligned",),
+}
 
 
 class ServiceFault(Exception):
@@ -45,6 +62,8 @@ class FakeState:
     sessions: dict[int, dict[str, Any]] = field(default_factory=dict)
     frames: dict[int, list[dict[str, Any]]] = field(default_factory=lambda: defaultdict(list))
     keyframes: dict[int, dict[str, Any]] = field(default_factory=dict)
+    edges: dict[int, dict[str, Any]] = field(default_factory=dict)
+    last_edge_id: int = 0
     idempotency: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)
     last_id: int = 0
     # What tests inspect.
@@ -53,6 +72,7 @@ class FakeState:
     auth_headers: list[str | None] = field(default_factory=list)
     last_headers: dict[str, str] = field(default_factory=dict)
     last_reloc_camera: dict[str, Any] | None = None
+    merge_bodies: list[bytes] = field(default_factory=list)
     # What tests inject.
     faults: dict[str, list[Fault]] = field(default_factory=lambda: defaultdict(list))
     stall_after_commit_s: list[float] = field(default_factory=list)
@@ -61,6 +81,8 @@ class FakeState:
     export_padding_bytes: int = 0
     max_batch_frames: int = 8
     api_key: str | None = None
+    legacy: bool = False
+    worker_lag_keyframes: int = 0
 
     def new_id(self) -> int:
         self.last_id += 1
@@ -89,22 +111,60 @@ class FakeState:
             raise ServiceFault(404, f"session {session_id} not found", "not_found")
         return self.sessions[session_id]
 
+    def shaped(self, what: str, body: dict[str, Any]) -> dict[str, Any]:
+        """``body`` as this service sends it: without the shared-map fields when ``legacy``."""
+        if self.legacy:
+            return {k: v for k, v in body.items() if k not in SHARED_MAP_FIELDS[what]}
+        return body
+
+    def components(self, map_id: int) -> list[list[int]]:
+        """Sessions holding keyframes: the aligned ones together first, then each other alone."""
+        placed = sorted({k["session_id"] for k in self.keyframes.values() if k["map_id"] == map_id})
+        main = [sid for sid in placed if self.sessions[sid]["aligned"]]
+        return ([main] if main else []) + [[sid] for sid in placed if sid not in main]
+
     def map_out(self, m: dict[str, Any]) -> dict[str, Any]:
         sessions = [s for s in self.sessions.values() if s["map_id"] == m["id"]]
-        return {
-            **m,
-            "session_count": len(sessions),
-            "frame_count": sum(len(self.frames[s["id"]]) for s in sessions),
-            "keyframe_count": sum(1 for k in self.keyframes.values() if k["map_id"] == m["id"]),
-        }
+        edges = [e for e in self.edges.values() if e["map_id"] == m["id"]]
+        return self.shaped(
+            "map",
+            {
+                **m,
+                "session_count": len(sessions),
+                "frame_count": sum(len(self.frames[s["id"]]) for s in sessions),
+                "keyframe_count": sum(1 for k in self.keyframes.values() if k["map_id"] == m["id"]),
+                "components": len(self.components(m["id"])),
+                "loop_edges": sum(1 for e in edges if e["kind"] != "odometry" and e["status"] == "accepted"),
+                "worker_lag_keyframes": self.worker_lag_keyframes,
+            },
+        )
 
     def session_out(self, s: dict[str, Any]) -> dict[str, Any]:
         frames = self.frames[s["id"]]
-        return {
+        body = {
             **s,
             "frame_count": len(frames),
             "keyframe_count": sum(1 for f in frames if f["keyframe_id"] is not None),
             "next_index": len(frames),
+        }
+        return self.shaped("session", body)
+
+    def keyframe_out(self, k: dict[str, Any]) -> dict[str, Any]:
+        keys = ("id", "session_id", "frame_index", "timestamp", "pose", "pose_session")
+        return self.shaped("keyframe", {key: k[key] for key in keys})
+
+    def add_edge(self, map_id: int, kind: str, source: int, target: int, T: list[float], **stats: float) -> None:
+        self.last_edge_id += 1
+        self.edges[self.last_edge_id] = {
+            "id": self.last_edge_id,
+            "map_id": map_id,
+            "kind": kind,
+            "status": "accepted",
+            "source": source,
+            "target": target,
+            "T": T,
+            "sigmas": ODOMETRY_SIGMAS,
+            "stats": stats,
         }
 
     def create_map(self, name: str, description: str) -> dict[str, Any]:
@@ -116,6 +176,8 @@ class FakeState:
             "description": description,
             "created_at": datetime.now(UTC).isoformat(),
             "encoder_version": "fake-1",
+            "revision": 0,
+            "optimised_at": None,
         }
         self.maps[m["id"]] = m
         return m
@@ -123,6 +185,15 @@ class FakeState:
 
 def synthetic_pose(index: int) -> list[float]:
     return [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, float(index)]
+
+
+def session_frame_pose(index: int) -> list[float]:
+    """The raw VO pose of frame ``index`` in its session's own frame (``pose_session``)."""
+    return [1.0, 0.0, 0.0, 10.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, float(index)]
+
+
+def translation_z(dz: float) -> list[float]:
+    return [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, float(dz)]
 
 
 class MapIn(BaseModel):
@@ -142,6 +213,11 @@ class CameraIn(BaseModel):
 class SessionIn(BaseModel):
     vehicle_id: Annotated[str, Field(min_length=1)]
     camera: CameraIn
+
+
+class MergeIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    source_map_id: int
 
 
 def make_app(state: FakeState) -> FastAPI:
@@ -188,7 +264,59 @@ def make_app(state: FakeState) -> FastAPI:
             state.frames.pop(sid, None)
         for kid in [k for k, v in state.keyframes.items() if v["map_id"] == map_id]:
             del state.keyframes[kid]
+        for eid in [e for e, v in state.edges.items() if v["map_id"] == map_id]:
+            del state.edges[eid]
         return Response(status_code=204)
+
+    @app.get("/v1/maps/{map_id}/graph")
+    async def graph(map_id: int, request: Request) -> dict[str, Any]:
+        state.enter("graph", request)
+        m = state.map_or_404(map_id)
+        nodes = [
+            {key: k[key] for key in ("id", "session_id", "frame_index", "pose")}
+            for k in state.keyframes.values()
+            if k["map_id"] == map_id
+        ]
+        edges = [{k: v for k, v in e.items() if k != "map_id"} for e in state.edges.values() if e["map_id"] == map_id]
+        return {
+            "map_id": map_id,
+            "revision": m["revision"],
+            "components": state.components(map_id),
+            "nodes": nodes,
+            "edges": edges,
+        }
+
+    @app.post("/v1/maps/{map_id}/merge")
+    async def merge(map_id: int, body: MergeIn, request: Request) -> dict[str, Any]:
+        state.enter("merge", request)
+        state.merge_bodies.append(await request.body())
+        source_id = body.source_map_id
+        if source_id == map_id:
+            raise ServiceFault(422, "a map cannot be merged into itself", "invalid_input")
+        target, _ = state.map_or_404(map_id), state.map_or_404(source_id)
+        tk = [k for k in state.keyframes.values() if k["map_id"] == map_id]
+        sk = [k for k in state.keyframes.values() if k["map_id"] == source_id]
+        if not tk or not sk:
+            raise ServiceFault(
+                409, f"nothing to merge: map {map_id if not tk else source_id} has no keyframes", "conflict"
+            )
+        overlap = [(t, s) for s in sk for t in tk if t["image"] == s["image"]]
+        if not overlap:
+            raise ServiceFault(
+                409, f"no verified overlap between map {source_id} and map {map_id}: nothing was merged", "no_overlap"
+            )
+        for s in state.sessions.values():
+            if s["map_id"] == source_id:
+                s["map_id"], s["aligned"] = map_id, True  # the one optimisation aligns them
+        for row in (*state.keyframes.values(), *state.edges.values()):
+            if row["map_id"] == source_id:
+                row["map_id"] = map_id
+        for t, s in overlap:
+            state.add_edge(map_id, "inter_session", t["id"], s["id"], translation_z(0.0), inliers=120.0, merge=1.0)
+        target["revision"] += 1
+        target["optimised_at"] = datetime.now(UTC).isoformat()
+        del state.maps[source_id]
+        return state.map_out(target)
 
     @app.post("/v1/maps/{map_id}/sessions", status_code=201)
     async def create_session(map_id: int, body: SessionIn, request: Request) -> dict[str, Any]:
@@ -200,6 +328,8 @@ def make_app(state: FakeState) -> FastAPI:
             "vehicle_id": body.vehicle_id,
             "camera": body.camera.model_dump(),
             "created_at": datetime.now(UTC).isoformat(),
+            # the map's first drive is its frame; a later one starts in its own
+            "aligned": not any(v["map_id"] == map_id for v in state.sessions.values()),
         }
         state.sessions[s["id"]] = s
         out = state.session_out(s)
@@ -267,7 +397,7 @@ def make_app(state: FakeState) -> FastAPI:
     ) -> dict[str, Any]:
         state.enter("keyframes", request)
         state.map_or_404(map_id)
-        mine = [_keyframe_out(k) for k in state.keyframes.values() if k["map_id"] == map_id]
+        mine = [state.keyframe_out(k) for k in state.keyframes.values() if k["map_id"] == map_id]
         return {"data": mine[offset : offset + limit], "count": len(mine)}
 
     @app.get("/v1/keyframes/{keyframe_id}/image")
@@ -289,13 +419,18 @@ def make_app(state: FakeState) -> FastAPI:
         state.enter("relocalize", request)
         state.last_reloc_camera = CameraIn.model_validate_json(camera).model_dump() if camera else None
         state.map_or_404(map_id)
-        _check_image(await image.read())
-        mine = [kf for kf in state.keyframes.values() if kf["map_id"] == map_id][:k]
+        query = await image.read()
+        _check_image(query)
+        # place recognition: a keyframe of the very same image comes first
+        mine = sorted(
+            (kf for kf in state.keyframes.values() if kf["map_id"] == map_id), key=lambda kf: kf["image"] != query
+        )
+        mine = mine[:k]
         if not mine:
             raise ServiceFault(409, f"map {map_id} has no keyframes yet", "conflict")
         candidates = [{"keyframe_id": kf["id"], "distance": 0.1 * i, "pose": kf["pose"]} for i, kf in enumerate(mine)]
         best = candidates[0]
-        return {
+        body = {
             "pose": best["pose"],
             "keyframe_id": best["keyframe_id"],
             "distance": best["distance"],
@@ -303,14 +438,17 @@ def make_app(state: FakeState) -> FastAPI:
             "is_outlier": False,
             "method": method,
             "refined": method == "loose",
+            "session_id": mine[0]["session_id"],
+            "aligned": state.sessions[mine[0]["session_id"]]["aligned"],
             "candidates": candidates,
         }
+        return state.shaped("relocalize", body)
 
     @app.get("/v1/maps/{map_id}/export")
     async def export(map_id: int, request: Request, format: str = "bundle") -> Response:
         state.enter("export", request)
         m = state.map_or_404(map_id)
-        keyframes = [_keyframe_out(k) for k in state.keyframes.values() if k["map_id"] == map_id]
+        keyframes = [state.keyframe_out(k) for k in state.keyframes.values() if k["map_id"] == map_id]
         doc = {"name": m["name"], "description": m["description"], "keyframes": keyframes}
         payload = json.dumps(doc).encode() + b" " * state.export_padding_bytes
         broken, state.break_export_once = state.break_export_once, False
@@ -347,10 +485,6 @@ def _check_image(data: bytes) -> None:
         raise ServiceFault(422, "an image is neither PNG nor JPEG", "invalid_input")
 
 
-def _keyframe_out(k: dict[str, Any]) -> dict[str, Any]:
-    return {key: k[key] for key in ("id", "session_id", "frame_index", "timestamp", "pose")}
-
-
 def _commit(state: FakeState, session: dict[str, Any], blobs: list[bytes], meta: str) -> dict[str, Any]:
     try:
         entries = json.loads(meta)["frames"]
@@ -382,10 +516,15 @@ def _commit(state: FakeState, session: dict[str, Any], blobs: list[bytes], meta:
                 "frame_index": index,
                 "timestamp": stamp,
                 "pose": synthetic_pose(index),
+                "pose_session": session_frame_pose(index),
                 "image": blob,
             }
+            previous = next((f for f in reversed(frames) if f["keyframe_id"] is not None), None)
+            if previous is not None:
+                dz = index - previous["index"]
+                state.add_edge(session["map_id"], "odometry", previous["keyframe_id"], keyframe_id, translation_z(dz))
             added += 1
         frame = {"index": index, "timestamp": stamp, "pose": synthetic_pose(index), "keyframe_id": keyframe_id}
         frames.append(frame)
         out.append({"index": index, "pose": frame["pose"], "keyframe_id": keyframe_id})
-    return {"frames": out, "keyframes_added": added}
+    return state.shaped("ingest", {"frames": out, "keyframes_added": added, "aligned": session["aligned"]})

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 
+import httpx
 import pytest
 from typer.testing import CliRunner
 
 from clients.cli import client_app
-from tests.clients.factories import write_kitti_sequence
+from tests.clients.factories import png_bytes, write_kitti_sequence
+from tests.clients.fake_service import Fault
 
 runner = CliRunner()
 
@@ -122,3 +124,72 @@ def test_unknown_map_is_one_red_line(live_url, tmp_path):
     result = _run("relocalize", "--url", live_url, "--map", "nowhere", str(image))
     assert result.exit_code == 1
     assert result.stderr == "error: no map named 'nowhere' (the service has 0 maps)\n"
+
+
+def _upload_map(live_url, tmp_path, name, sequence, *, other_places=False):
+    seq = write_kitti_sequence(tmp_path, sequence, frames=7)  # keyframes at 0, 3, 6
+    if other_places:
+        for i, path in enumerate(sorted((seq / "image_2").iterdir())):
+            path.write_bytes(png_bytes(500 + i))
+    result = _run("upload", "--url", live_url, "--map", name, "--no-progress", str(seq))
+    assert result.exit_code == 0, result.output
+
+
+def _map_id(state, name):
+    return next(m["id"] for m in state.maps.values() if m["name"] == name)
+
+
+def test_merge_prints_the_merged_map_and_graph_writes_json(live_url, state, tmp_path):
+    _upload_map(live_url, tmp_path, "one", "00")
+    _upload_map(live_url, tmp_path, "two", "01")  # the same images: the maps overlap
+    one, two = _map_id(state, "one"), _map_id(state, "two")
+
+    result = _run("merge", "--url", live_url, "--map", "one", "--source", str(two))  # a name and an id
+    assert result.exit_code == 0, result.output
+    assert result.stdout == (
+        f"merged map 'two' (id {two}) into 'one' (id {one}): 2 sessions, 6 keyframes, 1 components, 3 loop edges\n"
+    )
+    assert state.hits["merge"] == 1 and list(state.maps) == [one]
+
+    served = httpx.get(f"{live_url}/v1/maps/{one}/graph").json()
+    result = _run("graph", "--url", live_url, "--map", "one")
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout) == served  # the service's JSON, nothing lost or renamed
+    assert len(served["nodes"]) == 6 and len(served["edges"]) == 7 and served["components"] == [sorted(state.sessions)]
+
+    out = tmp_path / "graphs" / "one.json"
+    result = _run("graph", "--url", live_url, "--map", str(one), "--out", str(out))
+    assert result.exit_code == 0, result.output
+    assert json.loads(out.read_text()) == served
+    assert result.stdout == f"wrote {out}: 6 nodes, 7 edges, 1 components (revision 1)\n"
+
+
+def test_merge_without_overlap_is_one_red_line(live_url, state, tmp_path):
+    _upload_map(live_url, tmp_path, "one", "00")
+    _upload_map(live_url, tmp_path, "far", "01", other_places=True)
+    one, far = _map_id(state, "one"), _map_id(state, "far")
+    result = _run("merge", "--url", live_url, "--map", "one", "--source", "far")
+    assert result.exit_code == 1
+    assert result.stderr == (
+        f"error: POST /v1/maps/{one}/merge -> 409: no verified overlap between map {far} and map {one}: "
+        "nothing was merged (no_overlap)\n"
+    )
+    assert result.stdout == "" and len(state.maps) == 2
+
+    result = _run("merge", "--url", live_url, "--map", "one", "--source", "nowhere")
+    assert (result.exit_code, result.stderr) == (1, "error: no map named 'nowhere' (the service has 2 maps)\n")
+    assert state.hits["merge"] == 1
+    result = _run("merge", "--url", live_url, "--map", "one", "--source", "one")
+    assert result.exit_code == 1 and "-> 422: a map cannot be merged into itself" in result.stderr
+
+
+def test_graph_errors_are_one_red_line(live_url, state, tmp_path):
+    out = tmp_path / "g.json"
+    result = _run("graph", "--url", live_url, "--map", "41", "--out", str(out))
+    assert (result.exit_code, result.stderr) == (1, "error: no map named '41' (the service has 0 maps)\n")
+    _upload_map(live_url, tmp_path, "one", "00")
+    state.faults["graph"].append(Fault(503, "db down", "unavailable"))
+    result = _run("graph", "--url", live_url, "--map", "one", "--retries", "0", "--out", str(out))
+    one = _map_id(state, "one")
+    assert (result.exit_code, result.stderr) == (1, f"error: GET /v1/maps/{one}/graph -> 503: db down (unavailable)\n")
+    assert result.stdout == "" and not out.exists()

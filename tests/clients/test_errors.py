@@ -108,3 +108,86 @@ def test_pose_of_wrong_length_is_refused():
 
         with pytest.raises(ResponseFormatError, match=r"frames\[0\]: field 'pose' should be a list of 12"):
             client.upload_frames(1, [b"\x89PNG\r\n\x1a\nxx"], [FrameMeta(0, 0.0)])
+
+
+def _graph_body() -> dict:
+    node = {"id": 11, "session_id": 1, "frame_index": 0, "pose": [0.0] * 12}
+    edge = {
+        "id": 5,
+        "kind": "loop",
+        "status": "accepted",
+        "source": 11,
+        "target": 12,
+        "T": [0.0] * 12,
+        "sigmas": [0.01, 0.01, 0.01, 0.05, 0.05, 0.05],
+        "stats": {"inliers": 88},
+    }
+    return {"map_id": 7, "revision": 2, "components": [[1, 2], [3]], "nodes": [node], "edges": [edge]}
+
+
+def _set(path: tuple, value: object) -> dict:
+    body = _graph_body()
+    *parents, last = path
+    target = body
+    for key in parents:
+        target = target[key]
+    if value is KeyError:
+        del target[last]
+    else:
+        target[last] = value
+    return body
+
+
+@pytest.mark.parametrize(
+    ("path", "value", "message"),
+    [
+        (("revision",), KeyError, r"^graph: missing field 'revision'$"),
+        (("components",), [[1, "2"]], r"^graph: field 'components' should be a list of lists of integers"),
+        (("components",), [1, 2], r"^graph: field 'components' should be a list of lists of integers"),
+        (("nodes", 0, "pose"), [0.0] * 11, r"^graph\.nodes\[0\]: field 'pose' should be a list of 12 numbers"),
+        (("nodes", 0, "session_id"), None, r"^graph\.nodes\[0\]: field 'session_id' should be an integer"),
+        (("edges",), {}, r"^graph: field 'edges' should be a list"),
+        (("edges", 0, "T"), KeyError, r"^graph\.edges\[0\]: missing field 'T'$"),
+        (("edges", 0, "kind"), 3, r"^graph\.edges\[0\]: field 'kind' should be a string"),
+        (("edges", 0, "target"), True, r"^graph\.edges\[0\]: field 'target' should be an integer"),
+        (("edges", 0, "sigmas"), [0.1, "x"], r"^graph\.edges\[0\]: field 'sigmas' should be a list of numbers"),
+        (("edges", 0, "stats"), {"inliers": "88"}, r"^graph\.edges\[0\]: field 'stats' should be an object of num"),
+        (("edges", 0, "stats"), [88], r"^graph\.edges\[0\]: field 'stats' should be an object of numbers"),
+    ],
+)
+def test_malformed_graph_names_the_field(path, value, message):
+    client = _mock_client(lambda r: httpx.Response(200, json=_set(path, value)))
+    with client, pytest.raises(ResponseFormatError, match=message):
+        client.graph(7)
+
+
+def test_a_well_formed_graph_parses():
+    with _mock_client(lambda r: httpx.Response(200, json=_graph_body())) as client:
+        graph = client.graph(7)
+    assert graph.components == ((1, 2), (3,))
+    [edge] = graph.edges
+    assert (edge.kind, edge.source, edge.target, edge.stats) == ("loop", 11, 12, {"inliers": 88.0})
+    assert isinstance(edge.stats["inliers"], float) and len(edge.sigmas) == 6
+
+
+@pytest.mark.parametrize(
+    ("body", "call", "message"),
+    [
+        ({"optimised_at": "yesterday"}, "get_map", r"^map: field 'optimised_at' should be an ISO 8601 date-time"),
+        ({"components": "1"}, "get_map", r"^map: field 'components' should be an integer"),
+        ({"worker_lag_keyframes": 1.5}, "get_map", r"^map: field 'worker_lag_keyframes' should be an integer"),
+        ({"revision": None}, "merge_maps", r"^map: field 'revision' should be an integer"),
+        ({"aligned": "yes"}, "get_session", r"^session: field 'aligned' should be a boolean"),
+    ],
+)
+def test_malformed_shared_map_field_names_it(body, call, message):
+    valid_map = {"id": 7, "name": "m", "created_at": "2024-01-01T00:00:00+00:00"}
+    valid_map |= {"session_count": 1, "frame_count": 3, "keyframe_count": 1}
+    camera = {"fx": 1.0, "fy": 1.0, "cx": 0.0, "cy": 0.0, "width": 2, "height": 2}
+    valid_session = {"id": 1, "map_id": 7, "vehicle_id": "v", "camera": camera, "frame_count": 0}
+    valid_session |= {"keyframe_count": 0, "created_at": "2024-01-01T00:00:00+00:00"}
+    base = valid_session if call == "get_session" else valid_map
+    client = _mock_client(lambda r: httpx.Response(200, json={**base, **body}))
+    method = getattr(client, call)
+    with client, pytest.raises(ResponseFormatError, match=message):
+        method(7, source_map_id=8) if call == "merge_maps" else method(7)

@@ -7,11 +7,13 @@ import random
 import httpx
 import pytest
 
-from clients import ConnectError, MapClient, NotFoundError, ServerError, ValidationError
+from clients import Camera, ConnectError, MapClient, NotFoundError, ServerError, ValidationError
 from clients._base import RetryPolicy
 from clients.exceptions import InFlightError, RateLimitError, TransportError, error_for_response
 from tests.clients.fake_service import Fault
-from tests.clients.transports import RefuseFirst
+from tests.clients.transports import DropAnswers, RefuseFirst
+
+CAMERA = Camera(fx=500.0, fy=500.0, cx=16.0, cy=12.0, width=32, height=24)
 
 
 def test_transient_errors_are_retried_then_succeed(make_client, state):
@@ -125,3 +127,62 @@ def test_what_the_policy_retries():
     for exc in (TransportError("x"), _api_error(503), in_flight):
         assert not retried(exc, idempotent=False), exc
     assert isinstance(_api_error(422, "invalid_input"), ValidationError)
+
+
+# --------------------------------------------------------------------------- the shared map
+
+
+def _two_overlapping_maps(client, make_pngs):
+    maps = []
+    for name in ("one", "two"):
+        m = client.create_map(name)
+        session = client.create_session(m.id, vehicle_id="v", camera=CAMERA)
+        client.upload_sequence(session, make_pngs(4), progress=False)  # the same images: they overlap
+        maps.append(m)
+    return maps
+
+
+def test_graph_is_retried_like_a_read(make_client, state, make_pngs):
+    client = make_client(retries=3)
+    m = client.create_map("m")
+    state.faults["graph"] += [Fault(503, "db down", "unavailable"), Fault(500)]
+    assert client.graph(m.id).map_id == m.id
+    assert state.hits["graph"] == 3
+
+
+def test_merge_is_not_retried_after_a_5xx(make_client, state, make_pngs):
+    client = make_client(retries=3)
+    one, two = _two_overlapping_maps(client, make_pngs)
+    state.faults["merge"].append(Fault(503))
+    with pytest.raises(ServerError):
+        client.merge_maps(one.id, source_map_id=two.id)
+    assert state.hits["merge"] == 1
+
+
+def test_a_merge_whose_answer_is_lost_is_not_repeated(make_client, state, make_pngs):
+    """Repeating it would meet a 404 for the source the first attempt already removed."""
+    client = make_client(retries=3, wrap=lambda inner: DropAnswers(inner, select=_is_merge, nth={1}))
+    one, two = _two_overlapping_maps(client, make_pngs)
+    with pytest.raises(TransportError):
+        client.merge_maps(one.id, source_map_id=two.id)
+    assert state.hits["merge"] == 1
+    with pytest.raises(NotFoundError):  # how a caller learns that the merge happened
+        client.get_map(two.id)
+    assert client.get_map(one.id).session_count == 2
+
+
+def test_a_merge_that_never_reached_the_service_is_retried(make_client, state, make_pngs):
+    one, two = _two_overlapping_maps(make_client(), make_pngs)
+    refuse = {}
+
+    def wrap(inner):
+        refuse["t"] = RefuseFirst(inner, count=2)
+        return refuse["t"]
+
+    client = make_client(retries=3, wrap=wrap)
+    assert client.merge_maps(one.id, source_map_id=two.id).session_count == 2
+    assert refuse["t"].refused == 2 and state.hits["merge"] == 1
+
+
+def _is_merge(request: httpx.Request) -> bool:
+    return request.method == "POST" and request.url.path.endswith("/merge")

@@ -152,3 +152,30 @@ def test_table_checks_shapes() -> None:
             component=np.zeros(3),
             positions=np.zeros(3),
         )
+
+
+def test_verification_takes_each_camera_s_own_intrinsics(two_passes, flow) -> None:  # type: ignore[no-untyped-def]
+    """Another vehicle's camera with a longer lens: image b zoomed 1.1x about its centre."""
+    import cv2
+
+    from models.data.kitti import Intrinsics
+
+    first, second = two_passes
+    gt1, gt2 = first.require_poses(), second.require_poses()
+    k = first.intrinsics
+    zoom = 1.1
+    Z = np.array([[zoom, 0, (1 - zoom) * k.cx], [0, zoom, (1 - zoom) * k.cy]])
+    k_b = Intrinsics(k.fx * zoom, k.fy * zoom, k.cx, k.cy, k.width, k.height)
+    right, ignored = [], []
+    for i, j in ((22, 21), (41, 40), (56, 55)):  # b a frame behind: the zoom makes up part of the step
+        image_b = cv2.warpAffine(_rgb(second, j), Z, (k.width, k.height), flags=cv2.INTER_LINEAR)
+        truth = se3_inverse(gt1[i]) @ gt2[j]
+        v = verify_relative_pose(flow, _rgb(first, i), image_b, k, 1.65, LoopConfig(), intrinsics_b=k_b)
+        assert v.accepted, (i, j, v.reason, v.stats)
+        right.append(float(np.degrees(rotation_angle(v.T_a_b[:3, :3].T @ truth[:3, :3]))))
+        w = verify_relative_pose(flow, _rgb(first, i), image_b, k, 1.65, LoopConfig())
+        ignored.append(np.inf if w.T_a_b is None else float(np.linalg.norm(w.T_a_b[:3, 3] - truth[:3, 3])))
+        assert np.linalg.norm(v.T_a_b[:3, 3] - truth[:3, 3]) < 0.1 + 0.15 * np.linalg.norm(truth[:3, 3])
+    assert max(right) < 0.5, right
+    # with one camera's intrinsics for both, the geometry is wrong: rejected or far off
+    assert min(ignored) > 0.3, ignored

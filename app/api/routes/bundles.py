@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, File, Form, Response, UploadFile, status
+from fastapi import APIRouter, File, Form, Request, Response, UploadFile, status
 from fastapi.responses import StreamingResponse
 
 from app.api.deps import Access, ServicesDep
@@ -44,10 +44,23 @@ def export_map(
 def import_map(
     services: ServicesDep,
     bundle: Annotated[UploadFile, File(description="A map bundle from GET /v1/maps/{id}/export?format=bundle.")],
+    request: Request,
     name: Annotated[
         str | None, Form(max_length=200, description="Name of the new map (default: the bundle's).")
     ] = None,
+    merge_into: Annotated[
+        int | None,
+        Form(
+            description="Merge the bundle into this map instead of keeping it as a new one (409, and nothing "
+            "stored, when the two share no verified overlap)."
+        ),
+    ] = None,
 ) -> dict[str, Any]:
     return bundles.import_bundle(
-        services, bundle=bundle.file, name=name, max_bytes=services.settings.max_upload_bytes * 4
+        services,
+        bundle=bundle.file,
+        name=name,
+        max_bytes=services.settings.max_upload_bytes * 4,
+        merge_into=merge_into,
+        builder=request.app.state.builder,
     )

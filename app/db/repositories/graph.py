@@ -42,6 +42,7 @@ class Claim:
     token: int
     keyframe_hwm: int
     owner: str
+    needs_optimise: bool = False
 
 
 def ensure_builder_state(session: Session, *, map_id: int) -> MapBuilderState:
@@ -67,7 +68,9 @@ def claim_map_work(
     Commit right after, so the lease is visible; the work itself runs outside this transaction.
     """
     now = utcnow()
-    pending = exists().where(Keyframe.map_id == MapBuilderState.map_id, Keyframe.id > MapBuilderState.keyframe_hwm)
+    pending = (
+        exists().where(Keyframe.map_id == MapBuilderState.map_id, Keyframe.id > MapBuilderState.keyframe_hwm)
+    ) | MapBuilderState.needs_optimise.is_(True)
     free = (MapBuilderState.lease_until.is_(None)) | (MapBuilderState.lease_until < now)
     query = select(MapBuilderState).where(free)
     if map_id is not None:
@@ -83,7 +86,13 @@ def claim_map_work(
     row.lease_until = now + lease
     row.lease_token = row.lease_token + 1
     session.flush()
-    return Claim(map_id=row.map_id, token=row.lease_token, keyframe_hwm=int(row.keyframe_hwm), owner=owner)
+    return Claim(
+        map_id=row.map_id,
+        token=row.lease_token,
+        keyframe_hwm=int(row.keyframe_hwm),
+        owner=owner,
+        needs_optimise=bool(row.needs_optimise) or force,
+    )
 
 
 def renew_claim(session: Session, *, claim: Claim, lease: timedelta) -> None:
@@ -106,7 +115,9 @@ def finish_claim(session: Session, *, claim: Claim, keyframe_hwm: int) -> None:
     done = session.execute(
         update(MapBuilderState)
         .where(MapBuilderState.map_id == claim.map_id, MapBuilderState.lease_token == claim.token)
-        .values(keyframe_hwm=keyframe_hwm, lease_owner=None, lease_until=None, updated_at=utcnow())
+        .values(
+            keyframe_hwm=keyframe_hwm, lease_owner=None, lease_until=None, needs_optimise=False, updated_at=utcnow()
+        )
         .execution_options(synchronize_session=False)
     )
     if done.rowcount != 1:  # type: ignore[attr-defined]
@@ -389,6 +400,16 @@ def move_map_contents(session: Session, *, source_id: int, target_id: int) -> li
             .execution_options(synchronize_session=False)
         )
     return [int(i) for i in moved]
+
+
+def request_optimisation(session: Session, *, map_id: int) -> None:
+    """Have the map's next worker job optimise it even without new keyframes."""
+    session.execute(
+        update(MapBuilderState)
+        .where(MapBuilderState.map_id == map_id)
+        .values(needs_optimise=True)
+        .execution_options(synchronize_session=False)
+    )
 
 
 def raise_builder_hwm(session: Session, *, map_id: int, at_least: int) -> None:

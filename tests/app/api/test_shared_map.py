@@ -149,7 +149,7 @@ def test_merge_joins_two_maps_and_refuses_maps_that_never_meet(make_client, stre
     before = client.get(f"/v1/maps/{m1['id']}").json()
     refused = client.post(f"/v1/maps/{m1['id']}/merge", json={"source_map_id": m3["id"]})
     assert refused.status_code == 409, refused.text
-    assert "overlap" in refused.json()["detail"]
+    assert refused.json()["code"] == "no_overlap" and "overlap" in refused.json()["detail"]
     assert client.get(f"/v1/maps/{m3['id']}").status_code == 200  # nothing changed
     assert client.get(f"/v1/maps/{m1['id']}").json()["keyframe_count"] == before["keyframe_count"]
 
@@ -167,6 +167,39 @@ def test_merge_joins_two_maps_and_refuses_maps_that_never_meet(make_client, stre
     ).json()
     assert r["aligned"] is True
     assert client.post(f"/v1/maps/{m1['id']}/merge", json={"source_map_id": m1["id"]}).status_code == 422
+
+
+def test_a_downloaded_bundle_merges_into_a_map(make_client, street, island) -> None:  # type: ignore[no-untyped-def]
+    client = make_client()
+    a_drive, b_drive = street
+    m1 = client.post("/v1/maps", json={"name": "mine"}).json()
+    m2 = client.post("/v1/maps", json={"name": "theirs"}).json()
+    m3 = client.post("/v1/maps", json={"name": "elsewhere"}).json()
+    _upload(client, m1["id"], a_drive, A_FRAMES, "A")
+    _upload(client, m2["id"], b_drive, B_FRAMES, "B")
+    _upload(client, m3["id"], island, (0, 60), "C")
+    MapBuilder(client.app.state.services).run_until_idle()
+    far = client.get(f"/v1/maps/{m3['id']}/export?format=bundle").content
+    theirs = client.get(f"/v1/maps/{m2['id']}/export?format=bundle").content
+    maps_before = client.get("/v1/maps").json()["count"]
+
+    refused = client.post(
+        "/v1/maps/import", files={"bundle": ("far.zip", far, "application/zip")}, data={"merge_into": str(m1["id"])}
+    )
+    assert refused.status_code == 409, refused.text
+    assert client.get("/v1/maps").json()["count"] == maps_before  # the staged import was removed again
+
+    merged = client.post(
+        "/v1/maps/import", files={"bundle": ("b.zip", theirs, "application/zip")}, data={"merge_into": str(m1["id"])}
+    )
+    assert merged.status_code == 201, merged.text
+    body = merged.json()
+    assert body["id"] == m1["id"] and body["session_count"] == 2 and body["components"] == 1
+    assert client.get("/v1/maps").json()["count"] == maps_before
+    missing = client.post(
+        "/v1/maps/import", files={"bundle": ("b.zip", theirs, "application/zip")}, data={"merge_into": "999999"}
+    )
+    assert missing.status_code == 404
 
 
 def test_a_job_that_dies_mid_optimisation_loses_nothing(make_client, street, monkeypatch) -> None:  # type: ignore[no-untyped-def]

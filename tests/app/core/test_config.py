@@ -65,6 +65,7 @@ def test_every_error_maps_to_its_http_status() -> None:
         errors.NotFound: 404,
         errors.Conflict: 409,
         errors.IdempotencyInFlight: 409,
+        errors.NoOverlap: 409,
         errors.InvalidInput: 422,
         errors.IdempotencyMismatch: 422,
         errors.PayloadTooLarge: 413,
