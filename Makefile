@@ -41,6 +41,7 @@ bench: $(STAMP)
 	$(PY) -m bench.speed
 	$(PY) -m bench.ingest
 	$(PY) -m bench.reloc_latency
+	$(PY) -m bench.shared_map --shared $(SHARED)
 
 clean:
 	rm -rf .venv .pytest_cache .mypy_cache .ruff_cache

@@ -8,9 +8,14 @@ launcher does it.
 from __future__ import annotations
 
 import sys
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
+
+if TYPE_CHECKING:
+    from sqlalchemy.orm import Session, sessionmaker
+
+    from app.db.repositories.keys import KeyRecord
 
 from models.cli import register as register_models
 
@@ -26,18 +31,81 @@ db_app = typer.Typer(help="The service's database.", no_args_is_help=True)
 cli.add_typer(db_app, name="db")
 
 
+keys_app = typer.Typer(help="API keys (on the database ATDN_DATA_DIR / ATDN_DATABASE_URL name).", no_args_is_help=True)
+cli.add_typer(keys_app, name="keys")
+
+
 @cli.command("serve")
 def serve(
     host: Annotated[str, typer.Option(help="Address to bind.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port to bind.")] = 8000,
     log_level: Annotated[str, typer.Option(help="uvicorn log level.")] = "info",
+    insecure_dev: Annotated[
+        bool, typer.Option("--insecure-dev", help="No API keys: anyone who reaches the port is an admin.")
+    ] = False,
 ) -> None:
-    """Run the map service under uvicorn (settings from ATDN_* variables; docs at /docs)."""
+    """Run the map service under uvicorn (settings from ATDN_* variables; docs at /docs).
+
+    API keys are required on /v1 unless --insecure-dev (or ATDN_AUTH=off); make one with
+    `atdn keys create --role admin`.
+    """
     import uvicorn
 
+    from app.core.config import get_settings
     from app.main import create_app
 
-    uvicorn.run(create_app(), host=host, port=port, log_level=log_level)
+    settings = get_settings()
+    if insecure_dev:
+        settings = settings.model_copy(update={"auth": False})
+    uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level)
+
+
+def _key_sessions() -> sessionmaker[Session]:
+    from app.core.config import get_settings
+    from app.db import migrate
+    from app.db.engine import engine_from_settings, session_factory
+
+    settings = get_settings()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    migrate.upgrade(settings.effective_database_url)
+    return session_factory(engine_from_settings(settings))
+
+
+def _key_line(k: KeyRecord) -> str:
+    scope = "all maps" if k.role == "admin" else "maps " + ",".join(str(m) for m in sorted(k.map_ids))
+    state = "revoked" if k.revoked else "active"
+    return f"{k.id:>5}  atdn_{k.prefix}_…  {k.role:<8} {state:<8} {scope}  {k.name}"
+
+
+@keys_app.command("create")
+def keys_create(
+    role: Annotated[str, typer.Option(help="admin: everything; vehicle: sessions, uploads, reads on its maps.")],
+    map_ids: Annotated[list[int] | None, typer.Option("--map", help="A map a vehicle key may use (repeat).")] = None,
+    name: Annotated[str, typer.Option(help="What the key is for.")] = "",
+) -> None:
+    """Make an API key. It is printed once, alone on the last line; only its hash is stored."""
+    from app.services import access
+
+    made = access.create_key(_key_sessions(), role=role, map_ids=map_ids or [], name=name)
+    typer.echo(f"created: {_key_line(made.record)}", err=True)
+    typer.echo(made.key)
+
+
+@keys_app.command("list")
+def keys_list() -> None:
+    """Every key: id, shown prefix, role, state, scope (never the key)."""
+    from app.services import access
+
+    for k in access.list_keys(_key_sessions()):
+        typer.echo(_key_line(k))
+
+
+@keys_app.command("revoke")
+def keys_revoke(key_id: Annotated[int, typer.Argument(help="The key's id (atdn keys list).")]) -> None:
+    """Revoke a key: every request with it gets 401 from now on."""
+    from app.services import access
+
+    typer.echo(_key_line(access.revoke_key(_key_sessions(), key_id=key_id)))
 
 
 @cli.command("worker")

@@ -1,7 +1,8 @@
 """``make demo``: the main job end to end, on the embedded default (SQLite).
 
-1. Start the service (``atdn serve``, a real uvicorn on a loopback port), with its in-process
-   map-building worker off, so that the map can be shown before and after the worker runs.
+1. Make an admin API key (``atdn keys create``) and start the service (``atdn serve``, a real
+   uvicorn on a loopback port), with its in-process map-building worker off, so that the map
+   can be shown before and after the worker runs.
 2. Render a synthetic street (``atdn synth``) three times over: vehicle A's drive, vehicle B's
    (other exposure and noise) and a third pass whose frames are never uploaded (the queries).
 3. Upload A's drive, then B's, which starts where A is midway, in its own frame.
@@ -80,6 +81,16 @@ def main(argv: list[str] | None = None) -> None:
         "ATDN_WORKER": "false",
     }
     env.pop("ATDN_DATABASE_URL", None)
+    # API keys are on, as in any `atdn serve`: the demo makes its own admin key
+    made = subprocess.run(
+        [*ATDN, "keys", "create", "--role", "admin", "--name", "make demo"],
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    api_key = made.stdout.strip().splitlines()[-1]
+    print(f"made an admin API key: {api_key[:13]}… (atdn keys create --role admin)")
     log = (out / "service.log").open("w")
     server = subprocess.Popen(
         [*ATDN, "serve", "--port", str(port), "--log-level", "warning"], env=env, stdout=log, stderr=log
@@ -94,7 +105,7 @@ def main(argv: list[str] | None = None) -> None:
         seq_a, seq_b, seq_q = (KittiSequence.open(drives, s) for s in ("01", "02", "03"))
         gt = seq_a.require_poses()  # the three passes drive the same poses
 
-        with MapClient(base_url=url, timeout=120) as client:
+        with MapClient(base_url=url, timeout=120, api_key=api_key) as client:
             deadline = time.time() + 120
             while True:
                 try:

@@ -36,6 +36,8 @@ def create_app(settings: Settings | None = None, *, pipeline: Pipeline | None = 
             builder = MapBuilder(services)
             builder.start()
         app.state.builder = builder
+        if not settings.auth:
+            log.warning("API keys are OFF (--insecure-dev / ATDN_AUTH=off): anyone who reaches the port is an admin")
         log.info(
             "atdn up: %s, models %s, map-building worker %s",
             services.database_kind,

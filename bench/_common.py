@@ -79,11 +79,18 @@ def check_weights(weights: Path) -> tuple[Path, Path]:
 def service_settings(
     data_dir: Path, *, weights: Path, database_url: str | None, vo_mode: str | None = None, **overrides: Any
 ) -> Any:
-    """``Settings.explicit`` for the benchmarks: the given weights and database, defaults otherwise."""
+    """``Settings.explicit`` for the benchmarks: the given weights and database, defaults otherwise
+    (API keys off: the benchmarks measure the pipeline, not the one indexed key lookup)."""
     from app.core.config import Settings
 
     vo, mapper = check_weights(weights)
-    values: dict[str, Any] = {"data_dir": data_dir, "vo_weights": vo, "mapper_weights": mapper, **overrides}
+    values: dict[str, Any] = {
+        "data_dir": data_dir,
+        "vo_weights": vo,
+        "mapper_weights": mapper,
+        "auth": False,
+        **overrides,
+    }
     if database_url:
         values["database_url"] = database_url
     if vo_mode is not None:

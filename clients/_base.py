@@ -19,6 +19,7 @@ from typing import IO, Any
 
 import httpx
 
+from clients._keys import API_KEY_ENV, api_key_from_env, key_problem, redact_api_key
 from clients.exceptions import (
     ConflictError,
     ConnectError,
@@ -406,12 +407,16 @@ class BaseMapClient:
         self.base_url = str(url).rstrip("/")
         self.retry_policy = RetryPolicy(retries=retries, backoff_s=backoff_s, max_backoff_s=max_backoff_s)
         self._rng = random.Random()
-        self._headers = {"User-Agent": USER_AGENT, **(headers or {})}
-        if api_key:
-            self._headers["Authorization"] = f"Bearer {api_key}"
+        self._headers = httpx.Headers({"User-Agent": USER_AGENT, **(headers or {})})
+        key = _api_key(api_key, explicit_header="authorization" in self._headers)
+        # On the httpx client, so every request carries it: streamed ones and retries alike.
+        if key is not None:
+            self._headers["Authorization"] = f"Bearer {key}"
+        self._key_hint = redact_api_key(key) if key is not None else None
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(base_url={self.base_url!r})"
+        key = f", api_key={self._key_hint!r}" if self._key_hint is not None else ""
+        return f"{type(self).__name__}(base_url={self.base_url!r}{key})"
 
     # ---- building
 
@@ -584,6 +589,24 @@ class BaseMapClient:
             part = ("bundle", ("map.atdn.zip", bytes(bundle), "application/octet-stream"))
         data = {"name": name} if name is not None else None
         return RequestSpec("POST", "/v1/maps/import", idempotent=False, data=data, files=[part])
+
+
+def _api_key(api_key: str | None, *, explicit_header: bool) -> str | None:
+    """The key to send: ``api_key``; when that is None, ``$ATDN_API_KEY`` (unless ``headers``
+    already carry an Authorization); ``""`` or an empty variable means none."""
+    if api_key is not None and explicit_header:
+        raise InputError("give an api_key or an Authorization header in headers, not both")
+    if api_key is None and explicit_header:
+        return None
+    if api_key is not None and not isinstance(api_key, str):
+        raise InputError(f"api_key must be a string, got {type(api_key).__name__}")
+    source = "api_key" if api_key is not None else f"${API_KEY_ENV}"
+    key = api_key if api_key is not None else api_key_from_env()
+    if not key:
+        return None
+    if (problem := key_problem(key)) is not None:
+        raise InputError(f"{source} ({redact_api_key(key)}) {problem}")
+    return key
 
 
 def _suffix_of(image: bytes | Path) -> str:

@@ -1,8 +1,9 @@
 """``atdn client ...``: the vehicle's commands, each a thin shell over a ``clients`` call.
 
 Mount with ``cli.add_typer(client_app, name="client")``. Known client errors (the
-``MapClientError`` tree) become one red line on stderr and exit code 1; the commands handle
-that themselves, so the group behaves the same mounted or run alone (``python -m clients.cli``).
+``MapClientError`` tree, a refused API key included) become one red line on stderr and exit
+code 1; the commands handle that themselves, so the group behaves the same mounted or run alone
+(``python -m clients.cli``). Every command takes ``--api-key`` (default: ``$ATDN_API_KEY``).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from typing import Annotated, Any
 import typer
 
 from clients._base import DEFAULT_BASE_URL
+from clients._keys import API_KEY_ENV
 from clients.client import MapClient
 from clients.exceptions import MapClientError
 
@@ -32,7 +34,9 @@ client_app = typer.Typer(
 UrlOpt = Annotated[str, typer.Option("--url", envvar="ATDN_URL", help="Base URL of the map service.")]
 MapOpt = Annotated[str, typer.Option("--map", help="Map name, or numeric id.")]
 ApiKeyOpt = Annotated[
-    str | None, typer.Option("--api-key", envvar="ATDN_API_KEY", help="Bearer API key.", show_default=False)
+    str | None,
+    # Not typer's envvar=: the client reads the variable itself, and names it when it is malformed.
+    typer.Option("--api-key", help=f"API key, sent as a bearer token (default: ${API_KEY_ENV}).", show_default=False),
 ]
 TimeoutOpt = Annotated[float, typer.Option("--timeout", help="Seconds to wait for each answer.")]
 RetriesOpt = Annotated[int, typer.Option("--retries", help="Retries of a failed request that is safe to repeat.")]

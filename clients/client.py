@@ -106,7 +106,11 @@ class MapClient(BaseMapClient):
 
     ``retries`` bounds the repeats of one request (so ``retries + 1`` attempts at most);
     ``backoff_s`` is the first back-off step, doubled per retry up to ``max_backoff_s``.
-    ``api_key`` is sent as ``Authorization: Bearer <key>``; ``headers`` go on every request.
+    ``api_key`` (default: ``$ATDN_API_KEY``; ``""`` sends none) goes on every request as
+    ``Authorization: Bearer <key>``, retries and streamed downloads included; a key the service
+    refuses is an ``AuthError`` (401, or 403 where its role may not do the thing), never retried.
+    Only its id (``atdn_1a2b3c4d…``) ever appears in ``repr`` or a message. ``headers`` go on
+    every request too.
     """
 
     def __init__(

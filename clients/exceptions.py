@@ -8,7 +8,7 @@
     ├── ResponseFormatError            a 2xx answer that does not follow the API contract
     └── APIError                       the service answered 4xx/5xx: status_code, detail, code, response
         ├── AuthError                  401 no or unknown API key, 403 the key may not do this
-        ├── NotFoundError              404 no such map, session or keyframe
+        ├── NotFoundError              404 no such map, session or keyframe (or one outside the key's scope)
         ├── ConflictError              409 clashes with the stored state (e.g. not the next frame index)
         │   └── InFlightError   retry  409 idempotency_in_flight: the same key is still being processed
         ├── PayloadTooLargeError       413 the body, an image or the batch is over the service's limit
@@ -19,7 +19,8 @@
 
 ``retry`` marks the classes whose ``retriable`` is true: the client retries those, with back-off,
 on requests that are safe to repeat (see ``clients.client``). Every ``APIError`` keeps the
-``httpx.Response`` it came from; every ``TransportError`` chains the ``httpx`` exception.
+``httpx.Response`` it came from; every ``TransportError`` chains the ``httpx`` exception. No
+message shows more of an API key than its id (``atdn_1a2b3c4d…``).
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import httpx
+
+from clients._keys import API_KEY_ENV, redact_api_key
 
 __all__ = [
     "APIError",
@@ -104,15 +107,34 @@ class APIError(MapClientError):
         self.code = code
         request = response.request
         suffix = f" ({code})" if code else ""
-        super().__init__(f"{request.method} {request.url.path} -> {response.status_code}: {detail}{suffix}")
+        hint = self._hint()
+        super().__init__(
+            f"{request.method} {request.url.path} -> {response.status_code}: {detail}{suffix}"
+            + (f"; {hint}" if hint else "")
+        )
+
+    def _hint(self) -> str | None:
+        """What the client knows that the service's detail does not say (none by default)."""
+        return None
 
 
 class AuthError(APIError):
-    """401: no or an unknown API key; 403: the key's role does not allow the operation."""
+    """401: no or an unknown API key; 403: the key's role does not allow the operation.
+
+    One class for both: ``status_code`` tells them apart, ``code`` is the service's
+    (``unauthenticated`` / ``forbidden``). The message adds which key was sent, as its id only.
+    """
+
+    def _hint(self) -> str | None:
+        sent = self.response.request.headers.get("authorization")
+        if sent is None:
+            return f"no API key was sent (set {API_KEY_ENV} or pass one)" if self.status_code == 401 else None
+        scheme, _, key = sent.partition(" ")
+        return f"the API key sent was {redact_api_key(key)}" if scheme.lower() == "bearer" else None
 
 
 class NotFoundError(APIError):
-    """404: the map, session or keyframe does not exist."""
+    """404: the map, session or keyframe does not exist, or is outside the vehicle key's scope."""
 
 
 class ConflictError(APIError):

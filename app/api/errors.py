@@ -9,7 +9,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.core.errors import ServiceError
+from app.core.errors import ServiceError, Unauthenticated
 from models.errors import AtdnError, DataFormatError, WeightsError
 
 log = logging.getLogger("atdn.api")
@@ -24,7 +24,10 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _service(_: Request, exc: ServiceError) -> JSONResponse:
         if exc.http_status >= 500:
             log.error("service error: %s", exc.detail)
-        return _json(exc.http_status, exc.detail, exc.code)
+        response = _json(exc.http_status, exc.detail, exc.code)
+        if isinstance(exc, Unauthenticated):
+            response.headers["WWW-Authenticate"] = 'Bearer realm="atdn"'
+        return response
 
     @app.exception_handler(AtdnError)
     async def _core(_: Request, exc: AtdnError) -> JSONResponse:

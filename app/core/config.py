@@ -63,6 +63,9 @@ class Settings(BaseSettings):
         default=500, ge=1, description="Save a map's FAISS index after this many new keyframes (and at shutdown)."
     )
     migrate_on_start: bool = Field(default=True, description="Run the Alembic migrations when the service starts.")
+    auth: bool = Field(
+        default=True, description="Require an API key on /v1 (ATDN_AUTH=off or `atdn serve --insecure-dev`: no)."
+    )
     # The map-building worker (loop closure, pose graph, multi-session alignment).
     worker: bool = Field(default=True, description="Run the map-building worker inside `atdn serve`.")
     worker_poll_s: float = Field(default=1.0, gt=0, description="How often an idle worker looks for new keyframes.")

@@ -187,6 +187,9 @@ class IdempotencyRecord(Base):
     response_json: Mapped[str | None] = mapped_column(Text)
     status_code: Mapped[int | None] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # renewed every few seconds while the request runs: a claim whose heartbeat stopped (its
+    # process died) is taken over by the next request with the key (NULL: created_at counts)
+    heartbeat_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
 
 
@@ -255,3 +258,39 @@ class MapBuilderState(Base):
     # set when the graph changed without new keyframes (a merge): the next job optimises
     needs_optimise: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+ROLE_ADMIN = "admin"
+ROLE_VEHICLE = "vehicle"
+
+
+class ApiKey(Base):
+    """An API key: its role, its shown prefix and the SHA-256 of the whole key (never the key).
+
+    Keys are 32 random bytes, so a fast hash is enough: nobody can search 2^256 keys, and a
+    slow password hash would cost every request tens of milliseconds for nothing. A vehicle
+    key is scoped to the maps in ``api_key_maps``; an admin key to everything.
+    """
+
+    __tablename__ = "api_keys"
+    __table_args__ = (
+        CheckConstraint(f"role IN ('{ROLE_ADMIN}', '{ROLE_VEHICLE}')", name="role_known"),
+        _AUTOINCREMENT,
+    )
+
+    id: Mapped[int] = mapped_column(IdType, primary_key=True)
+    name: Mapped[str] = mapped_column(String(NAME_LEN), default="")
+    role: Mapped[str] = mapped_column(String(16))
+    prefix: Mapped[str] = mapped_column(String(16), unique=True)
+    key_sha256: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+
+class ApiKeyMap(Base):
+    """A map a vehicle key may use (deleting the map or the key deletes the grant)."""
+
+    __tablename__ = "api_key_maps"
+
+    key_id: Mapped[int] = mapped_column(IdType, ForeignKey("api_keys.id", ondelete="CASCADE"), primary_key=True)
+    map_id: Mapped[int] = mapped_column(IdType, ForeignKey("maps.id", ondelete="CASCADE"), primary_key=True, index=True)

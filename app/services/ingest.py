@@ -6,8 +6,10 @@ One function, :func:`ingest_frames`, owns the whole operation and its transactio
    model runs; a bad batch stores nothing.
 2. With an ``Idempotency-Key`` the request is claimed first (Stripe / IETF draft): a replay
    returns the stored response, the same key with another payload is 422, the same key while
-   the first request runs is 409. A claim whose worker died is taken over after
-   ``STALE_CLAIM``.
+   the first request runs is 409. The claim is a lease: a heartbeat renews it every
+   ``HEARTBEAT`` while the request runs, and a claim whose heartbeat stopped for
+   ``STALE_CLAIM`` (its process was killed) is taken over, so a vehicle's retry after a crash
+   succeeds within seconds.
 3. Flow, VO and the encoder run on the whole batch at once. VO continues across batches from
    the session's tail frame, which the database keeps, so it also continues across restarts.
 4. Frames, keyframes, the new tail and the stored response are written in one transaction:
@@ -20,7 +22,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Sequence
+import logging
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any
@@ -41,7 +46,10 @@ from models.data.kitti import Intrinsics
 from models.geometry import to_homogeneous
 from models.keyframes import KeyframeSelector
 
-STALE_CLAIM = timedelta(minutes=5)
+log = logging.getLogger(__name__)
+
+STALE_CLAIM = timedelta(seconds=15)
+HEARTBEAT = timedelta(seconds=4)
 
 
 @dataclass(frozen=True)
@@ -105,7 +113,8 @@ def ingest_frames(
             if record.status == IDEMPOTENCY_COMPLETED:
                 return int(record.status_code or 200), json.loads(record.response_json or "{}")
     try:
-        return _ingest(services, session_id=session_id, uploads=uploads, meta=parsed, record=record)
+        with _heartbeat(services, record):
+            return _ingest(services, session_id=session_id, uploads=uploads, meta=parsed, record=record)
     except BaseException:
         if record is not None:
             with services.sessions() as db:
@@ -113,6 +122,37 @@ def ingest_frames(
                 repo.idempotency_release(db, record=record)
                 db.commit()
         raise
+
+
+@contextmanager
+def _heartbeat(services: Services, record: IdempotencyRecord | None) -> Iterator[None]:
+    """Renew the request's idempotency claim every ``HEARTBEAT`` until the block ends."""
+    if record is None:
+        yield
+        return
+    stop = threading.Event()
+    record_id = record.id
+
+    def beat() -> None:
+        while not stop.wait(HEARTBEAT.total_seconds()):
+            try:
+                with services.sessions() as db:
+                    begin_write(db)
+                    alive = repo.idempotency_heartbeat(db, record_id=record_id)
+                    db.commit()
+            except Exception:  # a missed beat only shortens the lease; the request goes on
+                log.warning("idempotency heartbeat failed", exc_info=True)
+                continue
+            if not alive:
+                return
+
+    thread = threading.Thread(target=beat, name="idempotency-heartbeat", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
 
 
 def _ingest(

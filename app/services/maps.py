@@ -6,6 +6,7 @@ the API contract; each owns its transaction.
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from typing import Any, Literal
 
 import numpy as np
@@ -130,11 +131,14 @@ def create_map(services: Services, *, name: str, description: str = "", encoder_
         return map_out(repo.get_map_summary(db, map_id=row.id), graph_fields(db, row.id))
 
 
-def list_maps(services: Services, *, offset: int = 0, limit: int = 100) -> dict[str, Any]:
-    """A page of maps; ``count`` is the number of maps in all, for paging."""
+def list_maps(
+    services: Services, *, offset: int = 0, limit: int = 100, only: Collection[int] | None = None
+) -> dict[str, Any]:
+    """A page of maps (of ``only`` these, if given: a vehicle key's); ``count`` is all of them."""
     with services.sessions() as db:
-        data = [map_out(s, graph_fields(db, s.map.id)) for s in repo.list_maps(db, offset=offset, limit=limit)]
-        return {"data": data, "count": repo.count_maps(db)}
+        page = repo.list_maps(db, offset=offset, limit=limit, map_ids=only)
+        data = [map_out(s, graph_fields(db, s.map.id)) for s in page]
+        return {"data": data, "count": repo.count_maps(db, map_ids=only)}
 
 
 def count_maps(services: Services) -> int:

@@ -7,6 +7,7 @@
   ``async`` (``AsyncMapClient`` over ``httpx.ASGITransport``, driven through a blocking portal),
   so one test body checks both clients. ``make_client(wrap=...)`` puts a fault-injecting
   transport (``transports``) around the real one.
+- no test sees the developer's ``$ATDN_API_KEY`` (autouse); a test that wants one sets it.
 """
 
 from __future__ import annotations
@@ -30,6 +31,12 @@ from tests.clients.fake_service import FakeState, make_app
 
 # Tiny back-off: tests count attempts, they do not wait for them.
 FAST = {"retries": 3, "backoff_s": 0.001, "max_backoff_s": 0.005}
+
+
+@pytest.fixture(autouse=True)
+def _no_api_key_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The clients read ``$ATDN_API_KEY``; a developer's own key must not reach the tests."""
+    monkeypatch.delenv("ATDN_API_KEY", raising=False)
 
 
 @pytest.fixture

@@ -3,9 +3,10 @@
 It implements the contract's shapes and ingest semantics (contiguous frame indices, 409 with
 the expected index, Idempotency-Key replay / mismatch / in-flight) and lets a test inject
 faults: a queue of error answers per endpoint, a stall after an ingest commits, forgetting
-idempotency records, a download that breaks half way. Poses are synthetic (frame i sits at
-z = i in the map frame, at x = 10, z = i in its session's own frame); every third frame
-becomes a keyframe.
+idempotency records, a download that breaks half way. With ``api_keys`` set, every route but
+``/health`` asks for ``Authorization: Bearer <one of them>`` and answers 401 without it. Poses
+are synthetic (frame i sits at z = i in the map frame, at x = 10, z = i in its session's own
+frame); every third frame becomes a keyframe.
 
 The shared map, in miniature: a map's first session is its frame (aligned), later ones are
 not; consecutive keyframes of a session are joined by odometry edges; place recognition is
@@ -80,7 +81,8 @@ class FakeState:
     break_export_once: bool = False
     export_padding_bytes: int = 0
     max_batch_frames: int = 8
-    api_key: str | None = None
+    # The keys the service accepts (None: it asks for none). ``/health`` stays open either way.
+    api_keys: set[str] | None = None
     legacy: bool = False
     worker_lag_keyframes: int = 0
 
@@ -95,11 +97,19 @@ class FakeState:
             self.ingest_keys.append(request.headers.get("idempotency-key"))
         auth = request.headers.get("authorization")
         self.auth_headers.append(auth)
-        if self.api_key is not None and auth != f"Bearer {self.api_key}":
-            raise ServiceFault(401, "missing or unknown API key", "unauthenticated")
+        if self.api_keys is not None and endpoint != "health":
+            self.authenticate(auth)
         if self.faults[endpoint]:
             f = self.faults[endpoint].pop(0)
             raise ServiceFault(f.status, f.detail, f.code, f.headers)
+
+    def authenticate(self, auth: str | None) -> None:
+        """401 with a bearer challenge unless ``auth`` is ``Bearer <an accepted key>``."""
+        scheme, _, key = (auth or "").partition(" ")
+        if scheme.lower() == "bearer" and key in (self.api_keys or ()):
+            return
+        detail = "missing API key" if auth is None else "unknown API key"
+        raise ServiceFault(401, detail, "unauthenticated", {"WWW-Authenticate": "Bearer"})
 
     def map_or_404(self, map_id: int) -> dict[str, Any]:
         if map_id not in self.maps:

@@ -193,3 +193,62 @@ def test_graph_errors_are_one_red_line(live_url, state, tmp_path):
     one = _map_id(state, "one")
     assert (result.exit_code, result.stderr) == (1, f"error: GET /v1/maps/{one}/graph -> 503: db down (unavailable)\n")
     assert result.stdout == "" and not out.exists()
+
+
+# --------------------------------------------------------------------------- API keys
+
+KEY = "atdn_1a2b3c4d_q7Xv2-LmN9_pRt4sWz8KbYc3HdF6gJ0aE5uIo1VxQwS"
+WRONG_KEY = "atdn_ffffffff_Rk2-wQ9_zT4xLp7VbN3cHy8JdM5fGs1aE6uKo0iXqWe"
+
+
+def test_api_key_option_and_environment(live_url, state, tmp_path, monkeypatch):
+    state.api_keys = {KEY}
+    seq = write_kitti_sequence(tmp_path, frames=4)
+    result = _run("upload", "--url", live_url, "--map", "m", "--no-progress", "--api-key", KEY, str(seq))
+    assert result.exit_code == 0, result.output
+    monkeypatch.setenv("ATDN_API_KEY", KEY)
+    result = _run("graph", "--url", live_url, "--map", "m")
+    assert result.exit_code == 0, result.output
+    monkeypatch.setenv("ATDN_API_KEY", WRONG_KEY)
+    result = _run("export", "--url", live_url, "--map", "m", "--out", str(tmp_path / "m.zip"), "--api-key", KEY)
+    assert result.exit_code == 0, result.output  # the option wins over the environment
+    assert state.auth_headers == [f"Bearer {KEY}"] * state.hits.total()
+
+
+@pytest.mark.parametrize("command", ["upload", "relocalize", "export", "import", "merge", "graph"])
+def test_a_refused_key_is_one_red_line_for_every_command(live_url, state, tmp_path, command):
+    state.api_keys = {KEY}
+    seq = write_kitti_sequence(tmp_path, frames=2)
+    bundle = tmp_path / "m.atdn.zip"
+    bundle.write_text('{"name": "m"}')
+    args = {
+        "upload": ["--map", "m", "--no-progress", str(seq)],
+        "relocalize": ["--map", "m", str(seq / "image_2" / "000000.png")],
+        "export": ["--map", "m", "--out", str(tmp_path / "out.zip")],
+        "import": [str(bundle)],
+        "merge": ["--map", "m", "--source", "n"],
+        "graph": ["--map", "m"],
+    }[command]
+    result = _run(command, "--url", live_url, "--api-key", WRONG_KEY, *args)
+    assert result.exit_code == 1
+    first = "POST /v1/maps/import" if command == "import" else "GET /v1/maps"
+    assert result.stderr == (
+        f"error: {first} -> 401: unknown API key (unauthenticated); the API key sent was atdn_ffffffff…\n"
+    )
+    assert result.stdout == "" and state.hits.total() == 1  # not retried, though --retries is 5
+
+
+def test_a_missing_or_malformed_key_is_one_red_line(live_url, state, monkeypatch):
+    state.api_keys = {KEY}
+    result = _run("graph", "--url", live_url, "--map", "m")
+    assert (result.exit_code, result.stderr) == (
+        1,
+        "error: GET /v1/maps -> 401: missing API key (unauthenticated); no API key was sent (set ATDN_API_KEY or "
+        "pass one)\n",
+    )
+    monkeypatch.setenv("ATDN_API_KEY", f"{KEY} ")
+    result = _run("graph", "--url", live_url, "--map", "m")
+    assert result.exit_code == 1
+    assert result.stderr.startswith("error: $ATDN_API_KEY (atdn_1a2b3c4d…) has whitespace at character 58 of 58")
+    assert result.stderr.count("\n") == 1 and KEY[13:21] not in result.output
+    assert state.hits.total() == 1  # the malformed key was never sent

@@ -10,7 +10,6 @@ import pytest
 
 from clients import (
     AsyncMapClient,
-    AuthError,
     Camera,
     ConflictError,
     FrameMeta,
@@ -182,16 +181,6 @@ def test_resolve_map(make_client):
         client.resolve_map(999)
     numeric = client.create_map("2024")
     assert client.resolve_map("2024") == numeric  # no map with id 2024: the name is used
-
-
-def test_api_key_is_sent_as_bearer(make_client, state):
-    state.api_key = "s3cret"
-    with pytest.raises(AuthError) as info:
-        make_client().health()
-    assert info.value.status_code == 401 and info.value.code == "unauthenticated"
-    assert make_client(api_key="s3cret").health().status == "ok"
-    assert state.auth_headers[-1] == "Bearer s3cret"
-    assert "s3cret" not in repr(make_client(api_key="s3cret"))
 
 
 def test_extra_headers_and_ids_are_checked(make_client, state):

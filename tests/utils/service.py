@@ -52,6 +52,9 @@ def service_settings(data_dir: Path, database_url: str, **overrides: object) -> 
         # tests run the map-building worker explicitly (MapBuilder.run_until_idle), so that what
         # they assert does not race a background thread; the shared-map tests also run it live
         "worker": False,
+        # API keys are off here, as with `atdn serve --insecure-dev`; tests/app/api/test_auth.py
+        # turns them on and walks every route with every kind of caller
+        "auth": False,
         **overrides,
     }
     return Settings.explicit(data_dir=data_dir, database_url=database_url, **values)

@@ -7,9 +7,9 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, File, Form, Request, Response, UploadFile, status
 from fastapi.responses import StreamingResponse
 
-from app.api.deps import Access, ServicesDep
+from app.api.deps import Access, PrincipalDep, ServicesDep
 from app.schemas import MapOut
-from app.services import bundles
+from app.services import access, bundles
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"], dependencies=[Access])
 
@@ -22,9 +22,13 @@ _MEDIA = {"kitti": "text/plain", "tum": "text/plain", "json": "application/json"
     responses={200: {"content": {"application/zip": {}, "text/plain": {}, "application/json": {}}}},
 )
 def export_map(
-    map_id: int, services: ServicesDep, format: Literal["bundle", "kitti", "tum", "json"] = "bundle"
+    map_id: int,
+    services: ServicesDep,
+    who: PrincipalDep,
+    format: Literal["bundle", "kitti", "tum", "json"] = "bundle",
 ) -> Response:
     """Download the map: its keyframe poses as text/JSON, or the whole map as a bundle."""
+    access.authorize(who, map_id=map_id, action="read")
     if format == "bundle":
         fh, name = bundles.export_bundle(services, map_id=map_id)
 
@@ -43,6 +47,7 @@ def export_map(
 @router.post("/import", status_code=status.HTTP_201_CREATED, response_model=MapOut)
 def import_map(
     services: ServicesDep,
+    who: PrincipalDep,
     bundle: Annotated[UploadFile, File(description="A map bundle from GET /v1/maps/{id}/export?format=bundle.")],
     request: Request,
     name: Annotated[
@@ -56,6 +61,7 @@ def import_map(
         ),
     ] = None,
 ) -> dict[str, Any]:
+    access.authorize(who, map_id=merge_into, action="admin")
     return bundles.import_bundle(
         services,
         bundle=bundle.file,

@@ -8,36 +8,42 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile, status
 from fastapi.responses import JSONResponse
 
-from app.api.deps import Access, HeadsDep, PoseCacheDep, ServicesDep
+from app.api.deps import Access, HeadsDep, PoseCacheDep, PrincipalDep, ServicesDep
 from app.core.errors import InvalidInput
 from app.schemas import Camera, GraphOut, KeyframeList, MapCreate, MapList, MapOut, MergeRequest, RelocResponse
-from app.services import maps, merge, relocalize
+from app.services import access, maps, merge, relocalize
 from models.data.kitti import Intrinsics
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"], dependencies=[Access])
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=MapOut)
-def create_map(body: MapCreate, services: ServicesDep) -> dict[str, Any]:
+def create_map(body: MapCreate, services: ServicesDep, who: PrincipalDep) -> dict[str, Any]:
+    access.authorize(who, map_id=None, action="admin")
     return maps.create_map(services, name=body.name, description=body.description)
 
 
 @router.get("", response_model=MapList)
 def list_maps(
     services: ServicesDep,
+    who: PrincipalDep,
     offset: Annotated[int, Query(ge=0)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> dict[str, Any]:
-    return maps.list_maps(services, offset=offset, limit=limit)
+    return maps.list_maps(services, offset=offset, limit=limit, only=None if who.is_admin else who.map_ids)
 
 
 @router.get("/{map_id}", response_model=MapOut)
-def get_map(map_id: int, services: ServicesDep) -> dict[str, Any]:
+def get_map(map_id: int, services: ServicesDep, who: PrincipalDep) -> dict[str, Any]:
+    access.authorize(who, map_id=map_id, action="read")
     return maps.get_map(services, map_id=map_id)
 
 
 @router.delete("/{map_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_map(map_id: int, services: ServicesDep, pose_cache: PoseCacheDep, heads: HeadsDep) -> Response:
+def delete_map(
+    map_id: int, services: ServicesDep, who: PrincipalDep, pose_cache: PoseCacheDep, heads: HeadsDep
+) -> Response:
+    access.authorize(who, map_id=map_id, action="admin")
     maps.delete_map(services, map_id=map_id)
     pose_cache.drop(map_id)
     heads.drop(map_id)
@@ -45,14 +51,18 @@ def delete_map(map_id: int, services: ServicesDep, pose_cache: PoseCacheDep, hea
 
 
 @router.get("/{map_id}/graph", response_model=GraphOut)
-def get_graph(map_id: int, services: ServicesDep) -> dict[str, Any]:
+def get_graph(map_id: int, services: ServicesDep, who: PrincipalDep) -> dict[str, Any]:
     """The pose graph: keyframes (map-frame poses), edges (odometry, loop, inter-session) and components."""
+    access.authorize(who, map_id=map_id, action="read")
     return maps.graph(services, map_id=map_id)
 
 
 @router.post("/{map_id}/merge", response_model=MapOut)
-def merge_map(map_id: int, body: MergeRequest, services: ServicesDep, request: Request) -> dict[str, Any]:
+def merge_map(
+    map_id: int, body: MergeRequest, services: ServicesDep, who: PrincipalDep, request: Request
+) -> dict[str, Any]:
     """Merge another map into this one. 409 when no verified overlap is found (nothing changes)."""
+    access.authorize(who, map_id=map_id, action="admin")
     return merge.merge_maps(services, target_id=map_id, source_id=body.source_map_id, builder=request.app.state.builder)
 
 
@@ -60,9 +70,11 @@ def merge_map(map_id: int, body: MergeRequest, services: ServicesDep, request: R
 def list_keyframes(
     map_id: int,
     services: ServicesDep,
+    who: PrincipalDep,
     offset: Annotated[int, Query(ge=0)] = 0,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 100,
 ) -> dict[str, Any]:
+    access.authorize(who, map_id=map_id, action="read")
     return maps.keyframe_page(services, map_id=map_id, offset=offset, limit=limit)
 
 
@@ -70,6 +82,7 @@ def list_keyframes(
 def relocalize_image(
     map_id: int,
     services: ServicesDep,
+    who: PrincipalDep,
     pose_cache: PoseCacheDep,
     heads: HeadsDep,
     image: Annotated[UploadFile, File(description="The query image, PNG or JPEG.")],
@@ -84,6 +97,7 @@ def relocalize_image(
     ] = None,
 ) -> Response:
     """Where was this image taken? Stage timings come back in the Server-Timing header."""
+    access.authorize(who, map_id=map_id, action="read")
     intr, mount = None, None
     if camera is not None:
         try:

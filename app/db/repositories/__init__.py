@@ -1,7 +1,7 @@
 """The queries of the service: every read and write of the database goes through here.
 
 One module per aggregate (``maps``, ``sessions``, ``frames``, ``keyframes``, ``trajectories``,
-``idempotency``, ``graph``); this package re-exports their names, so callers write
+``idempotency``, ``graph``, ``keys``); this package re-exports their names, so callers write
 ``from app.db import repositories as repo`` and ``repo.append_frames(...)``.
 
 Functions take a SQLAlchemy ``Session`` and keyword arguments. They flush but never commit:
@@ -58,6 +58,7 @@ from app.db.repositories.idempotency import (
     idempotency_begin,
     idempotency_complete,
     idempotency_get,
+    idempotency_heartbeat,
     idempotency_release,
 )
 from app.db.repositories.keyframes import (
@@ -74,6 +75,13 @@ from app.db.repositories.keyframes import (
     keyframes_after,
     keyframes_by_ids,
     session_keyframe_poses,
+)
+from app.db.repositories.keys import (
+    KeyRecord,
+    create_key,
+    key_by_prefix,
+    list_keys,
+    revoke_key,
 )
 from app.db.repositories.maps import (
     MapSummary,
@@ -108,6 +116,7 @@ __all__ = [
     "GraphCounts",
     "GraphKeyframes",
     "ImportedKeyframe",
+    "KeyRecord",
     "KeyframePoses",
     "KeyframeStats",
     "KeyframeVectors",
@@ -127,6 +136,7 @@ __all__ = [
     "claim_map_work",
     "count_keyframes",
     "count_maps",
+    "create_key",
     "create_map",
     "create_session",
     "delete_edges",
@@ -144,8 +154,10 @@ __all__ = [
     "idempotency_begin",
     "idempotency_complete",
     "idempotency_get",
+    "idempotency_heartbeat",
     "idempotency_release",
     "import_keyframes",
+    "key_by_prefix",
     "keyframe_images",
     "keyframe_page",
     "keyframe_poses_after",
@@ -154,6 +166,7 @@ __all__ = [
     "keyframes_by_ids",
     "keyframes_of_sessions_after",
     "last_keyframe_of_session",
+    "list_keys",
     "list_maps",
     "list_sessions",
     "lock_map_for_ingest",
@@ -162,6 +175,7 @@ __all__ = [
     "release_claim",
     "renew_claim",
     "request_optimisation",
+    "revoke_key",
     "session_keyframe_poses",
     "session_links",
     "session_trajectory",

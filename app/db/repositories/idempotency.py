@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from datetime import timedelta
 
-from sqlalchemy import delete, select, update
+from sqlalchemy import delete, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -44,8 +44,9 @@ def idempotency_begin(
     - Completed with the same ``request_hash``: that record is returned (``status ==
       "completed"``); the caller replays ``status_code`` and ``response_json``.
     - Another ``request_hash``: IdempotencyMismatch (422).
-    - Still in flight: IdempotencyInFlight (409), unless it began more than ``stale_after``
-      ago (its worker presumably died), in which case it is taken over and returned.
+    - Still in flight: IdempotencyInFlight (409), unless its last heartbeat (or, without one,
+      its start) is more than ``stale_after`` ago: its process died, and the claim is taken
+      over and returned.
     """
     check_text("idempotency scope", scope, KEY_LEN)
     check_text("idempotency key", key, KEY_LEN)
@@ -70,15 +71,26 @@ def idempotency_begin(
             .where(
                 IdempotencyRecord.id == existing.id,
                 IdempotencyRecord.status == IDEMPOTENCY_IN_FLIGHT,
-                IdempotencyRecord.created_at < now - stale_after,
+                func.coalesce(IdempotencyRecord.heartbeat_at, IdempotencyRecord.created_at) < now - stale_after,
             )
-            .values(created_at=now)
+            .values(heartbeat_at=now)
             .execution_options(synchronize_session=False)
         )
         if taken.rowcount == 1:  # type: ignore[attr-defined]
             session.refresh(existing)
             return existing
     raise IdempotencyInFlight(f"a request with idempotency key {key!r} is still in flight")
+
+
+def idempotency_heartbeat(session: Session, *, record_id: int) -> bool:
+    """Renew an in-flight claim (its request still runs); False if it is no longer in flight."""
+    done = session.execute(
+        update(IdempotencyRecord)
+        .where(IdempotencyRecord.id == record_id, IdempotencyRecord.status == IDEMPOTENCY_IN_FLIGHT)
+        .values(heartbeat_at=utcnow())
+        .execution_options(synchronize_session=False)
+    )
+    return bool(done.rowcount == 1)  # type: ignore[attr-defined]
 
 
 def idempotency_complete(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass
 
 from sqlalchemy import Select, func, select
@@ -72,14 +73,22 @@ def _map_summaries() -> Select[Map, int, int, int]:
     return select(Map, sessions, frames, keyframes)
 
 
-def list_maps(session: Session, *, offset: int = 0, limit: int = 100) -> list[MapSummary]:
-    """A page of maps by id, each with its counts, in one query."""
-    rows = session.execute(_map_summaries().order_by(Map.id).offset(offset).limit(limit)).all()
+def list_maps(
+    session: Session, *, offset: int = 0, limit: int = 100, map_ids: Collection[int] | None = None
+) -> list[MapSummary]:
+    """A page of maps by id (of ``map_ids`` only, if given), each with its counts, in one query."""
+    query = _map_summaries()
+    if map_ids is not None:
+        query = query.where(Map.id.in_([int(m) for m in map_ids]))
+    rows = session.execute(query.order_by(Map.id).offset(offset).limit(limit)).all()
     return [MapSummary(m, s, f, k) for m, s, f, k in rows]
 
 
-def count_maps(session: Session) -> int:
-    return int(session.scalar(select(func.count(Map.id))) or 0)
+def count_maps(session: Session, *, map_ids: Collection[int] | None = None) -> int:
+    query = select(func.count(Map.id))
+    if map_ids is not None:
+        query = query.where(Map.id.in_([int(m) for m in map_ids]))
+    return int(session.scalar(query) or 0)
 
 
 def get_map_summary(session: Session, *, map_id: int) -> MapSummary:

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import uuid
 from pathlib import Path
 
 import pytest
@@ -60,7 +61,7 @@ def _try_write(engine: Engine) -> None:
                 "INSERT INTO maps (name, description, created_at, encoder_version) "
                 "VALUES (:n, '', CURRENT_TIMESTAMP, 'v1')"
             ),
-            {"n": f"other-{id(conn)}"},
+            {"n": f"other-{uuid.uuid4().hex}"},  # id(conn) repeats once a connection is freed
         )
 
 

@@ -12,7 +12,17 @@ from app.db import migrate
 from app.db.base import Base
 from app.db.engine import make_engine
 
-TABLES = {"maps", "sessions", "frames", "keyframes", "idempotency_records", "graph_edges", "map_builder_state"}
+TABLES = {
+    "maps",
+    "sessions",
+    "frames",
+    "keyframes",
+    "idempotency_records",
+    "graph_edges",
+    "map_builder_state",
+    "api_keys",
+    "api_key_maps",
+}
 
 
 def _diffs(url: str, metadata: sa.MetaData) -> list[object]:
