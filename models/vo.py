@@ -627,6 +627,9 @@ class VOStats:
     seconds: dict[str, float] = field(default_factory=lambda: {"flow": 0.0, "net": 0.0, "essential": 0.0})
 
 
+MAX_CACHED_CAMERAS = 64  # ray channels of this many intrinsics are kept (about 200 KB each)
+
+
 class VisualOdometry:
     """Flow estimator + pose regressor (+ optional essential-matrix fusion), batched.
 
@@ -669,6 +672,8 @@ class VisualOdometry:
     def _ray_pair(self, intrinsics: Intrinsics) -> tuple[torch.Tensor, torch.Tensor]:
         key = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, intrinsics.width, intrinsics.height)
         if key not in self._rays:
+            if len(self._rays) >= MAX_CACHED_CAMERAS:  # clients choose intrinsics: keep the cache bounded
+                self._rays.pop(next(iter(self._rays)))
             c = self.config
             plain = torch.from_numpy(ray_channels(intrinsics, c.net_width, c.net_height)).to(self.device)
             mirrored = torch.from_numpy(ray_channels(mirror_intrinsics(intrinsics), c.net_width, c.net_height))

@@ -48,4 +48,13 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return _json(exc.status_code, exc.detail, "http_error")
+        response = _json(exc.status_code, exc.detail, "http_error")
+        for name, value in (exc.headers or {}).items():  # Allow on a 405, WWW-Authenticate on a 401
+            response.headers[name] = value
+        return response
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        # a bug, not the client's fault: logged with its traceback, answered in the API's shape
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return _json(500, "internal error; the service logged it", "internal_error")

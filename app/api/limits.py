@@ -40,18 +40,27 @@ class BodySizeLimit:
                 return
         seen = 0
         started = False
+        overflow = False
 
         async def counting_receive() -> Message:
-            nonlocal seen
+            nonlocal seen, overflow
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
+                    overflow = True
                     raise _BodyTooLargeError
             return message
 
         async def tracking_send(message: Message) -> None:
             nonlocal started
+            if overflow:
+                # a body parser (multipart) may catch the overflow and answer 400 "error parsing
+                # the body": the client sent too much, and is told so, whatever the app said
+                if message["type"] == "http.response.start" and not started:
+                    started = True
+                    await self._reply(send, 413, f"request body is over the {self.max_bytes} bytes allowed")
+                return
             if message["type"] == "http.response.start":
                 started = True
             await send(message)

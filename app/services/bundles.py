@@ -41,6 +41,7 @@ from app.services.maps import camera_out, delete_map, get_map, graph_fields, map
 from app.services.merge import merge_maps
 from models.bundle import BUNDLE_FORMAT, BUNDLE_VERSION
 from models.data.kitti import format_kitti_poses, format_tum_trajectory
+from models.errors import WeightsError
 from models.geometry import to_homogeneous
 
 _IMAGE_NAME = re.compile(r"^images/(\d{1,19})\.jpg$")
@@ -225,6 +226,7 @@ def _import_bundle(services: Services, *, bundle: IO[bytes], name: str | None, m
             source_map = manifest["map"]
         except (ValueError, KeyError, TypeError) as exc:
             raise InvalidInput(f"bundle manifest or tables are malformed ({exc.__class__.__name__}: {exc})") from None
+        _check_tables(manifest, sessions, keyframes)
         if embeddings.ndim != 2 or len(embeddings) != len(keyframes):
             raise InvalidInput(f"embeddings.npy has shape {embeddings.shape} for {len(keyframes)} keyframes")
         images = {}
@@ -240,8 +242,11 @@ def _import_bundle(services: Services, *, bundle: IO[bytes], name: str | None, m
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "mapper.pt"
         path.write_bytes(mapper_bytes)
-        version = services.pipeline.encoders.register(path)
-    if version != manifest.get("models", {}).get("mapper"):
+        try:
+            version = services.pipeline.encoders.register(path)
+        except WeightsError as exc:  # the client's file, not the service's weights: 422, not 503
+            raise InvalidInput(f"the bundle's mapper.pt is not a mapping encoder ({exc})") from None
+    if version != manifest["models"].get("mapper"):
         raise InvalidInput(f"mapper.pt has version {version}, the manifest says {manifest['models'].get('mapper')!r}")
 
     new_name = (name or source_map.get("name") or "imported map").strip()
@@ -253,6 +258,10 @@ def _import_bundle(services: Services, *, bundle: IO[bytes], name: str | None, m
         session_ids = {}
         for s in sessions:
             cam = s["camera"]
+            try:
+                T_map_session = np.asarray(s["T_map_session"], dtype=np.float64)
+            except (ValueError, TypeError):
+                raise InvalidInput(f"sessions.json: session {s['id']} has a malformed T_map_session") from None
             new = repo.create_session(
                 db,
                 map_id=row.id,
@@ -264,7 +273,7 @@ def _import_bundle(services: Services, *, bundle: IO[bytes], name: str | None, m
                 width=int(cam["width"]),
                 height=int(cam["height"]),
                 mount_height_m=None if cam.get("mount_height_m") is None else float(cam["mount_height_m"]),
-                T_map_session=np.asarray(s["T_map_session"], dtype=np.float64),
+                T_map_session=T_map_session,
                 closed=True,
                 next_index=int(s.get("frames", 0)),
                 aligned=None if s.get("aligned") is None else bool(s["aligned"]),
@@ -292,6 +301,40 @@ def _import_bundle(services: Services, *, bundle: IO[bytes], name: str | None, m
         map_id = row.id
     services.index.rebuild(map_id)
     return map_out_by_id(services, map_id)
+
+
+def _check_tables(manifest: Any, sessions: Any, keyframes: Any) -> None:
+    """The shapes the import relies on, each refusal naming the table and the field (422)."""
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("models"), dict):
+        raise InvalidInput("manifest.json has no models object")
+    if not isinstance(manifest.get("map"), dict):
+        raise InvalidInput("manifest.json has no map object")
+    if not isinstance(sessions, list) or not isinstance(keyframes, list):
+        raise InvalidInput("sessions.json and keyframes.json must be JSON lists")
+    fields = {"id": int, "vehicle_id": str, "camera": dict, "T_map_session": list}
+    for i, s in enumerate(sessions):
+        for name, kind in fields.items():
+            if not isinstance(s, dict) or not isinstance(s.get(name), kind) or isinstance(s.get(name), bool):
+                raise InvalidInput(f"sessions.json[{i}]: field {name!r} is missing or not a {kind.__name__}")
+        for name in ("fx", "fy", "cx", "cy", "width", "height"):
+            value = s["camera"].get(name)
+            if not isinstance(value, int | float) or isinstance(value, bool):
+                raise InvalidInput(f"sessions.json[{i}].camera: field {name!r} is missing or not a number")
+    known = {s["id"] for s in sessions}
+    for i, kf in enumerate(keyframes):
+        for name, kinds in (
+            ("id", (int,)),
+            ("session_id", (int,)),
+            ("frame_index", (int,)),
+            ("timestamp", (int, float)),
+        ):
+            value = kf.get(name) if isinstance(kf, dict) else None
+            if not isinstance(value, kinds) or isinstance(value, bool):
+                raise InvalidInput(f"keyframes.json[{i}]: field {name!r} is missing or not a number")
+        if kf["session_id"] not in known:
+            raise InvalidInput(f"keyframes.json[{i}]: session {kf['session_id']} is not in sessions.json")
+        if not isinstance(kf.get("pose"), list):
+            raise InvalidInput(f"keyframes.json[{i}]: field 'pose' is missing or not a list")
 
 
 def map_out_by_id(services: Services, map_id: int) -> dict[str, Any]:

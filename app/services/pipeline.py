@@ -115,6 +115,7 @@ class Pipeline:
         self.times = StageTimes()
         self._vo: VisualOdometry | None = None
         self._default_encoder: str | None = None
+        self._versions: dict[str, str] | None = None
         self._lock = threading.RLock()
 
     # ------------------------------------------------------------------ models
@@ -141,11 +142,14 @@ class Pipeline:
         return self.vo.image_size
 
     def versions(self) -> dict[str, str]:
-        return {
-            "vo": f"{weights_version(self.vo.model)}:{self.vo_mode}",
-            "mapper": self.default_encoder_version,
-            "flow": self.vo.flow.key,
-        }
+        """The model versions (hashing the VO weights once: /health asks for them often)."""
+        if self._versions is None:
+            self._versions = {
+                "vo": f"{weights_version(self.vo.model)}:{self.vo_mode}",
+                "mapper": self.default_encoder_version,
+                "flow": self.vo.flow.key,
+            }
+        return dict(self._versions)
 
     def load(self) -> None:
         """Load everything now (at service start) rather than on the first request."""

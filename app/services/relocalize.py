@@ -46,12 +46,21 @@ MAX_K = 100
 
 
 class _FaissAdapter:
-    """The map's FAISS index as ``models.reloc.EmbeddingIndex`` (which wants plain L2 distances)."""
+    """The map's FAISS index as ``models.reloc.EmbeddingIndex`` (which wants plain L2 distances).
 
-    def __init__(self, services: Services, map_id: int) -> None:
+    Only keyframes of the query's pose snapshot (``known``, ascending) are answered: an ingest
+    that commits between the snapshot and the search adds ids the snapshot has no pose for,
+    and they are left out (padded with -1, as FAISS pads missing neighbours) rather than failing.
+    """
+
+    def __init__(self, services: Services, map_id: int, known: np.ndarray) -> None:
         self.services = services
         self.map_id = map_id
+        self.known = known
         self.seconds = 0.0  # time spent inside FAISS, for the Server-Timing header
+
+    def _is_known(self, ids: np.ndarray) -> np.ndarray:
+        return np.isin(ids, self.known)
 
     def __len__(self) -> int:
         idx = self.services.index.index(self.map_id)
@@ -59,15 +68,24 @@ class _FaissAdapter:
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         t0 = time.perf_counter()
-        d2, ids = self.services.index.search(self.map_id, queries, k)
+        # ask for as many more as the index holds keyframes the snapshot lacks, then drop those
+        extra = max(0, len(self) - len(self.known))
+        d2, ids = self.services.index.search(self.map_id, queries, k + extra)
         self.seconds += time.perf_counter() - t0
-        return np.sqrt(np.maximum(d2, 0.0)).astype(np.float32), ids
+        d = np.sqrt(np.maximum(d2, 0.0)).astype(np.float32)
+        if extra or ((ids >= 0) & ~self._is_known(ids)).any():
+            unknown = (ids < 0) | ~self._is_known(ids)
+            order = np.argsort(unknown, axis=1, kind="stable")  # known ones first, in rank order
+            ids = np.take_along_axis(np.where(unknown, -1, ids), order, 1)[:, :k]
+            d = np.take_along_axis(np.where(unknown, np.inf, d), order, 1)[:, :k]
+        return d, ids
 
     def distances_to_all(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t0 = time.perf_counter()
         d2, ids = self.services.index.distances_to_all(self.map_id, np.asarray(query)[None])
         self.seconds += time.perf_counter() - t0
-        return np.sqrt(np.maximum(d2[0], 0.0)).astype(np.float32), ids
+        keep = self._is_known(ids)
+        return np.sqrt(np.maximum(d2[0][keep], 0.0)).astype(np.float32), ids[keep]
 
 
 @dataclass
@@ -204,7 +222,7 @@ def relocalize(
     t_embed = time.perf_counter()
     embedding = pipeline.embed(query[None], version)[0]
     t_embed = time.perf_counter() - t_embed
-    index = _FaissAdapter(services, map_id)
+    index = _FaissAdapter(services, map_id, kf.ids)
     vo_seconds = [0.0]
 
     def keyframe_image(keyframe_id: int) -> np.ndarray:
@@ -214,8 +232,11 @@ def relocalize(
 
     # VO needs the query's intrinsics: as given, else the camera of the nearest keyframe's session
     if camera is None:
-        _, nearest = index.search(embedding[None], 1)
-        session_id = int(kf.sessions[int(np.searchsorted(kf.ids, nearest[0, 0]))])
+        _, nearest = index.search(embedding[None], 8)
+        known = nearest[0][nearest[0] >= 0]
+        if not len(known):
+            raise NotFound(f"map {map_id} has no keyframes to relocalize against")
+        session_id = int(kf.sessions[int(np.searchsorted(kf.ids, known[0]))])
         with services.sessions() as db:
             s = repo.get_session(db, session_id=session_id)
         camera = Intrinsics(s.fx, s.fy, s.cx, s.cy, s.width, s.height).scaled(rgb.shape[1], rgb.shape[0])

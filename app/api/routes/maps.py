@@ -27,7 +27,7 @@ def create_map(body: MapCreate, services: ServicesDep, who: PrincipalDep) -> dic
 def list_maps(
     services: ServicesDep,
     who: PrincipalDep,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> dict[str, Any]:
     return maps.list_maps(services, offset=offset, limit=limit, only=None if who.is_admin else who.map_ids)
@@ -71,7 +71,7 @@ def list_keyframes(
     map_id: int,
     services: ServicesDep,
     who: PrincipalDep,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 100,
 ) -> dict[str, Any]:
     access.authorize(who, map_id=map_id, action="read")

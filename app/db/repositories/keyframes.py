@@ -17,6 +17,7 @@ from app.core.errors import (
 from app.db.models import (
     Keyframe,
 )
+from app.db.repositories._common import check_id
 from app.db.types import (
     EmbeddingArray,
 )
@@ -153,7 +154,7 @@ def keyframe_page(session: Session, *, map_id: int, offset: int = 0, limit: int 
 
 def get_keyframe(session: Session, *, keyframe_id: int, map_id: int | None = None) -> Keyframe:
     """The keyframe ``keyframe_id`` (of map ``map_id``, if given). Raises NotFound."""
-    row = session.get(Keyframe, keyframe_id)
+    row = session.get(Keyframe, check_id("keyframe", keyframe_id))
     if row is None or (map_id is not None and row.map_id != map_id):
         where = f" in map {map_id}" if map_id is not None else ""
         raise NotFound(f"keyframe {keyframe_id} does not exist{where}")

@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 
 from app.core.errors import InvalidInput, NotFound
 from app.db.models import NAME_LEN, ROLE_ADMIN, ROLE_VEHICLE, ApiKey, ApiKeyMap, Map
+from app.db.repositories._common import check_id
 from app.db.types import utcnow
 
 
@@ -44,7 +45,7 @@ def create_key(
         raise InvalidInput("an admin key is not scoped to maps; leave out --map")
     if role == ROLE_VEHICLE and not map_ids:
         raise InvalidInput("a vehicle key needs at least one map it may use (--map ID)")
-    known = set(session.scalars(select(Map.id).where(Map.id.in_([int(m) for m in map_ids]))))
+    known = set(session.scalars(select(Map.id).where(Map.id.in_([check_id("map", m) for m in map_ids]))))
     missing = sorted({int(m) for m in map_ids} - known)
     if missing:
         raise NotFound(f"map {missing[0]} does not exist")
@@ -73,7 +74,7 @@ def list_keys(session: Session) -> list[KeyRecord]:
 
 
 def revoke_key(session: Session, *, key_id: int) -> KeyRecord:
-    row = session.get(ApiKey, key_id)
+    row = session.get(ApiKey, check_id("API key", key_id))
     if row is None:
         raise NotFound(f"API key {key_id} does not exist")
     if row.revoked_at is None:

@@ -22,7 +22,7 @@ from app.db.models import (
     Map,
     MapBuilderState,
 )
-from app.db.repositories._common import check_text
+from app.db.repositories._common import check_id, check_text
 
 
 @dataclass(frozen=True)
@@ -52,7 +52,7 @@ def create_map(session: Session, *, name: str, encoder_version: str, description
 
 def get_map(session: Session, *, map_id: int) -> Map:
     """The map ``map_id``. Raises NotFound."""
-    row = session.get(Map, map_id)
+    row = session.get(Map, check_id("map", map_id))
     if row is None:
         raise NotFound(f"map {map_id} does not exist")
     return row
@@ -93,7 +93,7 @@ def count_maps(session: Session, *, map_ids: Collection[int] | None = None) -> i
 
 def get_map_summary(session: Session, *, map_id: int) -> MapSummary:
     """One map with its counts. Raises NotFound."""
-    row = session.execute(_map_summaries().where(Map.id == map_id)).one_or_none()
+    row = session.execute(_map_summaries().where(Map.id == check_id("map", map_id))).one_or_none()
     if row is None:
         raise NotFound(f"map {map_id} does not exist")
     m, s, f, k = row
@@ -118,7 +118,7 @@ def lock_map_for_ingest(session: Session, *, map_id: int) -> Map:
     SQLite one writer at a time gives the same order (see ``begin_write``).
     """
     row = session.execute(
-        select(Map).where(Map.id == map_id).with_for_update().execution_options(populate_existing=True)
+        select(Map).where(Map.id == check_id("map", map_id)).with_for_update().execution_options(populate_existing=True)
     ).scalar_one_or_none()
     if row is None:
         raise NotFound(f"map {map_id} does not exist")

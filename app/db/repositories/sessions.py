@@ -18,7 +18,7 @@ from app.db.models import (
     Frame,
     Keyframe,
 )
-from app.db.repositories._common import check_text
+from app.db.repositories._common import check_id, check_text
 from app.db.repositories.maps import get_map, lock_map_for_ingest
 from app.db.types import (
     EmbeddingArray,
@@ -82,7 +82,7 @@ def create_session(
 
 def get_session(session: Session, *, session_id: int, map_id: int | None = None) -> DriveSession:
     """The session ``session_id`` (of map ``map_id``, if given). Raises NotFound."""
-    row = session.get(DriveSession, session_id)
+    row = session.get(DriveSession, check_id("session", session_id))
     if row is None or (map_id is not None and row.map_id != map_id):
         where = f" in map {map_id}" if map_id is not None else ""
         raise NotFound(f"session {session_id} does not exist{where}")
@@ -117,7 +117,9 @@ def get_session_summary(session: Session, *, session_id: int) -> SessionSummary:
     frames = select(func.count(Frame.id)).where(Frame.session_id == DriveSession.id).correlate(DriveSession)
     keyframes = select(func.count(Keyframe.id)).where(Keyframe.session_id == DriveSession.id).correlate(DriveSession)
     row = session.execute(
-        select(DriveSession, frames.scalar_subquery(), keyframes.scalar_subquery()).where(DriveSession.id == session_id)
+        select(DriveSession, frames.scalar_subquery(), keyframes.scalar_subquery()).where(
+            DriveSession.id == check_id("session", session_id)
+        )
     ).one_or_none()
     if row is None:
         raise NotFound(f"session {session_id} does not exist")

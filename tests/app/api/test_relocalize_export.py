@@ -183,3 +183,48 @@ def test_hostile_bundles_are_refused(client: TestClient, mapped: dict) -> None:
     assert r.status_code == 422
     assert "lacks mapper.pt" in r.json()["detail"]
     assert client.get("/v1/maps").json()["count"] == before
+
+
+def _resealed(members: dict[str, bytes], **changed: bytes) -> bytes:
+    """The bundle with some members replaced and the manifest's checksums made to match them."""
+    import hashlib
+    import json
+
+    out = {**members, **changed}
+    manifest = json.loads(out["manifest.json"])
+    for name, data in changed.items():
+        if name != "manifest.json":
+            manifest["checksums"][name] = hashlib.sha256(data).hexdigest()
+    out["manifest.json"] = json.dumps(manifest).encode()
+    return _bundle_with(out)
+
+
+def test_malformed_bundle_tables_are_422_not_500(client: TestClient, mapped: dict) -> None:
+    import json
+
+    good = zipfile.ZipFile(io.BytesIO(client.get(f"/v1/maps/{mapped['map_id']}/export").content))
+    members = {n: good.read(n) for n in good.namelist()}
+    before = client.get("/v1/maps").json()["count"]
+    sessions = json.loads(members["sessions.json"])
+    keyframes = json.loads(members["keyframes.json"])
+    manifest = json.loads(members["manifest.json"])
+
+    cases = {
+        "sessions not a list": _resealed(members, **{"sessions.json": b'{"a": 1}'}),
+        "session without camera": _resealed(
+            members, **{"sessions.json": json.dumps([{k: v for k, v in sessions[0].items() if k != "camera"}]).encode()}
+        ),
+        "keyframe without id": _resealed(
+            members,
+            **{"keyframes.json": json.dumps([{k: v for k, v in kf.items() if k != "id"} for kf in keyframes]).encode()},
+        ),
+        "manifest without models": _bundle_with(
+            {**members, "manifest.json": json.dumps({k: v for k, v in manifest.items() if k != "models"}).encode()}
+        ),
+        "mapper.pt not a checkpoint": _resealed(members, **{"mapper.pt": b"\x80\x04not a torch checkpoint"}),
+    }
+    for what, data in cases.items():
+        r = client.post("/v1/maps/import", files={"bundle": ("b.zip", data, "application/zip")})
+        assert r.status_code == 422, (what, r.status_code, r.text)
+        assert r.json()["code"] == "invalid_input", (what, r.text)
+    assert client.get("/v1/maps").json()["count"] == before  # nothing half-imported
