@@ -66,6 +66,9 @@ class Settings(BaseSettings):
     auth: bool = Field(
         default=True, description="Require an API key on /v1 (ATDN_AUTH=off or `atdn serve --insecure-dev`: no)."
     )
+    idempotency_ttl_h: float = Field(
+        default=24.0, gt=0, description="Hours an Idempotency-Key's stored answer is kept for replays."
+    )
     # The map-building worker (loop closure, pose graph, multi-session alignment).
     worker: bool = Field(default=True, description="Run the map-building worker inside `atdn serve`.")
     worker_poll_s: float = Field(default=1.0, gt=0, description="How often an idle worker looks for new keyframes.")

@@ -177,6 +177,17 @@ class IndexManager:
             entry.touch()
             return added
 
+    def build(self, map_id: int, ids: npt.ArrayLike, embeddings: npt.ArrayLike, *, encoder_version: str) -> MapIndex:
+        """A stand-alone index of these vectors with this service's parameters (an export's
+        snapshot); the map's own index is not touched."""
+        emb = np.asarray(embeddings, dtype=np.float32)
+        kind: IndexKind = "hnsw" if len(emb) > self.params.flat_max else "flat"
+        index = MapIndex(
+            map_id=map_id, dim=int(emb.shape[1]), encoder_version=encoder_version, params=self.params, kind=kind
+        )
+        index.add(ids, emb)
+        return index
+
     def sync(self, map_id: int) -> LoadReport:
         """Bring the map's index up to date with the database (what a replica does before searching).
 
@@ -216,6 +227,9 @@ class IndexManager:
         if entry is None or entry.index is None:
             return None
         with self._save_lock(map_id):
+            with self._guard:
+                if self._entries.get(map_id) is not entry:  # dropped (the map was deleted) meanwhile
+                    return None
             changes = entry.changes  # read before serialising: a later add leaves the entry dirty
             data = entry.index.to_bytes()
             path = self.path(map_id)

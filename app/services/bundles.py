@@ -26,10 +26,13 @@ import re
 import tempfile
 import uuid
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+from sqlalchemy.orm import Session
 
 from app.core.errors import Conflict, InvalidInput, PayloadTooLarge
 from app.db import repositories as repo
@@ -48,47 +51,58 @@ _IMAGE_NAME = re.compile(r"^images/(\d{1,19})\.jpg$")
 _FIXED = ("manifest.json", "sessions.json", "keyframes.json", "embeddings.npy", "index.faiss", "mapper.pt")
 
 
-def _keyframe_rows(services: Services, map_id: int) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+@contextmanager
+def _snapshot(services: Services) -> Iterator[Session]:
+    """One read transaction that sees one state of the database for an export's every read:
+    REPEATABLE READ on Postgres (READ COMMITTED would let an ingest show up between two
+    reads); on SQLite a transaction is a snapshot already (WAL readers see the commit they began at)."""
     with services.sessions() as db:
-        summary = repo.get_map_summary(db, map_id=map_id)
-        sessions = repo.list_sessions(db, map_id=map_id)
-        rows = []
-        offset = 0
-        while True:
-            page = repo.keyframe_page(db, map_id=map_id, offset=offset, limit=2000)
-            rows.extend(page)
-            offset += len(page)
-            if len(page) < 2000:
-                break
-        keyframes = [
-            {
-                "id": k.id,
-                "session_id": k.session_id,
-                "frame_index": k.frame_index,
-                "timestamp": k.timestamp,
-                "pose": pose12(k.pose),
-                "pose_session": pose12(k.pose_session),
-                "encoder_version": k.encoder_version,
-            }
-            for k in rows
-        ]
-        sess = [
-            {
-                "id": s.id,
-                "vehicle_id": s.vehicle_id,
-                "camera": camera_out(s),
-                "T_map_session": pose12(s.T_map_session),
-                "aligned": bool(s.aligned),
-                "frames": s.next_index,
-            }
-            for s in sessions
-        ]
-        return {"summary": summary, "sessions": sess, "graph": graph_fields(db, map_id)}, keyframes
+        if services.engine.dialect.name == "postgresql":
+            db.connection(execution_options={"isolation_level": "REPEATABLE READ"})
+        yield db
+
+
+def _keyframe_rows(db: Session, map_id: int) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    summary = repo.get_map_summary(db, map_id=map_id)
+    sessions = repo.list_sessions(db, map_id=map_id)
+    rows = []
+    offset = 0
+    while True:
+        page = repo.keyframe_page(db, map_id=map_id, offset=offset, limit=2000)
+        rows.extend(page)
+        offset += len(page)
+        if len(page) < 2000:
+            break
+    keyframes = [
+        {
+            "id": k.id,
+            "session_id": k.session_id,
+            "frame_index": k.frame_index,
+            "timestamp": k.timestamp,
+            "pose": pose12(k.pose),
+            "pose_session": pose12(k.pose_session),
+            "encoder_version": k.encoder_version,
+        }
+        for k in rows
+    ]
+    sess = [
+        {
+            "id": s.id,
+            "vehicle_id": s.vehicle_id,
+            "camera": camera_out(s),
+            "T_map_session": pose12(s.T_map_session),
+            "aligned": bool(s.aligned),
+            "frames": s.next_index,
+        }
+        for s in sessions
+    ]
+    return {"summary": summary, "sessions": sess, "graph": graph_fields(db, map_id)}, keyframes
 
 
 def export_text(services: Services, *, map_id: int, fmt: str) -> tuple[str, str]:
     """(body, filename) of the keyframe poses as ``kitti`` / ``tum`` text or ``json``."""
-    info, keyframes = _keyframe_rows(services, map_id)
+    with _snapshot(services) as db:
+        info, keyframes = _keyframe_rows(db, map_id)
     name = info["summary"].map.name
     poses = np.array([np.asarray(k["pose"]).reshape(3, 4) for k in keyframes]).reshape(-1, 3, 4)
     if fmt == "kitti":
@@ -105,15 +119,23 @@ def export_text(services: Services, *, map_id: int, fmt: str) -> tuple[str, str]
 
 
 def export_bundle(services: Services, *, map_id: int) -> tuple[IO[bytes], str]:
-    """The map bundle as a temporary file (rewound), and its download name."""
-    info, keyframes = _keyframe_rows(services, map_id)
+    """The map bundle as a temporary file (rewound), and its download name; every table, vector
+    and image read in one snapshot, so a concurrent ingest is in the bundle whole or not at all."""
+    with _snapshot(services) as db:
+        return _export_bundle(services, db, map_id)
+
+
+def _export_bundle(services: Services, db: Session, map_id: int) -> tuple[IO[bytes], str]:
+    info, keyframes = _keyframe_rows(db, map_id)
     summary = info["summary"]
     version = summary.map.encoder_version
     if any(k["encoder_version"] != version for k in keyframes):
         raise Conflict(f"map {map_id} holds keyframes of several encoder versions; re-embed it before export")
-    index = services.index.index(map_id)
-    with services.sessions() as db:
-        vec = repo.keyframes_after(db, map_id=map_id, after_id=-1, limit=len(keyframes) + 1, encoder_version=version)
+    vec = repo.keyframes_after(db, map_id=map_id, after_id=-1, limit=len(keyframes) + 1, encoder_version=version)
+    wanted = {int(kf["id"]) for kf in keyframes}
+    # the bundle's index is built from the snapshot's vectors, not taken from the live index,
+    # which may already hold keyframes committed after the snapshot
+    index = services.index.build(map_id, vec.ids, vec.embeddings, encoder_version=version) if len(vec) else None
     by_id = {int(i): r for r, i in enumerate(vec.ids)}
     dim = vec.embeddings.shape[1] if len(vec) else 0
     embeddings = np.stack([vec.embeddings[by_id[k["id"]]] for k in keyframes]) if keyframes else np.zeros((0, dim))
@@ -132,11 +154,12 @@ def export_bundle(services: Services, *, map_id: int) -> tuple[IO[bytes], str]:
         checksums = {name: hashlib.sha256(data).hexdigest() for name, data in members.items()}
         for name, data in members.items():
             z.writestr(name, data, compress_type=zipfile.ZIP_STORED if name.endswith((".npy", ".pt")) else None)
-        with services.sessions() as db:
-            for kid, jpeg in repo.keyframe_images(db, map_id=map_id):
-                name = f"images/{kid}.jpg"
-                checksums[name] = hashlib.sha256(jpeg).hexdigest()
-                z.writestr(name, jpeg, compress_type=zipfile.ZIP_STORED)
+        for kid, jpeg in repo.keyframe_images(db, map_id=map_id):
+            if kid not in wanted:  # committed after the snapshot's keyframe list: not in this bundle
+                continue
+            name = f"images/{kid}.jpg"
+            checksums[name] = hashlib.sha256(jpeg).hexdigest()
+            z.writestr(name, jpeg, compress_type=zipfile.ZIP_STORED)
         m = map_out(summary, info["graph"])
         manifest = {
             "format": BUNDLE_FORMAT,

@@ -169,7 +169,11 @@ class MapBuilder:
 
     def run_forever(self) -> None:
         poll = self.services.settings.worker_poll_s
+        next_purge = 0.0
         while not self._stop.is_set():
+            if time.monotonic() >= next_purge:  # housekeeping, hourly: the stored Idempotency-Key answers
+                next_purge = time.monotonic() + 3600
+                self.purge_idempotency_records()
             try:
                 report = self.run_once()
             except Exception:  # a job that fails is retried later; the worker itself carries on
@@ -178,6 +182,21 @@ class MapBuilder:
             if report is None:
                 self.wake.wait(poll)
                 self.wake.clear()
+
+    def purge_idempotency_records(self) -> int:
+        """Forget stored idempotent answers older than ``ATDN_IDEMPOTENCY_TTL_H``."""
+        ttl = timedelta(hours=self.services.settings.idempotency_ttl_h)
+        try:
+            with self.services.sessions() as db:
+                begin_write(db)
+                n = repo.idempotency_purge(db, older_than=ttl)
+                db.commit()
+        except Exception:
+            log.exception("purging idempotency records failed")
+            return 0
+        if n:
+            log.info("purged %d idempotency records older than %s", n, ttl)
+        return n
 
     def run_until_idle(self, *, map_id: int | None = None, max_jobs: int = 10_000) -> list[JobReport]:
         """Run jobs until no map has work left (tests, benchmarks, ``atdn worker --once``)."""

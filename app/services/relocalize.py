@@ -145,11 +145,16 @@ class RelocHeads:
         self.folder = folder
         self._heads: dict[int, tuple[int, str, RelocHead]] = {}
         self._lock = threading.Lock()
+        self._map_locks: dict[int, threading.Lock] = {}
+
+    def _map_lock(self, map_id: int) -> threading.Lock:
+        with self._lock:
+            return self._map_locks.setdefault(map_id, threading.Lock())
 
     def get(self, services: Services, map_id: int, encoder_version: str) -> RelocHead:
         from models.train.reloc_head import train_reloc_head
 
-        with self._lock:
+        with self._map_lock(map_id):  # one map's training does not hold up another map's queries
             with services.sessions() as db:
                 stats = repo.keyframe_stats(db, map_id=map_id, encoder_version=encoder_version)
             cached = self._heads.get(map_id)
@@ -175,6 +180,9 @@ class RelocHeads:
                 # the encoder version goes with the head: relocalize_tight refuses other embeddings
                 save_reloc_head(head, path, {**head.metadata, "mapper_version": encoder_version})
                 head = load_reloc_head(path)
+                for old in self.folder.glob(f"map_{map_id}_*.pt"):  # heads of fewer keyframes
+                    if old != path:
+                        old.unlink(missing_ok=True)
             self._heads[map_id] = (stats.count, encoder_version, head)
             return head
 

@@ -81,13 +81,16 @@ def train_reloc_head(embeddings: np.ndarray, poses: np.ndarray, conf: RelocHeadT
         )
     if len(emb) < 2:
         raise ConfigError(f"train_reloc_head needs at least 2 keyframes, got {len(emb)}")
-    torch.manual_seed(conf.seed)
     gen = torch.Generator().manual_seed(conf.seed)
     dev = conf.device
     E = torch.from_numpy(emb).to(dev)
     P = torch.from_numpy(poses[:, :3, 3]).float().to(dev)
     R = torch.from_numpy(poses[:, :3, :3]).float().to(dev)
-    head = RelocHead(RelocHeadConfig(embedding_dim=emb.shape[1], hidden=conf.hidden)).to(dev)
+    # a deterministic initialisation without touching the process's global RNG (the service
+    # trains heads while other requests run): seed a forked RNG, restored on the way out
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(conf.seed)
+        head = RelocHead(RelocHeadConfig(embedding_dim=emb.shape[1], hidden=conf.hidden)).to(dev)
     head.set_normalisation(E, P)
     opt = torch.optim.AdamW(head.parameters(), lr=conf.lr_max, weight_decay=conf.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=conf.steps, eta_min=conf.lr_min)

@@ -318,3 +318,18 @@ def test_loose_config_is_checked():
     with pytest.raises(ConfigError):
         LooseRelocConfig(k=0)
     assert math.isclose(LooseRelocConfig().ratio_max, 0.8)
+
+
+def test_training_a_head_leaves_the_process_rng_alone_and_is_deterministic(smooth_map):
+    """The service trains heads while other requests run: a global torch.manual_seed would
+    change every other caller's random stream."""
+    idx = np.arange(0, 40, 2)
+    conf = RelocHeadTrainConfig(steps=20, batch_size=20, hidden=(16,))
+    torch.manual_seed(1234)
+    expected = torch.rand(3)
+    torch.manual_seed(1234)
+    first = train_reloc_head(smooth_map.embeddings[idx], smooth_map.poses[idx], conf)
+    assert torch.equal(torch.rand(3), expected)
+    second = train_reloc_head(smooth_map.embeddings[idx], smooth_map.poses[idx], conf)
+    for a, b in zip(first.state_dict().values(), second.state_dict().values(), strict=True):
+        assert torch.equal(a, b)

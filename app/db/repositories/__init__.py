@@ -59,6 +59,7 @@ from app.db.repositories.idempotency import (
     idempotency_complete,
     idempotency_get,
     idempotency_heartbeat,
+    idempotency_purge,
     idempotency_release,
 )
 from app.db.repositories.keyframes import (
@@ -155,6 +156,7 @@ __all__ = [
     "idempotency_complete",
     "idempotency_get",
     "idempotency_heartbeat",
+    "idempotency_purge",
     "idempotency_release",
     "import_keyframes",
     "key_by_prefix",

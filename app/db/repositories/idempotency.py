@@ -114,3 +114,21 @@ def idempotency_release(session: Session, *, record: IdempotencyRecord) -> None:
         .where(IdempotencyRecord.id == record.id, IdempotencyRecord.status == IDEMPOTENCY_IN_FLIGHT)
         .execution_options(synchronize_session=False)
     )
+
+
+def idempotency_purge(session: Session, *, older_than: timedelta) -> int:
+    """Delete the records a client can no longer replay: completed more than ``older_than``
+    ago, or in flight with no heartbeat for as long (their requests died). Returns how many."""
+    cutoff = utcnow() - older_than
+    done = session.execute(
+        delete(IdempotencyRecord)
+        .where(
+            ((IdempotencyRecord.status == IDEMPOTENCY_COMPLETED) & (IdempotencyRecord.completed_at < cutoff))
+            | (
+                (IdempotencyRecord.status == IDEMPOTENCY_IN_FLIGHT)
+                & (func.coalesce(IdempotencyRecord.heartbeat_at, IdempotencyRecord.created_at) < cutoff)
+            )
+        )
+        .execution_options(synchronize_session=False)
+    )
+    return int(done.rowcount or 0)  # type: ignore[attr-defined]

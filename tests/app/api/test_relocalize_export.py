@@ -228,3 +228,38 @@ def test_malformed_bundle_tables_are_422_not_500(client: TestClient, mapped: dic
         assert r.status_code == 422, (what, r.status_code, r.text)
         assert r.json()["code"] == "invalid_input", (what, r.text)
     assert client.get("/v1/maps").json()["count"] == before  # nothing half-imported
+
+
+def test_a_bundle_is_one_snapshot_even_while_an_upload_commits(
+    client: TestClient, session_id: int, drive: Drive, monkeypatch
+) -> None:
+    """An ingest that commits while the bundle is being written is in it whole or not at all."""
+    from app.db import repositories as repo
+    from app.services import bundles
+
+    files, data = frames_form(drive, 0, 16)
+    assert client.post(f"/v1/sessions/{session_id}/frames", files=files, data=data).status_code == 200
+    map_id = client.get(f"/v1/sessions/{session_id}").json()["map_id"]
+    real = repo.keyframe_images
+    committed: list[int] = []
+
+    def upload_meanwhile(db, *, map_id):  # type: ignore[no-untyped-def]
+        if not committed:  # another vehicle's batch commits between the tables and the images
+            files, data = frames_form(drive, 16, 32)
+            r = client.post(f"/v1/sessions/{session_id}/frames", files=files, data=data)
+            committed.extend(f["keyframe_id"] for f in r.json()["frames"] if f["keyframe_id"] is not None)
+        return real(db, map_id=map_id)
+
+    monkeypatch.setattr(bundles.repo, "keyframe_images", upload_meanwhile)
+    z = zipfile.ZipFile(io.BytesIO(client.get(f"/v1/maps/{map_id}/export").content))
+    assert committed  # the concurrent batch did add keyframes
+    ids = {kf["id"] for kf in json.loads(z.read("keyframes.json"))}
+    images = {int(n.split("/")[1].split(".")[0]) for n in z.namelist() if n.startswith("images/")}
+    assert images == ids and not ids & set(committed)
+    manifest = json.loads(z.read("manifest.json"))
+    assert manifest["counts"]["keyframes"] == len(ids)
+    # the bundle's own index holds exactly its keyframes
+    from app.index.map_index import IndexParams, MapIndex
+
+    index = MapIndex.from_bytes(z.read("index.faiss"), params=IndexParams())
+    assert set(index.ids().tolist()) == ids

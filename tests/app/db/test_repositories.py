@@ -1,7 +1,7 @@
 from __future__ import annotations
 
 import threading
-from datetime import timedelta
+from datetime import UTC, datetime, timedelta
 
 import numpy as np
 import pytest
@@ -423,3 +423,27 @@ def test_concurrent_ingests_never_hide_a_keyframe_below_a_seen_high_water_mark(
         counts = db.execute(sa.select(Frame.session_id, sa.func.count()).group_by(Frame.session_id)).all()
         assert sorted(n for _, n in counts) == [9, 9]
         assert {s.next_index for s in db.scalars(sa.select(DriveSession).where(DriveSession.id.in_(sessions)))} == {9}
+
+
+def test_old_idempotency_records_are_purged_and_live_ones_kept(session_factory: sessionmaker[Session]) -> None:
+    with session_factory() as db:
+        old = repo.idempotency_begin(db, scope="s", key="old", request_hash="h")
+        repo.idempotency_complete(db, record=old, status_code=200, response_json="{}")
+        dead = repo.idempotency_begin(db, scope="s", key="dead", request_hash="h")
+        fresh = repo.idempotency_begin(db, scope="s", key="fresh", request_hash="h")
+        repo.idempotency_complete(db, record=fresh, status_code=200, response_json="{}")
+        alive = repo.idempotency_begin(db, scope="s", key="alive", request_hash="h")
+        db.commit()
+        long_ago = datetime.now(UTC) - timedelta(days=3)
+        db.execute(sa.update(IdempotencyRecord).where(IdempotencyRecord.id == old.id).values(completed_at=long_ago))
+        db.execute(sa.update(IdempotencyRecord).where(IdempotencyRecord.id == dead.id).values(created_at=long_ago))
+        db.execute(
+            sa.update(IdempotencyRecord)
+            .where(IdempotencyRecord.id == alive.id)
+            .values(created_at=long_ago, heartbeat_at=datetime.now(UTC))
+        )
+        db.commit()
+        assert repo.idempotency_purge(db, older_than=timedelta(hours=24)) == 2
+        db.commit()
+        left = {r.key for r in db.scalars(sa.select(IdempotencyRecord))}
+    assert left == {"fresh", "alive"}  # an old claim whose heartbeat still beats is a live request

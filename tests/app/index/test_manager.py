@@ -430,3 +430,27 @@ def test_from_settings_puts_indexes_under_the_data_dir(tmp_path: Path, session_f
     assert manager.path(3) == tmp_path / "indexes" / "map_3.faiss"
     assert manager.params == IndexParams(flat_max=5, hnsw_m=8, hnsw_ef_search=20)
     assert os.fspath(manager.index_dir) == os.fspath(tmp_path / "indexes")
+
+
+def test_a_save_that_races_a_drop_does_not_bring_the_file_back(
+    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int], monkeypatch
+) -> None:
+    """A periodic save that read the entry just before the map was deleted must not rewrite it."""
+    map_id, sid = drive
+    ingest(session_factory, session_id=sid, count=3)
+    manager = new_manager()
+    manager.index(map_id)
+    entry = manager._entries[map_id]
+    real_lock = manager._save_lock
+    dropped: list[int] = []
+
+    def drop_first(mid: int):  # type: ignore[no-untyped-def]
+        if mid == map_id and not dropped:
+            dropped.append(mid)
+            manager.drop(map_id)  # the delete lands between the save's read and its write
+        return real_lock(mid)
+
+    monkeypatch.setattr(manager, "_save_lock", drop_first)
+    assert entry.index is not None
+    assert manager.save(map_id) is None
+    assert not manager.path(map_id).exists()
