@@ -131,7 +131,10 @@ def worker(
     try:
         if once:
             reports = builder.run_until_idle()
-            typer.echo(f"{len(reports)} jobs, {sum(r.keyframes for r in reports)} keyframes")
+            heads = 0
+            while builder.train_one_head():
+                heads += 1
+            typer.echo(f"{len(reports)} jobs, {sum(r.keyframes for r in reports)} keyframes, {heads} heads trained")
             return
         done = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):

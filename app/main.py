@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
 
@@ -12,6 +13,7 @@ from app.api.errors import install_error_handlers
 from app.api.limits import BodySizeLimit
 from app.api.routes import bundles, health, keyframes, maps, sessions
 from app.core.config import Settings, get_settings
+from app.schemas import ErrorOut
 from app.services.container import Services, build_services
 from app.services.pipeline import Pipeline
 from app.services.relocalize import KeyframePoseCache, RelocHeads
@@ -59,6 +61,17 @@ def create_app(settings: Settings | None = None, *, pipeline: Pipeline | None = 
     )
     install_error_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_upload_bytes)
+    errors: dict[int | str, dict[str, Any]] = {
+        status: {"model": ErrorOut, "description": what}
+        for status, what in (
+            (401, "no API key, or one the service does not know (with WWW-Authenticate)"),
+            (403, "the key's role may not do this"),
+            (404, "no such map, session or keyframe (or outside a vehicle key's maps)"),
+            (409, "clashes with the stored state"),
+            (413, "the body, an image or a batch is over its limit"),
+            (422, "the request is well formed but not acceptable"),
+        )
+    }
     for module in (health, maps, sessions, keyframes, bundles):
-        app.include_router(module.router)
+        app.include_router(module.router, responses=errors if module is not health else None)
     return app

@@ -6,7 +6,7 @@ Poses are 12 floats: the 3x4 row-major ``T_world_camera`` of the KITTI conventio
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -15,6 +15,13 @@ Pose = Annotated[list[float], Field(min_length=12, max_length=12, description="3
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+class ErrorOut(BaseModel):
+    """Every 4xx and 5xx answer: what is wrong, and a stable machine-readable code."""
+
+    detail: str | list[dict[str, Any]] = Field(description="what is wrong (a list of problems for a 422 of the schema)")
+    code: str = Field(description="e.g. not_found, conflict, no_overlap, invalid_input, unauthenticated, forbidden")
 
 
 class MapCreate(_Strict):
@@ -186,8 +193,3 @@ class HealthOut(BaseModel):
     worker: Literal["in-process", "external"] = Field(
         description="in-process: `atdn serve` runs the map-building worker; external: `atdn worker` must"
     )
-
-
-class ErrorOut(BaseModel):
-    detail: str | list[dict[str, object]]
-    code: str | None = None

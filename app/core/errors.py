@@ -5,6 +5,7 @@
     ├── Conflict                409  the request clashes with the stored state (a duplicate name, a frame
     │   │                            index that is not the session's next one)
     │   ├── NoOverlap           409  a merge found no verified overlap between the two maps
+    │   ├── HeadNotReady        409  method=tight before the worker trained the map's head
     │   └── IdempotencyInFlight 409  the same Idempotency-Key is still being processed
     ├── InvalidInput            422  the request is well formed but its content is not acceptable
     │   └── IdempotencyMismatch 422  an Idempotency-Key reused with a different payload
@@ -54,6 +55,12 @@ class NoOverlap(Conflict):
     """Two maps share no verified stretch of road: a merge would have nothing to join them by."""
 
     code = "no_overlap"
+
+
+class HeadNotReady(Conflict):
+    """The map's tight-coupling head is not trained yet (the worker trains it off the request path)."""
+
+    code = "head_not_ready"
 
 
 class IdempotencyInFlight(Conflict):

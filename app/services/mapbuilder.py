@@ -180,8 +180,29 @@ class MapBuilder:
                 log.exception("map-building job failed")
                 report = None
             if report is None:
+                # idle: no map has new keyframes; the tight heads are trained now, one map at a time
+                if self.train_one_head():
+                    continue
                 self.wake.wait(poll)
                 self.wake.clear()
+
+    def train_one_head(self) -> bool:
+        """Train the tight-coupling head of one map that lacks one or outgrew it; True if one was."""
+        from app.services.relocalize import RelocHeads
+
+        heads = RelocHeads(self.services.settings.data_dir / "heads")
+        with self.services.sessions() as db:
+            maps = [(m.map.id, m.map.encoder_version, m.keyframe_count) for m in repo.list_maps(db, limit=10**6)]
+        for map_id, version, count in maps:
+            if count < 2:
+                continue
+            try:
+                if heads.train(self.services, map_id, version) is not None:
+                    log.info("map %d: trained its tight-coupling head on %d keyframes", map_id, count)
+                    return True
+            except Exception:
+                log.exception("map %d: training the tight-coupling head failed", map_id)
+        return False
 
     def purge_idempotency_records(self) -> int:
         """Forget stored idempotent answers older than ``ATDN_IDEMPOTENCY_TTL_H``."""

@@ -4,9 +4,10 @@
   map's FAISS index, the best match is tested against the distribution of distances to the
   rest of the map (Fig. 6), and its pose is refined by VO between the keyframe image and the
   query: ``T_map_query = T_map_keyframe · T_rel``.
-* ``tight``: a small MLP regresses the pose from the embedding. It is trained per map on the
-  map's keyframes, on first use and again once the map has grown by ``HEAD_RETRAIN_GROWTH``;
-  the head is kept on disk under ``<data_dir>/heads``.
+* ``tight``: a small MLP regresses the pose from the embedding. The map-building worker trains
+  it per map on the map's keyframes when it is idle, again once the map has grown by
+  ``HEAD_RETRAIN_GROWTH``; the head is kept on disk under ``<data_dir>/heads``, and a query
+  before the first one is trained gets 409 ``head_not_ready``.
 
 The map's keyframe poses are kept in memory per map (they are what the outlier test and
 the candidates need), caught up from the database by keyframe id like the FAISS index.
@@ -23,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from app.core.errors import InvalidInput, NotFound
+from app.core.errors import HeadNotReady, InvalidInput, NotFound
 from app.db import repositories as repo
 from app.services.container import Services
 from app.services.images import decode_image
@@ -139,11 +140,13 @@ class KeyframePoseCache:
 
 
 class RelocHeads:
-    """Per-map tight-coupling heads, trained on demand, kept in memory and on disk."""
+    """Per-map tight-coupling heads: trained by the map-building worker (``train``), off the
+    request path, kept on disk as ``map_<id>_<encoder>_<keyframes>.pt``; queries load the
+    newest one (``get``) and never train."""
 
     def __init__(self, folder: Path) -> None:
         self.folder = folder
-        self._heads: dict[int, tuple[int, str, RelocHead]] = {}
+        self._heads: dict[int, tuple[Path, RelocHead]] = {}
         self._lock = threading.Lock()
         self._map_locks: dict[int, threading.Lock] = {}
 
@@ -151,40 +154,59 @@ class RelocHeads:
         with self._lock:
             return self._map_locks.setdefault(map_id, threading.Lock())
 
+    def newest(self, map_id: int, encoder_version: str) -> tuple[Path, int] | None:
+        """The newest head file of a map and encoder, and how many keyframes it was trained on."""
+        best: tuple[Path, int] | None = None
+        for path in self.folder.glob(f"map_{int(map_id)}_{encoder_version}_*.pt"):
+            try:
+                count = int(path.stem.rsplit("_", 1)[1])
+            except ValueError:
+                continue
+            if best is None or count > best[1]:
+                best = (path, count)
+        return best
+
     def get(self, services: Services, map_id: int, encoder_version: str) -> RelocHead:
+        """The map's newest head. Raises HeadNotReady until the worker has trained one."""
+        found = self.newest(map_id, encoder_version)
+        if found is None:
+            raise HeadNotReady(
+                f"map {map_id} has no tight-coupling head yet: the map-building worker trains it when "
+                "it is idle; use method=loose meanwhile"
+            )
+        path, _ = found
+        with self._map_lock(map_id):
+            cached = self._heads.get(map_id)
+            if cached is None or cached[0] != path:
+                cached = (path, load_reloc_head(path))
+                self._heads[map_id] = cached
+            return cached[1]
+
+    def train(self, services: Services, map_id: int, encoder_version: str) -> Path | None:
+        """Train the map's head if it has none or has grown by ``HEAD_RETRAIN_GROWTH`` since;
+        returns the new file, or None when the newest one still serves (the worker's call)."""
         from models.train.reloc_head import train_reloc_head
 
-        with self._map_lock(map_id):  # one map's training does not hold up another map's queries
+        with self._map_lock(map_id):
             with services.sessions() as db:
                 stats = repo.keyframe_stats(db, map_id=map_id, encoder_version=encoder_version)
-            cached = self._heads.get(map_id)
-            if (
-                cached is not None
-                and cached[1] == encoder_version
-                and stats.count <= cached[0] * (1 + HEAD_RETRAIN_GROWTH)
-            ):
-                return cached[2]
-            path = self.folder / f"map_{map_id}_{encoder_version}_{stats.count}.pt"
-            if path.exists():
-                head = load_reloc_head(path)
-            else:
-                if stats.count < 2:
-                    raise InvalidInput(f"map {map_id} has {stats.count} keyframes; the tight head needs at least 2")
-                with services.sessions() as db:
-                    vec = repo.keyframes_after(
-                        db, map_id=map_id, after_id=-1, limit=10**9, encoder_version=encoder_version
-                    )
-                    poses = repo.keyframe_poses_after(db, map_id=map_id, after_id=-1)
-                order = np.searchsorted(poses.ids, vec.ids)
-                head = train_reloc_head(vec.embeddings, to_homogeneous(poses.poses[order]))
-                # the encoder version goes with the head: relocalize_tight refuses other embeddings
-                save_reloc_head(head, path, {**head.metadata, "mapper_version": encoder_version})
-                head = load_reloc_head(path)
-                for old in self.folder.glob(f"map_{map_id}_*.pt"):  # heads of fewer keyframes
-                    if old != path:
-                        old.unlink(missing_ok=True)
-            self._heads[map_id] = (stats.count, encoder_version, head)
-            return head
+            found = self.newest(map_id, encoder_version)
+            if stats.count < 2 or (found is not None and stats.count <= found[1] * (1 + HEAD_RETRAIN_GROWTH)):
+                return None
+            with services.sessions() as db:
+                vec = repo.keyframes_after(db, map_id=map_id, after_id=-1, limit=10**9, encoder_version=encoder_version)
+                poses = repo.keyframe_poses_after(db, map_id=map_id, after_id=-1)
+            order = np.searchsorted(poses.ids, vec.ids)
+            head = train_reloc_head(vec.embeddings, to_homogeneous(poses.poses[order]))
+            path = self.folder / f"map_{map_id}_{encoder_version}_{len(vec)}.pt"
+            tmp = path.with_name(f".{path.name}.tmp")
+            # the encoder version goes with the head: relocalize_tight refuses other embeddings
+            save_reloc_head(head, tmp, {**head.metadata, "mapper_version": encoder_version})
+            tmp.replace(path)  # a query never loads a half-written head
+            for old in self.folder.glob(f"map_{map_id}_*.pt"):  # heads of fewer keyframes
+                if old != path:
+                    old.unlink(missing_ok=True)
+            return path
 
     def drop(self, map_id: int) -> None:
         with self._lock:

@@ -58,6 +58,13 @@ def test_a_frame_between_keyframes_is_placed_near_its_true_pose(client: TestClie
 
 
 def test_tight_method_regresses_a_pose(client: TestClient, mapped: dict, drive: Drive) -> None:
+    from app.services.mapbuilder import MapBuilder
+
+    url = f"/v1/maps/{mapped['map_id']}/relocalize"
+    early = client.post(url, files={"image": ("q.png", drive.pngs[12], "image/png")}, data={"method": "tight"})
+    assert early.status_code == 409 and early.json()["code"] == "head_not_ready"  # queries never train
+    builder = MapBuilder(client.app.state.services)  # type: ignore[attr-defined]
+    assert builder.train_one_head() and not builder.train_one_head()  # trained once, then up to date
     ans = relocalize(client, mapped["map_id"], drive.pngs[12], method="tight")
     assert ans["method"] == "tight"
     assert len(ans["pose"]) == 12

@@ -66,6 +66,7 @@ def test_every_error_maps_to_its_http_status() -> None:
         errors.Conflict: 409,
         errors.IdempotencyInFlight: 409,
         errors.NoOverlap: 409,
+        errors.HeadNotReady: 409,
         errors.InvalidInput: 422,
         errors.IdempotencyMismatch: 422,
         errors.PayloadTooLarge: 413,
