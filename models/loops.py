@@ -34,6 +34,7 @@ from models.data.kitti import Intrinsics
 from models.errors import ConfigError, ShapeError
 from models.geometry import make_pose, rotation_angle, se3_inverse, so3_log
 from models.reloc import LooseRelocConfig, match_statistics
+from models.unionfind import UnionFind
 from models.vo import consistent_points, ground_scale, refine_essential
 
 FlowFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -313,26 +314,13 @@ def consistent_groups(hypotheses: Sequence[LoopHypothesis], conf: LoopConfig) ->
     even when its ends are further apart than the window.
     """
     n = len(hypotheses)
-    parent = list(range(n))
-
-    def find(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
+    uf = UnionFind(range(n))
     for i in range(n):
         for j in range(i + 1, n):
             if hypotheses_agree(hypotheses[i], hypotheses[j], conf):
-                parent[find(i)] = find(j)
-    groups: dict[int, list[int]] = {}
-    for i in range(n):
-        groups.setdefault(find(i), []).append(i)
-    return [
-        sorted(g)
-        for g in groups.values()
-        if len({hypotheses[i].query_id for i in g}) >= conf.consistency and len(g) >= 2
-    ]
+                uf.union(i, j)
+    groups = uf.groups()
+    return [g for g in groups if len({hypotheses[i].query_id for i in g}) >= conf.consistency and len(g) >= 2]
 
 
 __all__ = [

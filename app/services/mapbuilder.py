@@ -60,6 +60,7 @@ from models.loops import (
     verify_relative_pose,
 )
 from models.posegraph import GraphEdge, PoseGraphConfig, odometry_sigmas, optimise_pose_graph
+from models.unionfind import UnionFind
 
 log = logging.getLogger(__name__)
 
@@ -95,22 +96,6 @@ class Query:
     embedding: np.ndarray
     raw: np.ndarray
     camera: Any
-
-
-class _UnionFind:
-    def __init__(self, items: list[int]) -> None:
-        self.parent = {i: i for i in items}
-
-    def find(self, i: int) -> int:
-        while self.parent[i] != i:
-            self.parent[i] = self.parent[self.parent[i]]
-            i = self.parent[i]
-        return i
-
-    def union(self, a: int, b: int) -> None:
-        ra, rb = self.find(a), self.find(b)
-        if ra != rb:
-            self.parent[max(ra, rb)] = min(ra, rb)  # the root is the oldest session
 
 
 # Per keyframe step (about 1.5 m) geometric VO's translation is off by a median 7 % and its
@@ -291,7 +276,7 @@ class MapBuilder:
         # frames before this job: the aligned sessions share the map frame; unaligned ones share
         # a frame where an optimisation already joined them (their own island), else their own
         session_of = {int(k): int(s) for k, s in zip(kfs.ids, kfs.sessions, strict=True)}
-        old_uf = _UnionFind(sorted(sessions))
+        old_uf = UnionFind(sorted(sessions))
         aligned_before = [s for s in sorted(sessions) if sessions[s].aligned]
         for sid in aligned_before[1:]:
             old_uf.union(aligned_before[0], sid)
@@ -375,7 +360,7 @@ class MapBuilder:
             if ne.status == EDGE_ACCEPTED:
                 graph_edges.append(ne)
                 refs.append(("new", i))
-        new_uf = _UnionFind(sorted(sessions))
+        new_uf = UnionFind(sorted(sessions))
         for e in graph_edges:
             if e.kind == EDGE_INTER_SESSION:
                 new_uf.union(session_of[int(e.source_id)], session_of[int(e.target_id)])
@@ -573,8 +558,8 @@ class MapBuilder:
         poses: np.ndarray,
         raw: np.ndarray,
         sessions: dict[int, Any],
-        old_uf: _UnionFind,
-        new_uf: _UnionFind,
+        old_uf: UnionFind,
+        new_uf: UnionFind,
         graph_edges: list[Any],
         session_of: dict[int, int],
         row_of: dict[int, int],
@@ -623,7 +608,7 @@ class MapBuilder:
         by_session: dict[int, list[int]],
         graph_edges: list[Any],
         refs: list[tuple[str, int]],
-        new_uf: _UnionFind,
+        new_uf: UnionFind,
         sessions: dict[int, Any],
     ) -> tuple[Any, list[tuple[str, int]]]:
         """One optimisation of the whole map; returns the result and each factor's edge reference

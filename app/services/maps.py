@@ -18,6 +18,7 @@ from app.db.models import DriveSession, Keyframe
 from app.services.container import Services
 from models.data.kitti import format_kitti_poses, format_tum_trajectory
 from models.geometry import interpolate_corrections, se3_inverse, to_homogeneous
+from models.unionfind import UnionFind
 
 
 def pose12(pose: np.ndarray) -> list[float]:
@@ -31,23 +32,14 @@ def session_components(sessions: list[tuple[int, bool]], links: list[tuple[int, 
     ``sessions`` are (id, aligned) pairs. The main component holds the aligned sessions (the
     map frame); the others follow by their oldest session.
     """
-    parent = {sid: sid for sid, _ in sessions}
-
-    def find(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
+    uf = UnionFind(sid for sid, _ in sessions)
+    known = set(uf.parent)
     for a, b in links:
-        if a in parent and b in parent:
-            ra, rb = find(a), find(b)
-            parent[max(ra, rb)] = min(ra, rb)
-    groups: dict[int, list[int]] = {}
-    for sid, _ in sorted(sessions):
-        groups.setdefault(find(sid), []).append(sid)
+        if a in known and b in known:
+            uf.union(a, b)
+    groups = uf.groups()
     aligned = {sid for sid, ok in sessions if ok}
-    return sorted(groups.values(), key=lambda g: (not (set(g) & aligned), g[0]))
+    return sorted(groups, key=lambda g: (not (set(g) & aligned), g[0]))
 
 
 def _components(db: Any, map_id: int) -> list[list[int]]:
