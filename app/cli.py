@@ -43,6 +43,7 @@ def serve(
     insecure_dev: Annotated[
         bool, typer.Option("--insecure-dev", help="No API keys: anyone who reaches the port is an admin.")
     ] = False,
+    log_format: Annotated[str, typer.Option(help="json: one JSON object a line; text: for people.")] = "json",
 ) -> None:
     """Run the map service under uvicorn (settings from ATDN_* variables; docs at /docs).
 
@@ -51,13 +52,18 @@ def serve(
     """
     import uvicorn
 
+    from app.api.observability import configure_logging
     from app.core.config import get_settings
     from app.main import create_app
 
+    if log_format not in ("json", "text"):
+        raise typer.BadParameter(f"--log-format must be json or text, got {log_format!r}")
     settings = get_settings()
     if insecure_dev:
         settings = settings.model_copy(update={"auth": False})
-    uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level)
+    configure_logging(log_format, log_level if log_level != "trace" else "debug")
+    # our request log replaces uvicorn's access log, and our handler its log config
+    uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, log_config=None, access_log=False)
 
 
 def _key_sessions() -> sessionmaker[Session]:

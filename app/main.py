@@ -11,7 +11,9 @@ from fastapi import FastAPI
 
 from app.api.errors import install_error_handlers
 from app.api.limits import BodySizeLimit
+from app.api.observability import RequestMetrics, RequestObserver
 from app.api.routes import bundles, health, keyframes, maps, sessions
+from app.api.routes import metrics as metrics_route
 from app.core.config import Settings, get_settings
 from app.schemas import ErrorOut
 from app.services.container import Services, build_services
@@ -29,6 +31,7 @@ def create_app(settings: Settings | None = None, *, pipeline: Pipeline | None = 
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         services: Services = build_services(settings, pipeline)
         app.state.services = services
+        metrics.attach(services)
         app.state.pose_cache = KeyframePoseCache()
         app.state.heads = RelocHeads(settings.data_dir / "heads")
         builder = None
@@ -60,7 +63,10 @@ def create_app(settings: Settings | None = None, *, pipeline: Pipeline | None = 
         lifespan=lifespan,
     )
     install_error_handlers(app)
+    metrics = RequestMetrics()
+    app.state.metrics = metrics
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(RequestObserver, metrics=metrics)  # outermost: it sees every answer, 413s too
     errors: dict[int | str, dict[str, Any]] = {
         status: {"model": ErrorOut, "description": what}
         for status, what in (
@@ -74,4 +80,5 @@ def create_app(settings: Settings | None = None, *, pipeline: Pipeline | None = 
     }
     for module in (health, maps, sessions, keyframes, bundles):
         app.include_router(module.router, responses=errors if module is not health else None)
+    app.include_router(metrics_route.router)
     return app

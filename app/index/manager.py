@@ -115,6 +115,11 @@ class IndexManager:
         """The map's index, loading it if needed; None while the map has no keyframes. Raises NotFound."""
         return self._entry(map_id).index
 
+    def sizes(self) -> dict[int, int]:
+        """Vectors held per loaded map (for /metrics)."""
+        with self._guard:
+            return {m: (0 if e.index is None else e.index.ntotal) for m, e in self._entries.items()}
+
     def report(self, map_id: int) -> LoadReport | None:
         """How the map's index was last loaded, synced or rebuilt (None if it never was)."""
         with self._guard:

@@ -22,6 +22,25 @@ from models.keyframes import KeyframeConfig
 
 
 @dataclass
+class Counters:
+    """What the service has done since start, for /metrics (plain numbers: no metrics library here)."""
+
+    frames_ingested: int = 0
+    keyframes_added: int = 0
+    relocalizations: dict[str, int] = field(default_factory=dict)  # outcome -> count
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def ingested(self, frames: int, keyframes: int) -> None:
+        with self._lock:
+            self.frames_ingested += frames
+            self.keyframes_added += keyframes
+
+    def relocalized(self, outcome: str) -> None:
+        with self._lock:
+            self.relocalizations[outcome] = self.relocalizations.get(outcome, 0) + 1
+
+
+@dataclass
 class Services:
     settings: Settings
     engine: Engine
@@ -33,6 +52,7 @@ class Services:
     lock: threading.Lock = field(default_factory=threading.Lock)
     # set after an ingest commits keyframes: wakes the in-process map-building worker
     worker_wake: threading.Event = field(default_factory=threading.Event)
+    counters: Counters = field(default_factory=Counters)
 
     @property
     def database_kind(self) -> str:

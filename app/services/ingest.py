@@ -24,6 +24,7 @@ import hashlib
 import json
 import logging
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -180,6 +181,7 @@ def _ingest(
         next_index = drive.next_index
 
     size = (camera.width, camera.height)
+    t_decode = time.perf_counter()
     rgb = [
         decode_image(
             u.data, name=f"image {k} ({u.filename})", max_pixels=services.settings.max_image_pixels, expect_size=size
@@ -188,6 +190,7 @@ def _ingest(
     ]
     net_size = pipeline.image_size
     images = resize_for_network(rgb, net_size)
+    pipeline.times.add("decode", time.perf_counter() - t_decode, len(images))
     tail = None
     if tail_png is not None and tail_pose is not None:
         tail = decode_image(bytes(tail_png), name="session tail", max_pixels=net_size[0] * net_size[1])
@@ -224,6 +227,7 @@ def _ingest(
         )
         for k, f in enumerate(meta.frames)
     ]
+    t_db = time.perf_counter()
     with services.sessions() as db:
         begin_write(db)
         result = repo.append_frames(
@@ -249,9 +253,13 @@ def _ingest(
             repo.idempotency_complete(db, record=live, status_code=200, response_json=json.dumps(body))
         db.commit()
         kf_ids = np.array([k.id for k in result.keyframes], dtype=np.int64)
+    t_index = time.perf_counter()
+    pipeline.times.add("database", t_index - t_db, len(new_frames))
     if len(kf_ids):
         order = sorted(is_keyframe)
         services.index.add(map_id, kf_ids, out.embeddings[order])
         services.note_added(map_id, len(kf_ids))
         services.worker_wake.set()
+    pipeline.times.add("index", time.perf_counter() - t_index, len(new_frames))
+    services.counters.ingested(len(new_frames), len(kf_ids))
     return 200, body

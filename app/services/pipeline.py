@@ -151,6 +151,10 @@ class Pipeline:
             }
         return dict(self._versions)
 
+    def vo_stats(self) -> dict[str, float]:
+        """Seconds VO spent per step (flow, net, essential) since start; empty before it loads."""
+        return {} if self._vo is None else dict(self._vo.stats.seconds)
+
     def load(self) -> None:
         """Load everything now (at service start) rather than on the first request."""
         self.versions()

@@ -299,6 +299,7 @@ def relocalize(
         "vo": vo_seconds[0] * 1000,
         "total": (time.perf_counter() - t_start) * 1000,
     }
+    services.counters.relocalized("outlier" if result.is_outlier else "match")
     matched_session = None
     if result.keyframe_id is not None:
         matched_session = int(kf.sessions[int(np.searchsorted(kf.ids, result.keyframe_id))])

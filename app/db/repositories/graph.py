@@ -145,6 +145,18 @@ class BuilderLag:
     lease_until: datetime | None
 
 
+def builder_lags(session: Session) -> dict[int, int]:
+    """Keyframes past the worker's high-water mark, per map, in one query (for /metrics)."""
+    rows = session.execute(
+        select(MapBuilderState.map_id, func.count(Keyframe.id))
+        .join(Keyframe, (Keyframe.map_id == MapBuilderState.map_id) & (Keyframe.id > MapBuilderState.keyframe_hwm))
+        .group_by(MapBuilderState.map_id)
+    ).all()
+    lags = {int(m): 0 for m in session.scalars(select(MapBuilderState.map_id))}
+    lags.update({int(m): int(n) for m, n in rows})
+    return lags
+
+
 def builder_lag(session: Session, *, map_id: int) -> BuilderLag:
     state = session.get(MapBuilderState, map_id)
     hwm = 0 if state is None else int(state.keyframe_hwm)

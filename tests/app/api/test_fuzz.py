@@ -50,9 +50,9 @@ def test_no_input_gets_a_server_error(make_client, drive: Drive) -> None:  # typ
             timeout=600,
         )
     report = run.stdout[-6000:]
-
     assert run.returncode == 0, report
-    assert "16 generated" not in report and "Tested: 16" in report  # every operation was reached
+    operations = sum(len(item) for item in client.get("/openapi.json").json()["paths"].values())
+    assert f"Tested: {operations}" in report  # every operation was reached
 
 
 def test_ids_past_int64_are_404_and_absurd_offsets_422(client) -> None:  # type: ignore[no-untyped-def]

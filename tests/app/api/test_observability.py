@@ -1,0 +1,74 @@
+"""/metrics counts what the service did; every request has an id and one JSON log line."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+from fastapi.testclient import TestClient
+from prometheus_client.parser import text_string_to_metric_families
+
+from app.api.observability import JsonFormatter
+from app.services import access
+from tests.utils.service import Drive, frames_form
+
+
+def _samples(text: str) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+    out = {}
+    for family in text_string_to_metric_families(text):
+        for s in family.samples:
+            out[(s.name, tuple(sorted(s.labels.items())))] = s.value
+    return out
+
+
+def test_metrics_count_uploads_relocalizations_and_requests(client: TestClient, session_id: int, drive: Drive) -> None:
+    # the pipeline (and its stage timings) is shared by every app of a test run: compare deltas
+    before = _samples(client.get("/metrics").text)
+    files, data = frames_form(drive, 0, 8)
+    body = client.post(f"/v1/sessions/{session_id}/frames", files=files, data=data).json()
+    map_id = client.get(f"/v1/sessions/{session_id}").json()["map_id"]
+    r = client.post(f"/v1/maps/{map_id}/relocalize", files={"image": ("q.png", drive.pngs[3], "image/png")})
+    assert r.status_code == 200
+    m = _samples(client.get("/metrics").text)
+    assert m[("atdn_frames_ingested_total", ())] == 8
+    assert m[("atdn_keyframes_added_total", ())] == body["keyframes_added"] > 0
+    outcomes = {o: m[("atdn_relocalizations_total", (("outcome", o),))] for o in ("match", "outlier")}
+    assert sum(outcomes.values()) == 1
+    route = (("method", "POST"), ("route", "/v1/sessions/{session_id}/frames"), ("status", "200"))
+    assert m[("atdn_http_requests_total", route)] == 1  # the template, not the id
+    assert m[("atdn_http_request_seconds_count", route[:2])] == 1
+    assert m[("atdn_index_vectors", (("map_id", str(map_id)),))] == body["keyframes_added"]
+    # the worker is off in tests: every keyframe is still ahead of it
+    assert m[("atdn_worker_lag_keyframes", (("map_id", str(map_id)),))] == body["keyframes_added"]
+    for stage in ("decode", "vo", "encoder", "database", "index", "vo_flow", "vo_essential"):
+        key = ("atdn_stage_seconds_total", (("stage", stage),))
+        assert m[key] > before.get(key, 0.0), stage
+    key = ("atdn_stage_frames_total", (("stage", "decode"),))
+    assert m[key] - before.get(key, 0.0) == 8
+
+
+def test_every_request_has_an_id_and_one_json_log_line(client: TestClient, caplog) -> None:  # type: ignore[no-untyped-def]
+    with caplog.at_level(logging.INFO, logger="atdn.request"):
+        given = client.get("/v1/maps/12345", headers={"X-Request-ID": "vehicle-7.batch-3"})
+        made = client.get("/health")
+        hostile = client.get("/health", headers={"X-Request-ID": "no spaces\\nor newlines"})
+    assert given.headers["x-request-id"] == "vehicle-7.batch-3" and given.status_code == 404
+    assert len(made.headers["x-request-id"]) == 32
+    assert hostile.headers["x-request-id"] != "no spaces\\nor newlines"
+    lines = [json.loads(JsonFormatter().format(r)) for r in caplog.records if r.name == "atdn.request"]
+    mine = next(line for line in lines if line["request_id"] == "vehicle-7.batch-3")
+    assert mine["route"] == "/v1/maps/{map_id}" and mine["status"] == 404 and mine["method"] == "GET"
+    assert mine["level"] == "info" and mine["ms"] >= 0
+    assert len([line for line in lines if line["path"] == "/health"]) == 2
+
+
+def test_metrics_need_an_admin_key_when_keys_are_on(make_client) -> None:  # type: ignore[no-untyped-def]
+    client = make_client(auth=True)
+    services = client.app.state.services
+    admin = access.create_key(services.sessions, role="admin").key
+    h = {"Authorization": f"Bearer {admin}"}
+    m = client.post("/v1/maps", json={"name": "watched"}, headers=h).json()
+    vehicle = access.create_key(services.sessions, role="vehicle", map_ids=[m["id"]]).key
+    assert client.get("/metrics").status_code == 401
+    assert client.get("/metrics", headers={"Authorization": f"Bearer {vehicle}"}).status_code == 403
+    assert client.get("/metrics", headers=h).status_code == 200
