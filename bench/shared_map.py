@@ -135,6 +135,25 @@ def _truth_of(kfs: Any, truth: dict[int, tuple[np.ndarray, int]]) -> np.ndarray:
     )
 
 
+def _odometry_step_errors(kfs: Any, gt: np.ndarray) -> dict[str, float]:
+    """VO between consecutive keyframes against the truth: what the odometry sigmas should say."""
+    from models.geometry import rotation_angle, se3_inverse, to_homogeneous
+
+    raw = to_homogeneous(kfs.raw)
+    order = np.argsort(kfs.frame_index)
+    t_rel, r_deg = [], []
+    for a, b in itertools.pairwise(order):
+        est = se3_inverse(raw[a]) @ raw[b]
+        truth = se3_inverse(gt[kfs.frame_index[a]]) @ gt[kfs.frame_index[b]]
+        t_rel.append(np.linalg.norm(est[:3, 3] - truth[:3, 3]) / max(np.linalg.norm(truth[:3, 3]), 1e-6))
+        r_deg.append(np.degrees(rotation_angle(est[:3, :3].T @ truth[:3, :3])))
+    return {
+        "translation_error_median_frac": round(float(np.median(t_rel)), 4),
+        "translation_error_p90_frac": round(float(np.percentile(t_rel, 90)), 4),
+        "rotation_error_median_deg": round(float(np.median(r_deg)), 4),
+    }
+
+
 def loop_quality(kfs: Any, edges: list[Any], gt: np.ndarray) -> dict[str, Any]:
     """Precision of accepted loop edges and recall of revisits, against the truth."""
     from models.geometry import rotation_angle, se3_inverse, to_homogeneous
@@ -163,7 +182,15 @@ def loop_quality(kfs: Any, edges: list[Any], gt: np.ndarray) -> dict[str, Any]:
         if dt <= 1.0 and dr <= 3.0:
             true_edges += 1
             detected.add(e.target_id)
+    missed = sorted(frame[k] for k in revisits - detected)
+    runs: list[list[int]] = []  # the missed revisits as runs of frames (a gap of 30 frames splits)
+    for f in missed:
+        if runs and f - runs[-1][1] <= 30:
+            runs[-1][1] = f
+        else:
+            runs.append([f, f])
     return {
+        "missed_revisit_frames": runs,
         "revisit_keyframes": len(revisits),
         "loop_edges": len(loops),
         "outlier_flagged": sum(e.status == "outlier" for e in loops),
@@ -183,6 +210,7 @@ def one_drive(h: Harness, base: Any, revisit: Any, query_stride: int) -> tuple[d
     kfs = h.keyframes(map_id)
     G = _truth_of(kfs, {sid: (gt, 0)})
     R0, t0, ate_before = _rigid(kfs.poses[:, :3, 3], G)
+    step = _odometry_step_errors(kfs, gt)
     queries = range(5, len(revisit.image_paths), query_stride)
     reloc_before = h.relocalize(map_id, revisit, queries, R0, t0)
     builder = MapBuilder(h.services)
@@ -199,6 +227,7 @@ def one_drive(h: Harness, base: Any, revisit: Any, query_stride: int) -> tuple[d
         "ate_before_m": round(ate_before, 2),
         "ate_after_m": round(ate_after, 2),
         "loops": loop_quality(kfs, h.edges(map_id), gt),
+        "odometry_step": step,
         "worker_seconds": round(worker_s, 1),
         "worker_ms_per_keyframe": round(1000 * worker_s / len(kfs.ids), 1),
         "worker_jobs": len(reports),
@@ -242,16 +271,22 @@ def two_vehicles(h: Harness, base: Any, second: Any, third: Any, query_stride: i
     G = _truth_of(kfs, truth)
     _, _, ate_raw = _rigid(kfs.raw[:, :3, 3], G)
     R, t, ate = _rigid(kfs.poses[:, :3, 3], G)
-    per_session = {}
+    per_session, per_session_before = {}, {}
     for sid, name in ((a, "A"), (b, "B")):
         m = kfs.sessions == sid
         per_session[name] = round(_rigid(kfs.poses[m, :3, 3], G[m])[2], 2)
+        per_session_before[name] = round(_rigid(kfs.raw[m, :3, 3], G[m])[2], 2)
+    residual = kfs.poses[:, :3, 3] @ R.T + t - G
+    axes = {k: round(float(v), 2) for k, v in zip("xyz", np.sqrt(np.mean(residual**2, axis=0)), strict=True)}
     reloc = h.relocalize(map_id, third, range(3, 1500, query_stride), R, t)
     return {
         "keyframes": len(kfs.ids),
         "ate_before_m": round(ate_raw, 2),
         "ate_after_m": round(ate, 2),
         "ate_each_alone_m": per_session,
+        "ate_each_alone_before_m": per_session_before,
+        "rms_per_axis_m": axes,
+        "truth_height_range_m": round(float(G[:, 1].max() - G[:, 1].min()), 1),
         "seconds_from_last_upload_to_aligned": None if aligned_after is None else round(aligned_after, 2),
         "reloc_third_drive": reloc,
     }
