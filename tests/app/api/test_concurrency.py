@@ -10,16 +10,18 @@ import time
 import httpx
 import numpy as np
 
-from tests.utils.service import Drive, frames_form, loopback_server
+from app.main import create_app
+from tests.utils.service import Drive, frames_form, loopback_server, service_settings
 
 BATCH = 8
 HEALTH_P99_S = 0.5
 
 
-def test_uploads_relocalizations_and_health_at_once(make_client, drive: Drive) -> None:  # type: ignore[no-untyped-def]
-    app_client = make_client(worker=True, worker_poll_s=0.2)
-    services = app_client.app.state.services
-    with loopback_server(app_client.app) as url, httpx.Client(base_url=url, timeout=120) as http:
+def test_uploads_relocalizations_and_health_at_once(migrated_url, data_dir, pipeline, drive: Drive) -> None:  # type: ignore[no-untyped-def]
+    # one lifespan only, uvicorn's: its services (index, worker) are the ones that serve
+    app = create_app(service_settings(data_dir, migrated_url, worker=True, worker_poll_s=0.2), pipeline=pipeline)
+    with loopback_server(app) as url, httpx.Client(base_url=url, timeout=120) as http:
+        services = app.state.services
         m = http.post("/v1/maps", json={"name": "busy"}).json()
         seed = http.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "seed", "camera": drive.camera}).json()
         files, data = frames_form(drive, 0, BATCH)

@@ -12,21 +12,26 @@ import subprocess
 import sys
 from pathlib import Path
 
+import httpx
+
+from app.main import create_app
 from app.services import access
-from tests.utils.service import Drive, frames_form, loopback_server
+from tests.utils.service import Drive, frames_form, loopback_server, service_settings
 
 ST = Path(sys.executable).with_name("st")
 
 
-def test_no_input_gets_a_server_error(make_client, drive: Drive) -> None:  # type: ignore[no-untyped-def]
-    client = make_client(auth=True)
-    key = access.create_key(client.app.state.services.sessions, role="admin").key
-    h = {"Authorization": f"Bearer {key}"}
-    m = client.post("/v1/maps", json={"name": "fuzzed"}, headers=h).json()
-    s = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "v", "camera": drive.camera}, headers=h)
-    files, data = frames_form(drive, 0, 8)
-    assert client.post(f"/v1/sessions/{s.json()['id']}/frames", files=files, data=data, headers=h).status_code == 200
-    with loopback_server(client.app) as url:
+def test_no_input_gets_a_server_error(migrated_url, data_dir, pipeline, drive: Drive) -> None:  # type: ignore[no-untyped-def]
+    app = create_app(service_settings(data_dir, migrated_url, auth=True), pipeline=pipeline)
+    with loopback_server(app) as url, httpx.Client(base_url=url, timeout=120) as client:  # one lifespan only
+        key = access.create_key(app.state.services.sessions, role="admin").key
+        h = {"Authorization": f"Bearer {key}"}
+        m = client.post("/v1/maps", json={"name": "fuzzed"}, headers=h).json()
+        s = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "v", "camera": drive.camera}, headers=h)
+        files, data = frames_form(drive, 0, 8)
+        assert (
+            client.post(f"/v1/sessions/{s.json()['id']}/frames", files=files, data=data, headers=h).status_code == 200
+        )
         run = subprocess.run(
             [
                 str(ST),
@@ -51,7 +56,7 @@ def test_no_input_gets_a_server_error(make_client, drive: Drive) -> None:  # typ
         )
     report = run.stdout[-6000:]
     assert run.returncode == 0, report
-    operations = sum(len(item) for item in client.get("/openapi.json").json()["paths"].values())
+    operations = sum(len(item) for item in app.openapi()["paths"].values())
     assert f"Tested: {operations}" in report  # every operation was reached
 
 

@@ -16,11 +16,12 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.db import repositories as repo
+from app.main import create_app
 from app.services import mapbuilder
 from app.services.mapbuilder import MapBuilder
 from models.data.synth.generate import generate_sequence
 from models.geometry import umeyama_alignment
-from tests.utils.service import Drive, frames_form, loopback_server, weights_dir
+from tests.utils.service import Drive, frames_form, loopback_server, service_settings, weights_dir
 
 FRAMES = 110
 A_FRAMES = (0, 70)  # vehicle A
@@ -306,11 +307,12 @@ def test_a_worker_process_sigkilled_mid_job_resumes_with_nothing_lost(  # type: 
     assert _map_ate_sessions(services, m["id"], truth, {a, b}) < 1.5
 
 
-def test_the_service_aligns_a_second_vehicle_by_itself(make_client, street) -> None:  # type: ignore[no-untyped-def]
-    """With the in-process worker on (the default of `atdn serve`), through a real uvicorn."""
-    app_client = make_client(worker=True, worker_poll_s=0.2)
+def test_the_service_aligns_a_second_vehicle_by_itself(migrated_url, data_dir, pipeline, street) -> None:  # type: ignore[no-untyped-def]
+    """With the in-process worker on (the default of `atdn serve`), through a real uvicorn: its
+    lifespan is the only one, so the worker that aligns B is the served process's own."""
+    app = create_app(service_settings(data_dir, migrated_url, worker=True, worker_poll_s=0.2), pipeline=pipeline)
     a_drive, b_drive = street
-    with loopback_server(app_client.app) as url, httpx.Client(base_url=url, timeout=60) as http:
+    with loopback_server(app) as url, httpx.Client(base_url=url, timeout=60) as http:
         m = http.post("/v1/maps", json={"name": "live"}).json()
         _upload(http, m["id"], a_drive, A_FRAMES, "A")  # type: ignore[arg-type]
         b = _upload(http, m["id"], b_drive, B_FRAMES, "B")  # type: ignore[arg-type]
