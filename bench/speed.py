@@ -34,9 +34,9 @@ def timed(fn: Any, repeats: int) -> float:
 
 def measure(vo: Any, encoder: Any, rgb: np.ndarray, intr: Any, batch: int, repeats: int) -> dict[str, float]:
     """ms per frame of every stage at one batch size."""
+    from models.epipolar import consistent_points, refine_essential
     from models.flow import downsample_flow
     from models.mapper import embed_images
-    from models.vo import consistent_points, refine_essential
 
     a, b = rgb[:batch], rgb[1 : batch + 1]
     flow = vo.flow(a, b)

@@ -42,12 +42,13 @@ def main(argv: list[str] | None = None) -> None:
 
     from models.baselines import orb_odometry
     from models.data.kitti import KittiSequence
+    from models.epipolar import essential_from_flow
     from models.flow import downsample_flow
     from models.geometry import trajectory_from_relative
     from models.metrics import evaluate_odometry
     from models.plots import plot_trajectory
     from models.train.vo import load_grey_images
-    from models.vo import EssentialGate, VisualOdometry, essential_from_flow, fuse_with_essential
+    from models.vo import EssentialGate, VisualOdometry, fuse_with_essential
 
     name = render_heldout(args.shared, args.work)
     seq = KittiSequence.open(args.work, name)

@@ -3,7 +3,7 @@
     python -m bench.vo_scale [--weights DIR] [--frames N]
 
 For every consecutive pair: the net's step length and the road-plane step length
-(``models.vo.ground_scale``, from the refined essential matrix and the 1.65 m camera height),
+(``models.epipolar.ground_scale``, from the refined essential matrix and the 1.65 m camera height),
 each over the true step. Reported: median and 10th/90th percentiles of both ratios, the share of
 moving frames where a road plane was found, and the same per 500-frame stretch.
 
@@ -38,10 +38,11 @@ def main(argv: list[str] | None = None) -> None:
 
     from models.data.kitti import KittiSequence, read_kitti_poses
     from models.data.synth.ground import CAMERA_HEIGHT_M, build_ground, route_centreline
+    from models.epipolar import consistent_points, ground_scale, refine_essential
     from models.flow import downsample_flow
     from models.geometry import relative_pose
     from models.train.vo import load_grey_images
-    from models.vo import VisualOdometry, consistent_points, ground_scale, refine_essential
+    from models.vo import VisualOdometry
 
     seq = KittiSequence.open(args.work, render_heldout(args.shared, args.work))
     vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric")

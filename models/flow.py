@@ -7,7 +7,8 @@ takes a pixel of image 1 to image 2.
 
 Estimators, by name (:func:`make_flow`):
 
-* ``dis`` (default): OpenCV's Dense Inverse Search, preset ``ultrafast`` | ``fast`` | ``medium``.
+* ``dis`` (default): OpenCV's Dense Inverse Search, preset ``ultrafast`` | ``fast`` | ``medium``
+  | ``fine`` (``fast`` down to full resolution: what geometric VO uses).
 * ``farneback``: OpenCV's Farnebäck polynomial expansion.
 * ``raft_small`` / ``raft_large``: torchvision's RAFT. Weights come from a local file only;
   nothing is ever downloaded, and without a file the constructor says so.
@@ -100,7 +101,13 @@ class _OpenCVFlow(ABC):
         return np.stack(flows).transpose(0, 3, 1, 2).astype(np.float32, copy=False)
 
 
-DIS_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
+DIS_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2, "fine": 1}
+# OpenCV's presets stop at pyramid level 1 (half resolution) or coarser and upsample. ``fine`` is
+# ``fast`` carried down to full resolution with three variational refinement passes: on the
+# held-out KITTI-00-route renders at 416x128 it halves the per-pair rotation error of the
+# geometric fit (median 0.022 -> 0.012 deg against ``medium``) and the devkit's r_err of
+# geometric VO (0.0095 -> 0.0054 deg/m), for about twice ``medium``'s time (BENCHMARKS §3).
+DIS_FULL_RESOLUTION = {"fine": (0, 3)}  # preset -> (finest scale, variational refinement iterations)
 
 
 class DISFlow(_OpenCVFlow):
@@ -126,6 +133,10 @@ class DISFlow(_OpenCVFlow):
         dis = getattr(self._local, "dis", None)
         if dis is None:
             dis = self._local.dis = cv2.DISOpticalFlow_create(DIS_PRESETS[self.preset])
+            if self.preset in DIS_FULL_RESOLUTION:
+                finest, refinement = DIS_FULL_RESOLUTION[self.preset]
+                dis.setFinestScale(finest)
+                dis.setVariationalRefinementIterations(refinement)
         return dis.calc(a, b, None)
 
 
@@ -256,6 +267,15 @@ def parse_flow_key(key: str) -> dict[str, str]:
     """``dis-medium`` -> {"name": "dis", "preset": "medium"}; the inverse of ``FlowEstimator.key``."""
     name, _, rest = key.partition("-")
     return {"name": name, "preset": rest} if name == "dis" else {"name": name}
+
+
+def check_flow_key(key: str) -> None:
+    """Raise ConfigError unless ``key`` names a flow estimator :func:`make_flow` can build."""
+    parts = parse_flow_key(key)
+    if parts["name"] not in FLOW_NAMES:
+        raise ConfigError(f"unknown flow estimator {key!r}; choose one of {', '.join(FLOW_NAMES)}")
+    if parts["name"] == "dis" and parts["preset"] not in DIS_PRESETS:
+        raise ConfigError(f"unknown DIS preset in {key!r}; choose one of {', '.join(DIS_PRESETS)}")
 
 
 def downsample_flow(flow: np.ndarray, factor: int) -> np.ndarray:

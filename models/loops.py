@@ -31,11 +31,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models.data.kitti import Intrinsics
+from models.epipolar import consistent_points, ground_scale, refine_essential
 from models.errors import ConfigError, ShapeError
 from models.geometry import make_pose, rotation_angle, se3_inverse, so3_log
 from models.reloc import LooseRelocConfig, match_statistics
 from models.unionfind import UnionFind
-from models.vo import consistent_points, ground_scale, refine_essential
 
 FlowFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 

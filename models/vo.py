@@ -20,8 +20,8 @@ Inference modes of :class:`VisualOdometry`:
   (:func:`ground_scale`); where no road is seen, from the net.
 
 The essential matrix is fitted to the forward-backward consistent flow vectors by robust
-Gauss-Newton started from the net's motion (:func:`refine_essential`); OpenCV's MAGSAC++ from
-scratch (:func:`essential_from_flow`) is kept as the reference it is measured against.
+Gauss-Newton started from the net's motion (``models.epipolar``, where the two-view geometry
+lives).
 
 A geometric estimate that fails its gate (too few inliers, an implausible rotation, or a
 direction that disagrees with the net) falls back to the net for that pair.
@@ -44,13 +44,18 @@ from torch import nn
 
 from models.checkpoint import read_checkpoint
 from models.data.kitti import Intrinsics
+from models.epipolar import consistent_points, ground_scale, refine_essential
 from models.errors import ConfigError, ShapeError, WeightsError
 from models.flow import FlowEstimator, downsample_flow, make_flow, parse_flow_key
-from models.geometry import hat, make_pose, so3_exp, so3_log, vec_to_pose
+from models.geometry import make_pose, so3_exp, so3_log, vec_to_pose
 
 VOMode = Literal["net", "hybrid", "geometric"]
 VO_MODES: tuple[str, ...] = ("net", "hybrid", "geometric")
 CHECKPOINT_KIND = "atdn-vo"
+# The flow of hybrid and geometric modes, whatever flow the net was trained on: the epipolar fit
+# is only as good as the flow's sub-pixel accuracy, and DIS at full resolution halves its
+# rotation error (models.flow, BENCHMARKS §3). The net still gets it, average-pooled.
+GEOMETRIC_FLOW = "dis-fine"
 
 
 @dataclass
@@ -377,7 +382,7 @@ def weights_version(model: nn.Module) -> str:
     return hashlib.sha256(buf.getvalue()).hexdigest()[:12]
 
 
-# --------------------------------------------------------------------------- geometric rotation
+# --------------------------------------------------------------------------- fusing the net with the geometry
 
 
 @dataclass(frozen=True)
@@ -390,199 +395,6 @@ class EssentialGate:
     min_direction_cos: float = 0.8  # with the net's translation direction
     min_net_translation_m: float = 0.05  # below this, no baseline: E is meaningless
     max_scale_ratio: float = 1.6  # the road plane's scale is believed within this factor of the net's
-
-
-def essential_from_flow(
-    flow: np.ndarray,
-    intrinsics: Intrinsics,
-    step: int = 4,
-    border: int = 4,
-    threshold_px: float = 0.5,
-    seed: int = 0,
-) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """Relative pose from one dense flow (2, H, W) via MAGSAC++ and recoverPose.
-
-    Returns (R, t_unit, inlier_share) for the motion T_1_2 (KITTI convention: points move
-    from camera 1 to camera 2 coordinates), or None when OpenCV finds no model.
-    """
-    import cv2
-
-    if flow.ndim != 3 or flow.shape[0] != 2:
-        raise ShapeError(f"essential_from_flow: expected (2, H, W), got {flow.shape}")
-    _, H, W = flow.shape
-    ys, xs = np.mgrid[border : H - border : step, border : W - border : step]
-    p1 = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
-    p2 = p1 + flow[:, ys.ravel(), xs.ravel()].T.astype(np.float64)
-    K = intrinsics.scaled(W, H).K
-    cv2.setRNGSeed(seed)
-    E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=threshold_px)
-    if E is None or E.shape != (3, 3):
-        return None
-    _, R, t, mask2 = cv2.recoverPose(E, p1, p2, K, mask=mask.copy())
-    share = float((mask2 > 0).mean())
-    # recoverPose gives x2 = R x1 + t, i.e. T_2_1; the KITTI relative pose T_1_2 is its inverse
-    R12 = R.T
-    t12 = -R.T @ t.ravel()
-    n = np.linalg.norm(t12)
-    if not np.isfinite(n) or n < 1e-9:
-        return None
-    return R12, t12 / n, share
-
-
-def consistent_points(
-    flow_fwd: np.ndarray, flow_bwd: np.ndarray | None, step: int = 8, border: int = 4, max_fb_px: float = 0.15
-) -> tuple[np.ndarray, np.ndarray]:
-    """Grid points (2, N) of image 1 and where the flow takes them, (2, N), in pixels.
-
-    With the backward flow, only points whose forward-backward round trip returns within
-    ``max_fb_px`` are kept: DIS is biased where the flow varies fast (the near road), and
-    measured on the KITTI-00-route drive that bias alone pitched the estimate by 0.03°/frame.
-    """
-    import cv2
-
-    _, H, W = flow_fwd.shape
-    ys, xs = np.mgrid[border : H - border : step, border : W - border : step]
-    ys, xs = ys.ravel(), xs.ravel()
-    f = flow_fwd[:, ys, xs].astype(np.float64)
-    if flow_bwd is not None:
-        mx = (xs + f[0]).astype(np.float32)[None]
-        my = (ys + f[1]).astype(np.float32)[None]
-        bx = cv2.remap(np.ascontiguousarray(flow_bwd[0]), mx, my, cv2.INTER_LINEAR, borderValue=1e3)[0]
-        by = cv2.remap(np.ascontiguousarray(flow_bwd[1]), mx, my, cv2.INTER_LINEAR, borderValue=1e3)[0]
-        keep = np.hypot(f[0] + bx, f[1] + by) < max_fb_px
-        xs, ys, f = xs[keep], ys[keep], f[:, keep]
-    p1 = np.stack([xs, ys]).astype(np.float64)
-    return p1, p1 + f
-
-
-def refine_essential(
-    p1: np.ndarray,
-    p2: np.ndarray,
-    intrinsics: Intrinsics,
-    init: np.ndarray,
-    scale_px: float = 0.5,
-    iterations: int = 10,
-) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """The essential matrix of dense correspondences, refined from the net's estimate.
-
-    Minimises the robust (Cauchy, ``scale_px``) Sampson distance over the rotation and the
-    translation direction by iteratively reweighted Gauss-Newton. Started from the net's
-    motion, it needs no RANSAC: the net is already in the basin, which is what makes a
-    per-frame fit affordable at ingest rates. Returns (R, t_unit, inlier share) of T_1_2,
-    or None when there are too few points or no baseline.
-
-    Shape: p1, p2 (2, N) pixels at ``intrinsics``' resolution; init (6,) the net's vector.
-    """
-    n_pts = p1.shape[1]
-    speed = float(np.linalg.norm(init[:3]))
-    if n_pts < 30 or speed < 1e-6:
-        return None
-    Ki = np.linalg.inv(intrinsics.K)
-    x1 = Ki @ np.vstack([p1, np.ones(n_pts)])
-    x2 = Ki @ np.vstack([p2, np.ones(n_pts)])
-    t0 = init[:3] / speed
-    a = np.array([1.0, 0.0, 0.0]) if abs(t0[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(t0, a)
-    u /= np.linalg.norm(u)
-    v = np.cross(t0, u)
-    focal = float(intrinsics.fx)
-
-    def residuals(P: np.ndarray) -> np.ndarray:
-        """Sampson distances in pixels (K, N) of K parameter vectors (K, 5) at once."""
-        t = t0 + P[:, 3:4] * u + P[:, 4:5] * v
-        t = t / np.linalg.norm(t, axis=1, keepdims=True)
-        # X1 = R X2 + t: the epipolar constraint of T_1_2 is x1^T [t]x R x2 = 0
-        E = hat(t) @ so3_exp(P[:, :3])
-        Ex2 = E @ x2
-        Etx1 = np.transpose(E, (0, 2, 1)) @ x1
-        err = np.einsum("in,kin->kn", x1, Ex2)
-        denom = Ex2[:, 0] ** 2 + Ex2[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
-        return err / np.sqrt(denom + 1e-18) * focal
-
-    p = np.concatenate([init[3:], [0.0, 0.0]])
-    steps = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
-    probes = np.vstack([np.zeros(5), np.diag(steps)])  # p, then p nudged along each parameter
-    for _ in range(iterations):
-        R = residuals(p[None] + probes)  # one batched evaluation: the residual and its Jacobian
-        r = R[0]
-        w = 1.0 / (1.0 + (r / scale_px) ** 2)
-        J = ((R[1:] - r) / steps[:, None]).T
-        JtW = J.T * w
-        H = JtW @ J
-        dp = -np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(5), JtW @ r)
-        p = p + dp
-        if np.abs(dp[:3]).max() < 1e-7 and np.abs(dp[3:]).max() < 1e-6:
-            break
-    r = residuals(p[None])[0]
-    t = t0 + p[3] * u + p[4] * v
-    if not np.all(np.isfinite(p)):
-        return None
-    return so3_exp(p[:3]), t / np.linalg.norm(t), float(np.mean(np.abs(r) < 1.0))
-
-
-def ground_scale(
-    p1: np.ndarray,
-    p2: np.ndarray,
-    intrinsics: Intrinsics,
-    R: np.ndarray,
-    t_unit: np.ndarray,
-    prior_speed_m: float,
-    camera_height_m: float,
-    min_points: int = 15,
-    max_tilt: float = 0.25,
-) -> float | None:
-    """The metric length of the translation from the road plane and the camera's mounting height.
-
-    Correspondences are triangulated with the unit-length motion (R, t_unit); those that, at
-    the net's ``prior_speed_m``, land on the road 3-25 m ahead and about ``camera_height_m``
-    below the camera are fitted with a plane by iteratively reweighted least squares. The
-    plane's distance from the camera, in baseline units, against the known height gives the
-    scale. This is the classic monocular scale of driving datasets; it does not depend on what
-    the net learned of the scene, which (measured) is where the net's own scale goes wrong on a
-    world it has not seen. Returns None when too few road points are found, or when the fitted
-    plane tilts more than ``max_tilt`` (about 14 degrees) from the camera's horizontal.
-
-    Shape: p1, p2 (2, N) pixels; R (3, 3), t_unit (3,) of T_1_2.
-    """
-    Ki = np.linalg.inv(intrinsics.K)
-    d1 = Ki @ np.vstack([p1, np.ones(p1.shape[1])])
-    d2 = R @ (Ki @ np.vstack([p2, np.ones(p2.shape[1])]))
-    # X1 = λ1 d1 = λ2 R d2 + t: least-squares depths per correspondence (midpoint triangulation)
-    a11, a12, a22 = (d1 * d1).sum(0), -(d1 * d2).sum(0), (d2 * d2).sum(0)
-    b1, b2 = (d1 * t_unit[:, None]).sum(0), -(d2 * t_unit[:, None]).sum(0)
-    det = a11 * a22 - a12 * a12
-    ok = np.abs(det) > 1e-9
-    lam = np.where(ok, (a22 * b1 - a12 * b2) / np.where(ok, det, 1.0), np.nan)
-    X = d1 * lam
-    Xm = X * prior_speed_m
-    with np.errstate(invalid="ignore"):
-        road = (
-            ok
-            & (lam > 0)
-            & (Xm[2] > 3.0)
-            & (Xm[2] < 25.0)
-            & (np.abs(Xm[1] - camera_height_m) < 0.3 * camera_height_m)
-            & (np.abs(Xm[0]) < 6.0)
-        )
-    if int(road.sum()) < min_points:
-        return None
-    P = X[:, road]
-    A = np.stack([P[0], P[2], np.ones(P.shape[1])], 1)
-    y = P[1]
-    w = np.ones(len(y))
-    coef = np.zeros(3)
-    for _ in range(5):  # y = a x + b z + h, Cauchy-reweighted
-        coef = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0]
-        r = y - A @ coef
-        s = 1.4826 * float(np.median(np.abs(r))) + 1e-12
-        w = 1.0 / (1.0 + (r / (2.0 * s)) ** 2)
-    a, b, h = coef
-    if abs(a) > max_tilt or abs(b) > max_tilt:
-        return None  # not the road: a wall band at road height, or a degenerate fit
-    height_units = h / np.sqrt(1.0 + a * a + b * b)
-    if not np.isfinite(height_units) or height_units <= 0:
-        return None
-    return float(camera_height_m / height_units)
 
 
 def fuse_with_essential(
@@ -633,7 +445,9 @@ MAX_CACHED_CAMERAS = 64  # ray channels of this many intrinsics are kept (about 
 class VisualOdometry:
     """Flow estimator + pose regressor (+ optional essential-matrix fusion), batched.
 
-    ``estimate`` works on batches of image pairs already at the configured image size.
+    ``estimate`` works on batches of image pairs already at the configured image size. Without
+    a ``flow``, ``net`` mode uses the flow the net was trained on (the checkpoint's) and the
+    other modes :data:`GEOMETRIC_FLOW`.
     """
 
     def __init__(
@@ -650,7 +464,10 @@ class VisualOdometry:
             raise ConfigError(f"unknown VO mode {mode!r}; choose one of {', '.join(VO_MODES)}")
         self.model = model.to(device).eval()
         self.config = model.config
-        self.flow = flow if flow is not None else make_flow(**parse_flow_key(self.config.flow))  # type: ignore[arg-type]
+        if flow is None:
+            key = self.config.flow if mode == "net" else GEOMETRIC_FLOW
+            flow = make_flow(**parse_flow_key(key))  # type: ignore[arg-type]
+        self.flow = flow
         self.mode: VOMode = mode
         self.mirror_tta = mirror_tta
         self.gate = gate or EssentialGate()

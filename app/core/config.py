@@ -10,7 +10,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 
@@ -49,6 +49,11 @@ class Settings(BaseSettings):
     vo_mode: Literal["net", "hybrid", "geometric"] = Field(
         default="geometric", description="net: the regressor; hybrid/geometric: rotation (and direction) from E."
     )
+    vo_flow: str | None = Field(
+        default=None,
+        description="Flow estimator of VO, e.g. dis-fine, dis-medium, farneback; None: dis-fine in hybrid and "
+        "geometric mode (full-resolution DIS, the accurate one), the checkpoint's own flow in net mode.",
+    )
     camera_height_m: float = Field(
         default=1.65,
         gt=0,
@@ -79,6 +84,15 @@ class Settings(BaseSettings):
     pose_graph: Literal["pose3", "sim3"] = Field(
         default="pose3", description="Pose-graph nodes: rigid Pose3, or Sim3 with a scale per keyframe."
     )
+
+    @field_validator("vo_flow")
+    @classmethod
+    def _known_flow(cls, value: str | None) -> str | None:
+        if value is not None:
+            from models.flow import check_flow_key
+
+            check_flow_key(value)
+        return value
 
     @property
     def effective_database_url(self) -> str:

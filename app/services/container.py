@@ -80,6 +80,7 @@ def build_pipeline(settings: Settings) -> Pipeline:
         vo_weights=settings.vo_weights or DEFAULT_WEIGHTS_DIR / "vo.pt",
         mapper_weights=settings.mapper_weights or DEFAULT_WEIGHTS_DIR / "mapper.pt",
         vo_mode=settings.vo_mode,
+        vo_flow=settings.vo_flow,
         camera_height_m=settings.camera_height_m,
         keyframes=KeyframeConfig(
             min_translation_m=settings.keyframe_min_translation_m,

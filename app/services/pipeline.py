@@ -23,6 +23,7 @@ import numpy as np
 
 from app.core.errors import InvalidInput, NotFound
 from models.data.kitti import Intrinsics
+from models.flow import make_flow, parse_flow_key
 from models.keyframes import KeyframeConfig, KeyframeSelector
 from models.mapper import MappingEncoder, embed_images, load_mapper, read_mapper_checkpoint
 from models.vo import VisualOdometry, VOMode, weights_version
@@ -101,6 +102,7 @@ class Pipeline:
         vo_weights: Path = DEFAULT_WEIGHTS_DIR / "vo.pt",
         mapper_weights: Path = DEFAULT_WEIGHTS_DIR / "mapper.pt",
         vo_mode: VOMode = "net",
+        vo_flow: str | None = None,
         camera_height_m: float | None = 1.65,
         keyframes: KeyframeConfig | None = None,
         device: str = "cpu",
@@ -108,6 +110,7 @@ class Pipeline:
         self.vo_weights = vo_weights
         self.mapper_weights = mapper_weights
         self.vo_mode: VOMode = vo_mode
+        self.vo_flow = vo_flow
         self.camera_height_m = camera_height_m
         self.keyframe_config = keyframes or KeyframeConfig()
         self.device = device
@@ -124,8 +127,13 @@ class Pipeline:
     def vo(self) -> VisualOdometry:
         with self._lock:
             if self._vo is None:
+                flow = make_flow(**parse_flow_key(self.vo_flow)) if self.vo_flow else None  # type: ignore[arg-type]
                 self._vo = VisualOdometry.from_checkpoint(
-                    self.vo_weights, device=self.device, mode=self.vo_mode, camera_height_m=self.camera_height_m
+                    self.vo_weights,
+                    device=self.device,
+                    mode=self.vo_mode,
+                    flow=flow,
+                    camera_height_m=self.camera_height_m,
                 )
             return self._vo
 

@@ -115,3 +115,37 @@ def test_flow_cache_keys_and_round_trip(tmp_path):
     other = FlowCacheKey(key.dataset, "00", "farneback", 48, 16)
     assert cache.load(other, 2) is None
     assert dataset_key(tmp_path / "data") != dataset_key(tmp_path / "data2")
+
+
+def zoomed_pair(zoom: float = 1.02, size=(208, 64)):
+    """A textured image and the same image zoomed about its centre (as driving forward looks),
+    with the exact flow that takes a pixel of the first to the second."""
+    rng = np.random.default_rng(1)
+    w, h = size
+    base = cv2.GaussianBlur(rng.integers(0, 255, (h, w), np.uint8), (0, 0), 1.2)
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    # image 2 at x shows image 1 at c + (x - c) / zoom; so image 1's pixel p moves to c + zoom (p - c)
+    b = cv2.remap(base, cx + (xs - cx) / zoom, cy + (ys - cy) / zoom, cv2.INTER_CUBIC)
+    truth = np.stack([(zoom - 1) * (xs - cx), (zoom - 1) * (ys - cy)])
+    return base[None], b[None], truth
+
+
+def test_fine_dis_is_more_accurate_than_the_presets_that_stop_short_of_full_resolution():
+    a, b, truth = zoomed_pair()
+    errors = {}
+    for preset in ("medium", "fine"):
+        flow = make_flow("dis", preset=preset)(a, b)[0]
+        errors[preset] = float(np.sqrt(np.mean((flow - truth)[:, 8:-8, 8:-8] ** 2)))
+    assert errors["fine"] < 0.7 * errors["medium"], errors
+
+
+def test_check_flow_key_names_what_is_wrong():
+    from models.flow import check_flow_key
+
+    for key in ("dis-fine", "dis-medium", "farneback", "raft_small"):
+        check_flow_key(key)
+    with pytest.raises(ConfigError, match="unknown DIS preset in 'dis-slow'"):
+        check_flow_key("dis-slow")
+    with pytest.raises(ConfigError, match="unknown flow estimator 'gma'"):
+        check_flow_key("gma")

@@ -11,10 +11,7 @@ from models.vo import (
     PoseRegressor,
     VisualOdometry,
     VOConfig,
-    consistent_points,
-    essential_from_flow,
     fuse_with_essential,
-    ground_scale,
     load_vo_checkpoint,
     mirror_flow,
     mirror_intrinsics,
@@ -106,41 +103,6 @@ def test_checkpoint_round_trip(tmp_path):
     torch.save({"kind": torch.load(path, weights_only=True)["kind"], "config": {}}, tmp_path / "hollow.pt")
     with pytest.raises(WeightsError, match="malformed VO checkpoint"):
         load_vo_checkpoint(tmp_path / "hollow.pt")
-
-
-def test_essential_from_analytic_flow_recovers_the_motion():
-    depth = street_depth(416, 128, INTR)
-    v = np.array([0.05, -0.01, 1.0, 0.001, 0.02, -0.002])
-    T = G.vec_to_pose(v)
-    flow = analytic_flow(depth, INTR, T)
-    R, t_dir, share = essential_from_flow(flow, INTR)
-    assert share > 0.9
-    assert np.degrees(G.rotation_angle(R.T @ T[:3, :3])) < 0.01
-    np.testing.assert_allclose(t_dir, v[:3] / np.linalg.norm(v[:3]), atol=2e-3)
-
-
-@pytest.mark.parametrize("height", [1.65, 2.2])
-def test_ground_scale_recovers_the_metric_step_from_the_camera_height(height):
-    depth = street_depth(416, 128, INTR, camera_height=height)
-    v = np.array([0.03, -0.005, 0.9, 0.002, 0.015, -0.001])  # 0.9 m forward, turning
-    T = G.vec_to_pose(v)
-    p1, p2 = consistent_points(analytic_flow(depth, INTR, T), None, step=4)
-    t_unit = v[:3] / np.linalg.norm(v[:3])
-    # the net's guess of the speed only selects the road points: 20% off must not matter
-    for prior in (0.75, 0.9, 1.1):
-        scale = ground_scale(p1, p2, INTR, T[:3, :3], t_unit, prior, height)
-        assert scale == pytest.approx(np.linalg.norm(v[:3]), rel=0.01)
-    # the wrong height gives the scale in proportion: it is the only metric cue
-    wrong = ground_scale(p1, p2, INTR, T[:3, :3], t_unit, 0.9, 1.3 * height)
-    assert wrong == pytest.approx(1.3 * np.linalg.norm(v[:3]), rel=0.02)
-
-
-def test_ground_scale_declines_without_a_road():
-    depth = np.full((128, 416), 15.0)  # a wall ahead, no road below
-    v = np.array([0.0, 0.0, 1.0, 0.0, 0.01, 0.0])
-    T = G.vec_to_pose(v)
-    p1, p2 = consistent_points(analytic_flow(depth, INTR, T), None, step=4)
-    assert ground_scale(p1, p2, INTR, T[:3, :3], np.array([0.0, 0.0, 1.0]), 1.0, 1.65) is None
 
 
 def test_geometric_fusion_takes_the_road_scale_only_near_the_nets():

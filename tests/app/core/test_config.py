@@ -83,3 +83,16 @@ def test_every_error_maps_to_its_http_status() -> None:
     assert len({cls.code for cls in expected}) == len(expected)
     assert issubclass(errors.IdempotencyInFlight, errors.Conflict)
     assert issubclass(errors.IdempotencyMismatch, errors.InvalidInput)
+
+
+def test_vo_flow_is_checked_when_read_and_reaches_the_pipeline(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from app.services.container import build_pipeline
+
+    monkeypatch.setenv("ATDN_VO_FLOW", "dis-slow")
+    with pytest.raises(ValidationError, match="unknown DIS preset in 'dis-slow'"):
+        Settings()
+    monkeypatch.setenv("ATDN_VO_FLOW", "dis-medium")
+    pipeline = build_pipeline(Settings.explicit(data_dir=tmp_path, vo_flow="dis-medium", vo_mode="geometric"))
+    assert pipeline.vo.flow.key == "dis-medium"
+    assert build_pipeline(Settings.explicit(data_dir=tmp_path, vo_mode="geometric")).vo.flow.key == "dis-fine"
+    assert build_pipeline(Settings.explicit(data_dir=tmp_path, vo_mode="net")).vo.flow.key == "dis-medium"

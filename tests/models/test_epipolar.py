@@ -1,0 +1,57 @@
+import numpy as np
+import pytest
+
+from models import geometry as G
+from models.data.kitti import KITTI_00_INTRINSICS
+from models.epipolar import consistent_points, essential_from_flow, ground_scale, refine_essential
+from tests.utils.scenes import analytic_flow, street_depth
+
+INTR = KITTI_00_INTRINSICS.scaled(416, 128)
+
+
+def test_essential_from_analytic_flow_recovers_the_motion():
+    depth = street_depth(416, 128, INTR)
+    v = np.array([0.05, -0.01, 1.0, 0.001, 0.02, -0.002])
+    T = G.vec_to_pose(v)
+    flow = analytic_flow(depth, INTR, T)
+    R, t_dir, share = essential_from_flow(flow, INTR)
+    assert share > 0.9
+    assert np.degrees(G.rotation_angle(R.T @ T[:3, :3])) < 0.01
+    np.testing.assert_allclose(t_dir, v[:3] / np.linalg.norm(v[:3]), atol=2e-3)
+
+
+@pytest.mark.parametrize("height", [1.65, 2.2])
+def test_ground_scale_recovers_the_metric_step_from_the_camera_height(height):
+    depth = street_depth(416, 128, INTR, camera_height=height)
+    v = np.array([0.03, -0.005, 0.9, 0.002, 0.015, -0.001])  # 0.9 m forward, turning
+    T = G.vec_to_pose(v)
+    p1, p2 = consistent_points(analytic_flow(depth, INTR, T), None, step=4)
+    t_unit = v[:3] / np.linalg.norm(v[:3])
+    # the net's guess of the speed only selects the road points: 20% off must not matter
+    for prior in (0.75, 0.9, 1.1):
+        scale = ground_scale(p1, p2, INTR, T[:3, :3], t_unit, prior, height)
+        assert scale == pytest.approx(np.linalg.norm(v[:3]), rel=0.01)
+    # the wrong height gives the scale in proportion: it is the only metric cue
+    wrong = ground_scale(p1, p2, INTR, T[:3, :3], t_unit, 0.9, 1.3 * height)
+    assert wrong == pytest.approx(1.3 * np.linalg.norm(v[:3]), rel=0.02)
+
+
+def test_ground_scale_declines_without_a_road():
+    depth = np.full((128, 416), 15.0)  # a wall ahead, no road below
+    v = np.array([0.0, 0.0, 1.0, 0.0, 0.01, 0.0])
+    T = G.vec_to_pose(v)
+    p1, p2 = consistent_points(analytic_flow(depth, INTR, T), None, step=4)
+    assert ground_scale(p1, p2, INTR, T[:3, :3], np.array([0.0, 0.0, 1.0]), 1.0, 1.65) is None
+
+
+def test_refine_essential_converges_from_a_perturbed_start():
+    depth = street_depth(416, 128, INTR)
+    v = np.array([0.04, -0.01, 1.0, 0.002, 0.03, -0.001])
+    T = G.vec_to_pose(v)
+    p1, p2 = consistent_points(analytic_flow(depth, INTR, T), None, step=4)
+    start = v + np.array([0.1, 0.05, 0.0, 0.004, -0.006, 0.003])  # 0.4 deg and 6 deg of direction off
+    R, t_dir, share = refine_essential(p1, p2, INTR, start)
+    assert share > 0.95
+    assert np.degrees(G.rotation_angle(R.T @ T[:3, :3])) < 0.005
+    np.testing.assert_allclose(t_dir, v[:3] / np.linalg.norm(v[:3]), atol=1e-3)
+    assert refine_essential(p1[:, :10], p2[:, :10], INTR, start) is None  # too few points
