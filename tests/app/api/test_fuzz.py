@@ -21,7 +21,7 @@ from tests.utils.service import Drive, frames_form, loopback_server, service_set
 ST = Path(sys.executable).with_name("st")
 
 
-def test_no_input_gets_a_server_error(migrated_url, data_dir, pipeline, drive: Drive) -> None:  # type: ignore[no-untyped-def]
+def test_no_input_gets_a_server_error(migrated_url, data_dir, pipeline, drive: Drive, tmp_path) -> None:  # type: ignore[no-untyped-def]
     app = create_app(service_settings(data_dir, migrated_url, auth=True), pipeline=pipeline)
     with loopback_server(app) as url, httpx.Client(base_url=url, timeout=120) as client:  # one lifespan only
         key = access.create_key(app.state.services.sessions, role="admin").key
@@ -53,6 +53,7 @@ def test_no_input_gets_a_server_error(migrated_url, data_dir, pipeline, drive: D
             capture_output=True,
             text=True,
             timeout=600,
+            cwd=tmp_path,  # schemathesis keeps its cache in the working directory: not in the checkout
         )
     report = run.stdout[-6000:]
     assert run.returncode == 0, report
