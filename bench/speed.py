@@ -32,15 +32,17 @@ def timed(fn: Any, repeats: int) -> float:
     return float(np.median(best))
 
 
-def measure(vo: Any, encoder: Any, rgb: np.ndarray, intr: Any, batch: int, repeats: int) -> dict[str, float]:
-    """ms per frame of every stage at one batch size."""
+def measure(
+    vo: Any, geometric_flow: Any, encoder: Any, rgb: np.ndarray, intr: Any, batch: int, repeats: int
+) -> dict[str, float]:
+    """ms per frame of every stage at one batch size; ``geometric_flow`` is geometric mode's own."""
     from models.epipolar import consistent_points, refine_essential
     from models.flow import downsample_flow
     from models.mapper import embed_images
 
     a, b = rgb[:batch], rgb[1 : batch + 1]
-    flow = vo.flow(a, b)
-    back = vo.flow(b, a)
+    flow = geometric_flow(a, b)
+    back = geometric_flow(b, a)
     small = downsample_flow(flow, vo.config.downsample)
     vecs = vo.predict_vec(small, intr)
 
@@ -49,17 +51,17 @@ def measure(vo: Any, encoder: Any, rgb: np.ndarray, intr: Any, batch: int, repea
             p1, p2 = consistent_points(flow[k], back[k])
             refine_essential(p1, p2, intr, vecs[k])
 
+    net_flow = f"flow fwd ({vo.flow.key}, net mode)"
+    geo_flow = f"flow fwd+bwd ({geometric_flow.key}, geometric mode)"
     r = {
-        "flow fwd (DIS medium)": timed(lambda: vo.flow(a, b), repeats) / batch,
-        "flow fwd+bwd": timed(lambda: (vo.flow(a, b), vo.flow(b, a)), repeats) / batch,
+        net_flow: timed(lambda: vo.flow(a, b), repeats) / batch,
+        geo_flow: timed(lambda: (geometric_flow(a, b), geometric_flow(b, a)), repeats) / batch,
         "VO net (mirror-averaged)": timed(lambda: vo.predict_vec(small, intr), repeats) / batch,
         "essential refinement": timed(refine_all, repeats) / batch,
         "encoder": timed(lambda: embed_images(encoder, a), repeats) / batch,
     }
-    r["total, net mode"] = r["flow fwd (DIS medium)"] + r["VO net (mirror-averaged)"] + r["encoder"]
-    r["total, geometric mode"] = (
-        r["flow fwd+bwd"] + r["VO net (mirror-averaged)"] + r["essential refinement"] + r["encoder"]
-    )
+    r["total, net mode"] = r[net_flow] + r["VO net (mirror-averaged)"] + r["encoder"]
+    r["total, geometric mode"] = r[geo_flow] + r["VO net (mirror-averaged)"] + r["essential refinement"] + r["encoder"]
     r["total without flow, net mode"] = r["VO net (mirror-averaged)"] + r["encoder"]
     return {k: v * 1000 for k, v in r.items()}
 
@@ -84,8 +86,9 @@ def main(argv: list[str] | None = None) -> None:
     rgb = np.stack([load_image(p, (416, 128)) for p in seq.image_paths])
     intr = seq.intrinsics.scaled(416, 128)
     vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="net")
+    geometric_flow = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric").flow
     encoder = load_mapper(args.weights / "mapper.pt")
-    rows = {f"batch {b}": measure(vo, encoder, rgb, intr, b, args.repeats) for b in (1, 16)}
+    rows = {f"batch {b}": measure(vo, geometric_flow, encoder, rgb, intr, b, args.repeats) for b in (1, 16)}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(rows, indent=2))
     stages = list(rows["batch 1"])

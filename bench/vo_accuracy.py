@@ -77,6 +77,26 @@ def main(argv: list[str] | None = None) -> None:
         )
     assert images is not None and intr is not None
 
+    # the geometric mode on the flow the net was trained on (half-resolution DIS): the flow
+    # the geometry used before it moved to full-resolution DIS (models.vo.GEOMETRIC_FLOW)
+    from models.flow import make_flow, parse_flow_key
+
+    vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric")
+    trained_on = vo.config.flow
+    vo = VisualOdometry.from_checkpoint(
+        args.weights / "vo.pt",
+        mode="geometric",
+        flow=make_flow(**parse_flow_key(trained_on)),  # type: ignore[arg-type]
+    )
+    t0 = time.perf_counter()
+    traj = vo.run(images, intr)
+    record(
+        f"geometric on {trained_on} flow",
+        traj,
+        time.perf_counter() - t0,
+        {"geometric_share": vo.stats.geometric / vo.stats.pairs},
+    )
+
     # hybrid with OpenCV's MAGSAC++ essential matrix from scratch (no initial guess from the net)
     vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="net")
     t0 = time.perf_counter()

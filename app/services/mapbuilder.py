@@ -98,9 +98,9 @@ class Query:
     camera: Any
 
 
-# Per keyframe step (about 1.5 m) geometric VO's translation is off by a median 5.6 % (p90 17 %)
-# and its rotation by 0.04 deg on the held-out KITTI-00 route (bench.shared_map, odometry_step;
-# the devkit's 2.8 % is over 100-800 m, where step errors average out); sigmas that claim 2 %
+# Per keyframe step (about 1.5 m) geometric VO's translation is off by a median 3.7 % (p90 12 %)
+# and its rotation by 0.03 deg on the held-out KITTI-00 route (bench.shared_map, odometry_step;
+# the devkit's 2.0 % is over 100-800 m, where step errors average out); sigmas that claim 2 %
 # made the robust kernel drop true loops.
 ODOMETRY_T_FRAC = 0.08
 
