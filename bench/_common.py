@@ -28,6 +28,14 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_WEIGHTS = REPO / "models" / "weights"
 
 
+def heldout_arguments(parser: Any) -> None:
+    """The options of every benchmark on the held-out KITTI-00 route: where the shared data is,
+    where its renders are cached, and which weights to load."""
+    parser.add_argument("--shared", type=Path, default=REPO.parent / "shared")
+    parser.add_argument("--work", type=Path, default=REPO / "runs" / "weights" / "heldout")
+    parser.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
+
+
 def set_threads(n: int = 2) -> None:
     """Torch (and FAISS's OpenMP) on ``n`` threads: the benchmark machine has 2 cores."""
     import torch

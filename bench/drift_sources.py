@@ -25,28 +25,25 @@ from typing import Any
 
 import numpy as np
 
-from bench._common import REPO, command_line, machine, set_threads, write_json
+from bench._common import REPO, command_line, heldout_arguments, machine, set_threads, write_json
 
 EDGE_NOISE_M = 0.03  # the accepted loop edges' median error measured by bench.shared_map is 2.5-4 cm
 EDGE_NOISE_RAD = 0.0015
 
 
 def truth_loops(gt_kf: np.ndarray, frames: np.ndarray, recall: float, seed: int) -> list[Any]:
-    """Loop edges from the truth between each revisit keyframe and its nearest earlier pass."""
+    """Loop edges from the truth between each revisit keyframe and the earlier pass it revisits."""
+    from bench.shared_map import revisit_pairs
     from models.geometry import make_pose, se3_inverse, so3_exp
     from models.loops import LoopConfig
     from models.posegraph import GraphEdge
 
     rng = np.random.default_rng(seed)
     conf = LoopConfig()
-    pos, forward = gt_kf[:, :3, 3], gt_kf[:, :3, 2]
     edges = []
-    for j in range(len(gt_kf)):
-        d = np.linalg.norm(pos[:j] - pos[j], axis=1)
-        revisit = np.flatnonzero((d < 5.0) & (frames[j] - frames[:j] > 100) & (forward[:j] @ forward[j] > 0.9))
-        if len(revisit) == 0 or rng.random() >= recall:
+    for j, i in revisit_pairs(gt_kf, frames).items():
+        if rng.random() >= recall:
             continue
-        i = int(revisit[np.argmin(d[revisit])])
         T = se3_inverse(gt_kf[i]) @ gt_kf[j]
         noise = make_pose(so3_exp(rng.normal(0.0, EDGE_NOISE_RAD, 3)), rng.normal(0.0, EDGE_NOISE_M, 3))
         edges.append(GraphEdge("loop", i, j, T @ noise, conf.edge_sigmas(float(np.linalg.norm(T[:3, 3])))))
@@ -56,24 +53,22 @@ def truth_loops(gt_kf: np.ndarray, frames: np.ndarray, recall: float, seed: int)
 def solve(raw_kf: np.ndarray, loops: list[Any], gt_kf: np.ndarray) -> dict[str, float]:
     """ATE of the keyframes before and after the service's pose graph (its odometry sigmas, GNC)."""
     from app.services.mapbuilder import odometry_edge
-    from bench.shared_map import _rigid
+    from models.metrics import ate_rmse
     from models.posegraph import PoseGraphConfig, optimise_pose_graph
 
     n = len(raw_kf)
     odometry = [odometry_edge(a, a + 1, raw_kf[a], raw_kf[a + 1]) for a in range(n - 1)]
     res = optimise_pose_graph({j: raw_kf[j] for j in range(n)}, odometry + loops, [0], PoseGraphConfig("gnc"))
-    after = np.stack([res.poses[j][:3, 3] for j in range(n)])
+    after = np.stack([res.poses[j] for j in range(n)])
     return {
-        "ate_vo_alone_m": round(_rigid(raw_kf[:, :3, 3], gt_kf[:, :3, 3])[2], 2),
-        "ate_after_loops_m": round(_rigid(after, gt_kf[:, :3, 3])[2], 2),
+        "ate_vo_alone_m": round(ate_rmse(gt_kf, raw_kf), 2),
+        "ate_after_loops_m": round(ate_rmse(gt_kf, after), 2),
     }
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--shared", type=Path, default=REPO.parent / "shared")
-    parser.add_argument("--work", type=Path, default=REPO / "runs" / "weights" / "heldout")
-    parser.add_argument("--weights", type=Path, default=REPO / "models" / "weights")
+    heldout_arguments(parser)
     parser.add_argument("--recall", type=float, default=0.75, help="share of revisit keyframes given a loop edge")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "drift_sources.json")

@@ -24,9 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench._common import REPO, heldout_arguments
 from models.train.default_weights import render_heldout
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def recall(dist_pos: np.ndarray, ranked: np.ndarray, k: int, radius: float) -> float:
@@ -46,9 +45,7 @@ def rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--shared", type=Path, default=REPO.parent / "shared")
-    parser.add_argument("--work", type=Path, default=REPO / "runs" / "weights" / "heldout")
-    parser.add_argument("--weights", type=Path, default=REPO / "models" / "weights")
+    heldout_arguments(parser)
     parser.add_argument("--stride", type=int, default=1, help="query every N-th non-keyframe (default: all)")
     parser.add_argument("--vo-queries", type=int, default=600, help="queries refined by VO (evenly spread)")
     parser.add_argument("--revisit-photo-seed", type=int, default=2001)

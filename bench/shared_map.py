@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from bench._common import REPO, command_line, machine, set_threads, write_json
+from bench._common import REPO, command_line, heldout_arguments, machine, set_threads, write_json
 
 FRAME_BATCH = 32
 
@@ -154,21 +154,31 @@ def _odometry_step_errors(kfs: Any, gt: np.ndarray) -> dict[str, float]:
     }
 
 
+def revisit_pairs(poses: np.ndarray, frames: np.ndarray) -> dict[int, int]:
+    """Revisits among keyframes: row -> the row of the earlier pass it revisits.
+
+    A revisit is a keyframe within 5 m of its nearest keyframe more than 100 frames earlier,
+    facing the same way (forward axes within about 25 degrees). Shape: poses (N, 4, 4) true
+    T_world_camera of the keyframes, frames (N,) their frame indices.
+    """
+    out = {}
+    for r in range(len(frames)):
+        earlier = np.flatnonzero(frames < frames[r] - 100)
+        if len(earlier) == 0:
+            continue
+        d = np.linalg.norm(poses[earlier, :3, 3] - poses[r, :3, 3], axis=1)
+        j = int(earlier[np.argmin(d)])
+        if d.min() < 5.0 and poses[j, :3, 2] @ poses[r, :3, 2] > 0.9:
+            out[r] = j
+    return out
+
+
 def loop_quality(kfs: Any, edges: list[Any], gt: np.ndarray) -> dict[str, Any]:
     """Precision of accepted loop edges and recall of revisits, against the truth."""
     from models.geometry import rotation_angle, se3_inverse, to_homogeneous
 
     frame = {int(k): int(f) for k, f in zip(kfs.ids, kfs.frame_index, strict=True)}
-    poses = gt[kfs.frame_index]
-    revisits = set()
-    for r in range(len(kfs.ids)):
-        earlier = kfs.frame_index < kfs.frame_index[r] - 100
-        if not earlier.any():
-            continue
-        d = np.linalg.norm(poses[earlier][:, :3, 3] - poses[r][:3, 3], axis=1)
-        j = int(np.argmin(d))
-        if d[j] < 5.0 and poses[earlier][j][:3, 2] @ poses[r][:3, 2] > 0.9:
-            revisits.add(int(kfs.ids[r]))
+    revisits = {int(kfs.ids[r]) for r in revisit_pairs(gt[kfs.frame_index], kfs.frame_index)}
     loops = [e for e in edges if e.kind != "odometry" and e.status != "pending"]
     true_edges, errors = 0, []
     detected = set()
@@ -416,9 +426,7 @@ def graph_choices(h: Harness, map_id: int, gt: np.ndarray) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--shared", type=Path, default=REPO.parent / "shared")
-    parser.add_argument("--work", type=Path, default=REPO / "runs" / "weights" / "heldout")
-    parser.add_argument("--weights", type=Path, default=REPO / "models" / "weights")
+    heldout_arguments(parser)
     parser.add_argument("--database-url", default=None, help="default: a fresh SQLite file")
     parser.add_argument("--query-stride", type=int, default=10, help="relocalize every N-th frame of a pass")
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "shared_map.json")

@@ -23,17 +23,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench._common import REPO, heldout_arguments
 from models.train.default_weights import render_heldout
 
-REPO = Path(__file__).resolve().parents[1]
 PAPER = {"t_err_percent": 4.4016, "r_err_deg_per_m": 0.0176}
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--shared", type=Path, default=REPO.parent / "shared")
-    parser.add_argument("--work", type=Path, default=REPO / "runs" / "weights" / "heldout")
-    parser.add_argument("--weights", type=Path, default=REPO / "models" / "weights")
+    heldout_arguments(parser)
     parser.add_argument("--frames", type=int, default=None, help="first N frames only (default: all 4541)")
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "vo_accuracy.json")
     parser.add_argument("--plot", type=Path, default=REPO / "runs" / "bench" / "vo_heldout.png")
@@ -79,15 +77,10 @@ def main(argv: list[str] | None = None) -> None:
 
     # the geometric mode on the flow the net was trained on (half-resolution DIS): the flow
     # the geometry used before it moved to full-resolution DIS (models.vo.GEOMETRIC_FLOW)
-    from models.flow import make_flow, parse_flow_key
+    from models.flow import flow_from_key
 
-    vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric")
-    trained_on = vo.config.flow
-    vo = VisualOdometry.from_checkpoint(
-        args.weights / "vo.pt",
-        mode="geometric",
-        flow=make_flow(**parse_flow_key(trained_on)),  # type: ignore[arg-type]
-    )
+    trained_on = vo.config.flow  # vo: the geometric one of the loop above
+    vo = VisualOdometry(vo.model, flow=flow_from_key(trained_on), mode="geometric")
     t0 = time.perf_counter()
     traj = vo.run(images, intr)
     record(
@@ -110,7 +103,7 @@ def main(argv: list[str] | None = None) -> None:
             rel[s + b], ok = fuse_with_essential(v, essential_from_flow(flow[b], intr), "hybrid", EssentialGate())
             used += int(ok)
     record(
-        "hybrid, MAGSAC++ from scratch",
+        f"hybrid, MAGSAC++ from scratch, on {vo.flow.key} flow",
         trajectory_from_relative(rel),
         time.perf_counter() - t0,
         {"geometric_share": used / (n - 1)},

@@ -21,16 +21,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench._common import REPO, heldout_arguments
 from models.train.default_weights import render_heldout
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--shared", type=Path, default=REPO.parent / "shared")
-    parser.add_argument("--work", type=Path, default=REPO / "runs" / "weights" / "heldout")
-    parser.add_argument("--weights", type=Path, default=REPO / "models" / "weights")
+    heldout_arguments(parser)
     parser.add_argument("--frames", type=int, default=None, help="first N frames only (default: all 4541)")
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "vo_scale.json")
     args = parser.parse_args(argv)

@@ -101,13 +101,19 @@ class _OpenCVFlow(ABC):
         return np.stack(flows).transpose(0, 3, 1, 2).astype(np.float32, copy=False)
 
 
-DIS_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2, "fine": 1}
-# OpenCV's presets stop at pyramid level 1 (half resolution) or coarser and upsample. ``fine`` is
-# ``fast`` carried down to full resolution with three variational refinement passes: on the
-# held-out KITTI-00-route renders at 416x128 it halves the per-pair rotation error of the
-# geometric fit (median 0.022 -> 0.012 deg against ``medium``) and the devkit's r_err of
-# geometric VO (0.0095 -> 0.0054 deg/m), for about twice ``medium``'s time (BENCHMARKS §3).
-DIS_FULL_RESOLUTION = {"fine": (0, 3)}  # preset -> (finest scale, variational refinement iterations)
+# name -> (OpenCV preset, (finest pyramid scale, variational refinement iterations) or None for
+# the preset's own). OpenCV's presets stop at pyramid level 1 (half resolution) or coarser and
+# upsample. ``fine`` is ``fast`` carried down to full resolution with three variational
+# refinement passes: on the held-out KITTI-00-route renders at 416x128 it halves the per-pair
+# rotation error of the geometric fit (median 0.022 -> 0.012 deg against ``medium``) and the
+# devkit's r_err of geometric VO (0.0095 -> 0.0054 deg/m), for about 2.5x ``medium``'s time
+# (BENCHMARKS §3 and §5).
+DIS_PRESETS: dict[str, tuple[int, tuple[int, int] | None]] = {
+    "ultrafast": (0, None),
+    "fast": (1, None),
+    "medium": (2, None),
+    "fine": (1, (0, 3)),
+}
 
 
 class DISFlow(_OpenCVFlow):
@@ -132,9 +138,10 @@ class DISFlow(_OpenCVFlow):
 
         dis = getattr(self._local, "dis", None)
         if dis is None:
-            dis = self._local.dis = cv2.DISOpticalFlow_create(DIS_PRESETS[self.preset])
-            if self.preset in DIS_FULL_RESOLUTION:
-                finest, refinement = DIS_FULL_RESOLUTION[self.preset]
+            preset, finer = DIS_PRESETS[self.preset]
+            dis = self._local.dis = cv2.DISOpticalFlow_create(preset)
+            if finer is not None:
+                finest, refinement = finer
                 dis.setFinestScale(finest)
                 dis.setVariationalRefinementIterations(refinement)
         return dis.calc(a, b, None)
@@ -276,6 +283,14 @@ def check_flow_key(key: str) -> None:
         raise ConfigError(f"unknown flow estimator {key!r}; choose one of {', '.join(FLOW_NAMES)}")
     if parts["name"] == "dis" and parts["preset"] not in DIS_PRESETS:
         raise ConfigError(f"unknown DIS preset in {key!r}; choose one of {', '.join(DIS_PRESETS)}")
+
+
+def flow_from_key(key: str) -> FlowEstimator:
+    """The estimator a key names (``dis-fine``, ``farneback``, ...): the inverse of ``.key``."""
+    parts = parse_flow_key(key)
+    if parts["name"] == "dis":
+        return make_flow("dis", preset=parts["preset"])
+    return make_flow(parts["name"])
 
 
 def downsample_flow(flow: np.ndarray, factor: int) -> np.ndarray:

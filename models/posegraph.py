@@ -81,6 +81,7 @@ import gtsam
 import numpy as np
 
 from models.errors import ConfigError, ShapeError
+from models.unionfind import UnionFind
 
 EDGE_KINDS = ("odometry", "loop", "inter_session")
 ROBUST_KERNELS = ("cauchy", "huber", "gnc", "none")
@@ -316,48 +317,28 @@ def _metric_between_sim3(measured: gtsam.Pose3) -> _ErrorFunction:
 
 
 class _Components:
-    """Union-find over node ids, remembering which components hold an anchor."""
+    """The graph's connected components (a :class:`UnionFind` of node ids) and its anchors."""
 
-    def __init__(self) -> None:
-        self._parent: dict[int, int] = {}
-        self._anchored: set[int] = set()
+    def __init__(self, sets: UnionFind | None = None, anchors: set[int] | None = None) -> None:
+        self._sets = sets or UnionFind()
+        self._anchors = anchors or set()
 
     def add(self, key: int) -> None:
-        self._parent.setdefault(key, key)
-
-    def find(self, key: int) -> int:
-        root = key
-        while self._parent[root] != root:
-            root = self._parent[root]
-        while self._parent[key] != root:  # path compression
-            self._parent[key], key = root, self._parent[key]
-        return root
+        self._sets.find(key)
 
     def union(self, a: int, b: int) -> None:
-        ra, rb = self.find(a), self.find(b)
-        if ra != rb:
-            self._parent[rb] = ra
-            if rb in self._anchored:
-                self._anchored.discard(rb)
-                self._anchored.add(ra)
+        self._sets.union(a, b)
 
     def copy(self) -> _Components:
-        other = _Components()
-        other._parent = dict(self._parent)
-        other._anchored = set(self._anchored)
-        return other
+        return _Components(self._sets.copy(), set(self._anchors))
 
     def anchor(self, key: int) -> None:
-        self._anchored.add(self.find(key))
+        self._anchors.add(key)
 
     def unanchored(self) -> list[int]:
-        """The smallest node id of each component that has no anchor."""
-        roots: dict[int, int] = {}
-        for key in self._parent:
-            root = self.find(key)
-            if root not in self._anchored:
-                roots[root] = min(roots.get(root, key), key)
-        return sorted(roots.values())
+        """The smallest node id (the root) of each component that has no anchor."""
+        anchored = {self._sets.find(a) for a in self._anchors}
+        return [group[0] for group in self._sets.groups() if group[0] not in anchored]
 
 
 def _check_edges(edges: Sequence[GraphEdge], known: Mapping[int, Any] | set[int], where: str) -> None:

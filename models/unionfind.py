@@ -31,6 +31,11 @@ class UnionFind:
             lo, hi = (ra, rb) if ra < rb else (rb, ra)
             self.parent[hi] = lo
 
+    def copy(self) -> UnionFind:
+        other = UnionFind()
+        other.parent = dict(self.parent)
+        return other
+
     def groups(self) -> list[list[Any]]:
         """Every set, each sorted, in the order of their roots."""
         out: dict[Any, list[Any]] = {}

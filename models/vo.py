@@ -46,7 +46,7 @@ from models.checkpoint import read_checkpoint
 from models.data.kitti import Intrinsics
 from models.epipolar import consistent_points, ground_scale, refine_essential
 from models.errors import ConfigError, ShapeError, WeightsError
-from models.flow import FlowEstimator, downsample_flow, make_flow, parse_flow_key
+from models.flow import FlowEstimator, downsample_flow, flow_from_key
 from models.geometry import make_pose, so3_exp, so3_log, vec_to_pose
 
 VOMode = Literal["net", "hybrid", "geometric"]
@@ -466,7 +466,7 @@ class VisualOdometry:
         self.config = model.config
         if flow is None:
             key = self.config.flow if mode == "net" else GEOMETRIC_FLOW
-            flow = make_flow(**parse_flow_key(key))  # type: ignore[arg-type]
+            flow = flow_from_key(key)
         self.flow = flow
         self.mode: VOMode = mode
         self.mirror_tta = mirror_tta

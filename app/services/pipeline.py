@@ -23,7 +23,7 @@ import numpy as np
 
 from app.core.errors import InvalidInput, NotFound
 from models.data.kitti import Intrinsics
-from models.flow import make_flow, parse_flow_key
+from models.flow import flow_from_key
 from models.keyframes import KeyframeConfig, KeyframeSelector
 from models.mapper import MappingEncoder, embed_images, load_mapper, read_mapper_checkpoint
 from models.vo import VisualOdometry, VOMode, weights_version
@@ -127,7 +127,7 @@ class Pipeline:
     def vo(self) -> VisualOdometry:
         with self._lock:
             if self._vo is None:
-                flow = make_flow(**parse_flow_key(self.vo_flow)) if self.vo_flow else None  # type: ignore[arg-type]
+                flow = flow_from_key(self.vo_flow) if self.vo_flow else None
                 self._vo = VisualOdometry.from_checkpoint(
                     self.vo_weights,
                     device=self.device,

@@ -32,7 +32,7 @@ import torch
 
 from models.data.kitti import KittiSequence, load_image
 from models.errors import ConfigError
-from models.flow import FlowCache, FlowCacheKey, dataset_key, make_flow, parse_flow_key
+from models.flow import FlowCache, FlowCacheKey, dataset_key, flow_from_key
 from models.geometry import pose_to_vec, relative_pose, trajectory_from_relative, vec_to_pose
 from models.losses import curriculum_loss
 from models.metrics import evaluate_odometry
@@ -126,7 +126,7 @@ def prepare_sequence(
     """Open a sequence and make sure the flows of all the given signed gaps are cached."""
     seq = KittiSequence.open(root, name)
     poses = seq.require_poses()
-    flow = make_flow(**parse_flow_key(vo.flow))  # type: ignore[arg-type]
+    flow = flow_from_key(vo.flow)
     key = FlowCacheKey(dataset_key(root), name, vo.flow, vo.net_width, vo.net_height)
     images: np.ndarray | None = None
     flows: dict[int, np.ndarray] = {}

@@ -141,10 +141,12 @@ def test_fine_dis_is_more_accurate_than_the_presets_that_stop_short_of_full_reso
 
 
 def test_check_flow_key_names_what_is_wrong():
-    from models.flow import check_flow_key
+    from models.flow import check_flow_key, flow_from_key
 
     for key in ("dis-fine", "dis-medium", "farneback", "raft_small"):
         check_flow_key(key)
+    for key in ("dis-fine", "dis-ultrafast", "farneback"):
+        assert flow_from_key(key).key == key  # the inverse of .key
     with pytest.raises(ConfigError, match="unknown DIS preset in 'dis-slow'"):
         check_flow_key("dis-slow")
     with pytest.raises(ConfigError, match="unknown flow estimator 'gma'"):

@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
 from app.core.errors import InvalidInput, NotFound
 
 # ids are 64-bit signed in both databases; anything outside cannot name a row
@@ -21,3 +27,14 @@ def check_id(what: str, value: int) -> int:
     if not 0 <= int(value) <= MAX_ID:
         raise NotFound(f"{what} {value} does not exist")
     return int(value)
+
+
+def column(rows: Sequence[Any], i: int, dtype: type = np.int64, *, none: Any = None) -> npt.NDArray[Any]:
+    """Column ``i`` of result rows as a (N,) array; a NULL becomes ``none`` (when given)."""
+    values = (r[i] if none is None or r[i] is not None else none for r in rows)
+    return np.fromiter(values, dtype=dtype, count=len(rows))
+
+
+def pose_column(rows: Sequence[Any], i: int) -> npt.NDArray[np.float64]:
+    """Column ``i`` of result rows, each a stored (3, 4) pose, as a (N, 3, 4) array."""
+    return np.stack([r[i] for r in rows]) if rows else np.zeros((0, 3, 4))

@@ -24,6 +24,7 @@ from app.db.models import (
     Map,
     MapBuilderState,
 )
+from app.db.repositories._common import column, pose_column
 from app.db.types import pose_to_3x4, unpack_embedding, utcnow
 
 
@@ -197,14 +198,13 @@ def graph_keyframes(session: Session, *, map_id: int) -> GraphKeyframes:
         .where(Keyframe.map_id == map_id)
         .order_by(Keyframe.id)
     ).all()
-    n = len(rows)
     dim = int(rows[0][6]) if rows else 0
     return GraphKeyframes(
-        ids=np.fromiter((r[0] for r in rows), dtype=np.int64, count=n),
-        sessions=np.fromiter((r[1] for r in rows), dtype=np.int64, count=n),
-        frame_index=np.fromiter((r[2] for r in rows), dtype=np.int64, count=n),
-        poses=np.stack([r[3] for r in rows]) if rows else np.zeros((0, 3, 4)),
-        raw=np.stack([r[4] for r in rows]) if rows else np.zeros((0, 3, 4)),
+        ids=column(rows, 0),
+        sessions=column(rows, 1),
+        frame_index=column(rows, 2),
+        poses=pose_column(rows, 3),
+        raw=pose_column(rows, 4),
         embeddings=np.stack([unpack_embedding(bytes(r[5]), dim) for r in rows])
         if rows
         else np.zeros((0, 0), np.float32),

@@ -17,7 +17,7 @@ from app.core.errors import (
 from app.db.models import (
     Keyframe,
 )
-from app.db.repositories._common import check_id
+from app.db.repositories._common import check_id, column, pose_column
 from app.db.types import (
     EmbeddingArray,
 )
@@ -66,7 +66,7 @@ def keyframes_after(
     if len(dims) != 1:
         raise ServiceError(f"map {map_id}: keyframes with mixed embedding dims {sorted(dims)} in one version")
     (dim,) = dims
-    ids = np.fromiter((i for i, _, _ in rows), dtype=np.int64, count=len(rows))
+    ids = column(rows, 0)
     flat = np.frombuffer(b"".join(bytes(blob) for _, blob, _ in rows), dtype="<f4")
     return KeyframeVectors(ids, flat.astype(np.float32).reshape(len(rows), dim))
 
@@ -118,11 +118,10 @@ def keyframe_poses_after(session: Session, *, map_id: int, after_id: int) -> Key
         .where(Keyframe.map_id == map_id, Keyframe.id > after_id)
         .order_by(Keyframe.id)
     ).all()
-    n = len(rows)
     return KeyframePoses(
-        ids=np.fromiter((r[0] for r in rows), dtype=np.int64, count=n),
-        poses=np.stack([r[1] for r in rows]) if rows else np.zeros((0, 3, 4)),
-        session_ids=np.fromiter((r[2] for r in rows), dtype=np.int64, count=n),
+        ids=column(rows, 0),
+        poses=pose_column(rows, 1),
+        session_ids=column(rows, 2),
     )
 
 
@@ -188,10 +187,9 @@ def session_keyframe_poses(session: Session, *, session_id: int) -> SessionKeyfr
         .where(Keyframe.session_id == session_id)
         .order_by(Keyframe.frame_index)
     ).all()
-    n = len(rows)
     return SessionKeyframePoses(
-        ids=np.fromiter((r[0] for r in rows), dtype=np.int64, count=n),
-        frame_index=np.fromiter((r[1] for r in rows), dtype=np.int64, count=n),
-        poses=np.stack([r[2] for r in rows]) if rows else np.zeros((0, 3, 4)),
-        raw=np.stack([r[3] for r in rows]) if rows else np.zeros((0, 3, 4)),
+        ids=column(rows, 0),
+        frame_index=column(rows, 1),
+        poses=pose_column(rows, 2),
+        raw=pose_column(rows, 3),
     )

@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 from app.db.models import (
     Frame,
 )
+from app.db.repositories._common import column, pose_column
 from app.db.repositories.sessions import get_session
 from app.db.types import (
     PoseArray,
@@ -46,12 +47,11 @@ def session_trajectory(session: Session, *, session_id: int) -> Trajectory:
         .where(Frame.session_id == session_id)
         .order_by(Frame.index)
     ).all()
-    n = len(rows)
     return Trajectory(
         session_id=session_id,
         T_map_session=drive.T_map_session,
-        index=np.fromiter((r[0] for r in rows), dtype=np.int64, count=n),
-        timestamp=np.fromiter((r[1] for r in rows), dtype=np.float64, count=n),
-        pose=np.stack([r[2] for r in rows]) if rows else np.zeros((0, 3, 4)),
-        keyframe_id=np.fromiter((-1 if r[3] is None else r[3] for r in rows), dtype=np.int64, count=n),
+        index=column(rows, 0),
+        timestamp=column(rows, 1, np.float64),
+        pose=pose_column(rows, 2),
+        keyframe_id=column(rows, 3, none=-1),
     )
