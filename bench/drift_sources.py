@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> None:
     gt = seq.require_poses()
     vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric")
     t0 = time.perf_counter()
-    traj = vo.run(load_grey_images(seq, vo.image_size), seq.intrinsics.scaled(*vo.image_size))
+    traj = vo.run(load_grey_images(seq, vo.image_size), seq.intrinsics.scaled(*vo.image_size), times=seq.times)
     vo_seconds = time.perf_counter() - t0
     kf = select_keyframes(traj, conf=KeyframeConfig())
     loops = truth_loops(gt[kf], kf, args.recall, args.seed)

@@ -99,13 +99,23 @@ class Harness:
         with self.services.sessions() as db:
             return repo.graph_edges(db, map_id=map_id)
 
-    def relocalize(self, map_id: int, seq: Any, frames: range, R: np.ndarray, t: np.ndarray) -> dict[str, Any]:
-        """Relocalize frames of ``seq``; errors against the truth under the map's alignment (R, t)."""
+    def relocalize(
+        self, map_id: int, seq: Any, frames: range, R: np.ndarray, t: np.ndarray, kf_truth: dict[int, np.ndarray]
+    ) -> dict[str, Any]:
+        """Relocalize frames of ``seq``; errors against the truth under the map's alignment (R, t).
+
+        Where the error comes from, per answer: ``matched_keyframe_error`` is how far the matched
+        keyframe's own map pose is from its truth (``kf_truth``: keyframe id -> true pose); the
+        ``error_on_a_true_map`` puts the same keyframe at its true pose and keeps the answer's
+        pose relative to it (the matching and the VO refinement alone).
+        """
         from app.services.relocalize import KeyframePoseCache, RelocHeads, relocalize
 
         cache, heads = KeyframePoseCache(), RelocHeads(self.work / "heads")
         gt = seq.require_poses()
-        errors, ms = [], []
+        errors, ms, kf_errors, true_map_errors = [], [], [], []
+        now = self.keyframes(map_id)
+        poses = {int(i): p for i, p in zip(now.ids, now.poses, strict=True)}
         for i in frames:
             t0 = time.perf_counter()
             body, _ = relocalize(
@@ -116,8 +126,14 @@ class Harness:
                 heads=heads,
             )
             ms.append((time.perf_counter() - t0) * 1000)
-            pos = np.reshape(body["pose"], (3, 4))[:, 3] @ R.T + t
-            errors.append(float(np.linalg.norm(pos - gt[i][:3, 3])))
+            answer = np.vstack([np.reshape(body["pose"], (3, 4)), [0, 0, 0, 1]])
+            errors.append(float(np.linalg.norm(answer[:3, 3] @ R.T + t - gt[i][:3, 3])))
+            kf = body.get("keyframe_id")
+            if kf is not None and int(kf) in kf_truth:
+                T_kf = poses[int(kf)]
+                kf_errors.append(float(np.linalg.norm(T_kf[:3, 3] @ R.T + t - kf_truth[int(kf)][:3, 3])))
+                on_truth = kf_truth[int(kf)] @ np.linalg.inv(T_kf) @ answer
+                true_map_errors.append(float(np.linalg.norm(on_truth[:3, 3] - gt[i][:3, 3])))
         e = np.asarray(errors)
         return {
             "queries": len(e),
@@ -125,8 +141,21 @@ class Harness:
             "p90_m": round(float(np.percentile(e, 90)), 3),
             "recall_5m": round(float(np.mean(e <= 5.0)), 4),
             "recall_1m": round(float(np.mean(e <= 1.0)), 4),
+            "matched_keyframe_error_median_m": round(float(np.median(kf_errors)), 3) if kf_errors else None,
+            "error_on_a_true_map_median_m": round(float(np.median(true_map_errors)), 3) if true_map_errors else None,
+            "error_on_a_true_map_recall_5m": round(float(np.mean(np.asarray(true_map_errors) <= 5.0)), 4)
+            if true_map_errors
+            else None,
             "ms_p50": round(float(np.median(ms)), 1),
         }
+
+
+def _truth_poses(kfs: Any, truth: dict[int, tuple[np.ndarray, int]]) -> dict[int, np.ndarray]:
+    """keyframe id -> its true pose (4, 4)."""
+    return {
+        int(i): truth[int(s)][0][truth[int(s)][1] + int(f)]
+        for i, s, f in zip(kfs.ids, kfs.sessions, kfs.frame_index, strict=True)
+    }
 
 
 def _truth_of(kfs: Any, truth: dict[int, tuple[np.ndarray, int]]) -> np.ndarray:
@@ -222,14 +251,15 @@ def one_drive(h: Harness, base: Any, revisit: Any, query_stride: int) -> tuple[d
     R0, t0, ate_before = _rigid(kfs.poses[:, :3, 3], G)
     step = _odometry_step_errors(kfs, gt)
     queries = range(5, len(revisit.image_paths), query_stride)
-    reloc_before = h.relocalize(map_id, revisit, queries, R0, t0)
+    kf_truth = _truth_poses(kfs, {sid: (gt, 0)})
+    reloc_before = h.relocalize(map_id, revisit, queries, R0, t0, kf_truth)
     builder = MapBuilder(h.services)
     w0 = time.perf_counter()
     reports = builder.run_until_idle()
     worker_s = time.perf_counter() - w0
     kfs = h.keyframes(map_id)
     R1, t1, ate_after = _rigid(kfs.poses[:, :3, 3], G)
-    reloc_after = h.relocalize(map_id, revisit, queries, R1, t1)
+    reloc_after = h.relocalize(map_id, revisit, queries, R1, t1, kf_truth)
     out = {
         "frames": len(base.image_paths),
         "keyframes": len(kfs.ids),
@@ -288,7 +318,7 @@ def two_vehicles(h: Harness, base: Any, second: Any, third: Any, query_stride: i
         per_session_before[name] = round(_rigid(kfs.raw[m, :3, 3], G[m])[2], 2)
     residual = kfs.poses[:, :3, 3] @ R.T + t - G
     axes = {k: round(float(v), 2) for k, v in zip("xyz", np.sqrt(np.mean(residual**2, axis=0)), strict=True)}
-    reloc = h.relocalize(map_id, third, range(3, 1500, query_stride), R, t)
+    reloc = h.relocalize(map_id, third, range(3, 1500, query_stride), R, t, _truth_poses(kfs, truth))
     return {
         "keyframes": len(kfs.ids),
         "ate_before_m": round(ate_raw, 2),

@@ -4,7 +4,11 @@
 
 Rows, all on the same frames:
 
-* the bundled VO in its three modes (net / hybrid / geometric, see models/vo.py);
+* the bundled VO in its three modes (net / hybrid / geometric, see models/vo.py), each fed
+  the drive in batches of 32 with its timestamps, as the service is;
+* "geometric on <flow> flow": the geometric mode on the flow the net was trained on;
+* "geometric, scale per pair": the geometric mode without the smoothing of its scale along
+  the drive (models.speed), its baseline;
 * "hybrid, MAGSAC from scratch": the rotation of OpenCV's essential matrix fitted to the dense
   DIS flow by USAC_MAGSAC with no initial guess, the translation from the net;
 * the classical baseline: ORB features + essential matrix (RANSAC) + recoverPose, frame to
@@ -52,6 +56,7 @@ def main(argv: list[str] | None = None) -> None:
     seq = KittiSequence.open(args.work, name)
     n = min(args.frames or len(seq), len(seq))
     gt = seq.require_poses()[:n]
+    times = np.asarray(seq.times, dtype=np.float64)[:n]
     rows: dict[str, dict[str, float]] = {}
     trajectories: dict[str, np.ndarray] = {}
 
@@ -69,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
             images = load_grey_images(seq, vo.image_size)[:n]
             intr = seq.intrinsics.scaled(*vo.image_size)
         t0 = time.perf_counter()
-        traj = vo.run(images, intr)
+        traj = vo.run(images, intr, times=times)
         record(
             f"ours, {mode}", traj, time.perf_counter() - t0, {"geometric_share": vo.stats.geometric / vo.stats.pairs}
         )
@@ -82,9 +87,21 @@ def main(argv: list[str] | None = None) -> None:
     trained_on = vo.config.flow  # vo: the geometric one of the loop above
     vo = VisualOdometry(vo.model, flow=flow_from_key(trained_on), mode="geometric")
     t0 = time.perf_counter()
-    traj = vo.run(images, intr)
+    traj = vo.run(images, intr, times=times)
     record(
         f"geometric on {trained_on} flow",
+        traj,
+        time.perf_counter() - t0,
+        {"geometric_share": vo.stats.geometric / vo.stats.pairs},
+    )
+
+    # the geometric mode with each pair's road-plane scale as it is: the baseline of the
+    # smoothing along the drive (models.speed)
+    vo = VisualOdometry(vo.model, mode="geometric", smoother=None)
+    t0 = time.perf_counter()
+    traj = vo.run(images, intr, times=times)
+    record(
+        "geometric, scale per pair (not smoothed)",
         traj,
         time.perf_counter() - t0,
         {"geometric_share": vo.stats.geometric / vo.stats.pairs},

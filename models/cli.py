@@ -138,7 +138,7 @@ def vo_run(
     vo = VisualOdometry.from_checkpoint(weights, device=device, mode=mode)
     seq = KittiSequence.open(data, sequence)
     images = load_grey_images(seq, vo.image_size, progress=True)
-    traj = vo.run(images, seq.intrinsics.scaled(*vo.image_size), progress=True)
+    traj = vo.run(images, seq.intrinsics.scaled(*vo.image_size), progress=True, times=seq.times)
     write_kitti_poses(out, traj)
     typer.echo(f"wrote {out} ({len(traj)} poses)")
 

@@ -17,7 +17,9 @@ Inference modes of :class:`VisualOdometry`:
   translation direction and scale from the net;
 * ``geometric``: rotation and translation direction from the essential matrix, and the
   length of the translation from the road plane and the camera's mounting height
-  (:func:`ground_scale`); where no road is seen, from the net.
+  (:func:`ground_scale`); where no road is seen, from the net. Along a drive
+  (:meth:`VisualOdometry.estimate_drive`) those lengths are smoothed over about a second
+  (``models.speed``): one pair's road-plane length is noisy, a vehicle's speed is not.
 
 The essential matrix is fitted to the forward-backward consistent flow vectors by robust
 Gauss-Newton started from the net's motion (``models.epipolar``, where the two-view geometry
@@ -48,6 +50,7 @@ from models.epipolar import consistent_points, ground_scale, refine_essential
 from models.errors import ConfigError, ShapeError, WeightsError
 from models.flow import FlowEstimator, downsample_flow, flow_from_key
 from models.geometry import make_pose, so3_exp, so3_log, vec_to_pose
+from models.speed import SpeedSmoother, SpeedTrack
 
 VOMode = Literal["net", "hybrid", "geometric"]
 VO_MODES: tuple[str, ...] = ("net", "hybrid", "geometric")
@@ -396,6 +399,9 @@ class EssentialGate:
     min_net_translation_m: float = 0.05  # below this, no baseline: E is meaningless
     max_scale_ratio: float = 1.6  # the road plane's scale is believed within this factor of the net's
 
+    def scale_plausible(self, scale_m: float, net_speed_m: float) -> bool:
+        return 1.0 / self.max_scale_ratio < scale_m / net_speed_m < self.max_scale_ratio
+
 
 def fuse_with_essential(
     net_vec: np.ndarray,
@@ -424,7 +430,7 @@ def fuse_with_essential(
         return T_net, False
     if mode == "hybrid":
         return make_pose(R_geo, t_net), True
-    if scale_m is not None and 1.0 / gate.max_scale_ratio < scale_m / speed < gate.max_scale_ratio:
+    if scale_m is not None and gate.scale_plausible(scale_m, speed):
         speed = scale_m
     return make_pose(R_geo, dir_geo * speed), True
 
@@ -439,6 +445,7 @@ class VOStats:
     seconds: dict[str, float] = field(default_factory=lambda: {"flow": 0.0, "net": 0.0, "essential": 0.0})
 
 
+KITTI_FRAME_S = 0.1  # KITTI's camera runs at 10 Hz: the default time step of a sequence
 MAX_CACHED_CAMERAS = 64  # ray channels of this many intrinsics are kept (about 200 KB each)
 
 
@@ -459,6 +466,7 @@ class VisualOdometry:
         gate: EssentialGate | None = None,
         device: str = "cpu",
         camera_height_m: float | None = 1.65,
+        smoother: SpeedSmoother | None = SpeedSmoother(),
     ) -> None:
         if mode not in VO_MODES:
             raise ConfigError(f"unknown VO mode {mode!r}; choose one of {', '.join(VO_MODES)}")
@@ -474,6 +482,8 @@ class VisualOdometry:
         self.device = device
         # geometric mode takes the scale from the road and this mounting height (KITTI: 1.65 m)
         self.camera_height_m = camera_height_m
+        # geometric mode smooths a drive's step lengths over time (models.speed); None: per pair
+        self.smoother = smoother
         self.stats = VOStats()
         self._rays: dict[tuple[float, ...], tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -510,11 +520,47 @@ class VisualOdometry:
         intrinsics: Intrinsics,
         camera_height_m: float | None = None,
     ) -> np.ndarray:
-        """Relative poses T_1_2 (B, 4, 4) of image pairs (B, H, W[, 3]) uint8 at ``image_size``.
+        """Relative poses T_1_2 (B, 4, 4) of independent image pairs (B, H, W[, 3]) uint8 at ``image_size``.
 
         ``intrinsics`` describe the images at their own size; ``camera_height_m`` (the camera's
-        height above the road, for ``geometric`` scale) overrides :attr:`camera_height_m`.
+        height above the road, for ``geometric`` scale) overrides :attr:`camera_height_m`. Each
+        pair stands alone (a relocalization, a loop); consecutive frames of a drive go through
+        :meth:`estimate_drive`, which smooths the scale over time.
         """
+        return self._estimate(images1, images2, intrinsics, camera_height_m)[0]
+
+    def estimate_drive(
+        self,
+        images1: np.ndarray,
+        images2: np.ndarray,
+        intrinsics: Intrinsics,
+        times: np.ndarray,
+        track: SpeedTrack | None = None,
+        camera_height_m: float | None = None,
+    ) -> tuple[np.ndarray, SpeedTrack]:
+        """Relative poses (B, 4, 4) of the consecutive steps of one drive, and its new speed track.
+
+        ``images2[k]`` is the frame after ``images1[k]``, and ``images1[k + 1]`` is ``images2[k]``;
+        ``times`` (B + 1,) are their timestamps, ``images1[0]``'s first (NaN when unknown);
+        ``track`` is what the drive's previous batch returned. In ``geometric`` mode, with a
+        :attr:`smoother`, each step's length is smoothed over time (``models.speed``); the
+        other modes return the pairs' own estimates.
+        """
+        rel, from_road = self._estimate(images1, images2, intrinsics, camera_height_m)
+        times = np.asarray(times, dtype=np.float64)
+        if self.mode != "geometric" or self.smoother is None or len(rel) == 0:
+            last = float(times[-1]) if len(times) and np.isfinite(times[-1]) else None
+            return rel, SpeedTrack.empty(last)
+        lengths = np.linalg.norm(rel[:, :3, 3], axis=1)
+        smoothed, track = self.smoother.smooth(track or SpeedTrack.empty(), times, lengths, from_road)
+        scale = np.divide(smoothed, lengths, out=np.ones_like(lengths), where=lengths > 1e-9)
+        rel[:, :3, 3] *= scale[:, None]
+        return rel, track
+
+    def _estimate(
+        self, images1: np.ndarray, images2: np.ndarray, intrinsics: Intrinsics, camera_height_m: float | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Relative poses (B, 4, 4) and, per pair, whether its length came from the road plane."""
         height = camera_height_m if camera_height_m is not None else self.camera_height_m
         import time
 
@@ -531,39 +577,54 @@ class VisualOdometry:
         vecs = self.predict_vec(downsample_flow(flow, self.config.downsample), intrinsics)
         t2 = time.perf_counter()
         out = np.empty((len(vecs), 4, 4))
+        from_road = np.zeros(len(vecs), dtype=bool)
         for b, v in enumerate(vecs):
             geo, scale = None, None
+            speed = float(np.linalg.norm(v[:3]))
             if back is not None:
                 p1, p2 = consistent_points(flow[b], back[b], step=4)
                 geo = refine_essential(p1, p2, intrinsics, v)
-                speed = float(np.linalg.norm(v[:3]))
                 if geo is not None and self.mode == "geometric" and height and speed > 0:
                     scale = ground_scale(p1, p2, intrinsics, geo[0], geo[1], speed, height)
             out[b], used = fuse_with_essential(v, geo, self.mode, self.gate, scale)
+            from_road[b] = used and scale is not None and self.gate.scale_plausible(scale, speed)
             self.stats.geometric += int(used)
         t3 = time.perf_counter()
         self.stats.pairs += len(vecs)
         self.stats.seconds["flow"] += t1 - t0
         self.stats.seconds["net"] += t2 - t1
         self.stats.seconds["essential"] += t3 - t2
-        return out
+        return out, from_road
 
     def run(
-        self, images: Sequence[np.ndarray] | np.ndarray, intrinsics: Intrinsics, batch: int = 32, progress: bool = False
+        self,
+        images: Sequence[np.ndarray] | np.ndarray,
+        intrinsics: Intrinsics,
+        batch: int = 32,
+        progress: bool = False,
+        times: Sequence[float] | np.ndarray | None = None,
     ) -> np.ndarray:
-        """Compose the trajectory (N, 4, 4) of a frame sequence, starting at the identity."""
+        """Compose the trajectory (N, 4, 4) of a frame sequence, starting at the identity.
+
+        The frames go through :meth:`estimate_drive` ``batch`` steps at a time, as the service
+        gets them; ``times`` default to KITTI's 10 Hz.
+        """
         from models.geometry import trajectory_from_relative
 
         n = len(images)
+        t = np.arange(n) * KITTI_FRAME_S if times is None else np.asarray(times, dtype=np.float64)
+        if t.shape != (n,):
+            raise ShapeError(f"VisualOdometry.run: {n} frames need {n} times, got {t.shape}")
         rel = np.empty((max(n - 1, 0), 4, 4))
         starts = range(0, n - 1, batch)
         if progress:
             from tqdm import tqdm
 
             starts = tqdm(starts, desc="vo", unit="batch")
+        track = None
         for s in starts:
             e = min(n - 1, s + batch)
             a = np.stack([images[i] for i in range(s, e)])
             b = np.stack([images[i + 1] for i in range(s, e)])
-            rel[s:e] = self.estimate(a, b, intrinsics)
+            rel[s:e], track = self.estimate_drive(a, b, intrinsics, t[s : e + 1], track)
         return trajectory_from_relative(rel)

@@ -109,6 +109,9 @@ class DriveSession(Base):
     # across batches and across restarts.
     tail_image: Mapped[bytes | None] = mapped_column(LargeBinary, deferred=True)
     tail_pose: Mapped[PoseArray | None] = mapped_column(PoseType)
+    # The drive's speed measurements of its last second (models.speed.SpeedTrack.to_bytes), so
+    # that geometric VO's smoothed scale continues across batches and restarts; NULL: none yet.
+    speed_track: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True, deferred=True)
 
 
 class Keyframe(Base):

@@ -11,7 +11,8 @@ One function, :func:`ingest_frames`, owns the whole operation and its transactio
    ``STALE_CLAIM`` (its process was killed) is taken over, so a vehicle's retry after a crash
    succeeds within seconds.
 3. Flow, VO and the encoder run on the whole batch at once. VO continues across batches from
-   the session's tail frame, which the database keeps, so it also continues across restarts.
+   the session's tail frame and speed track, which the database keeps, so it also continues
+   across restarts.
 4. Frames, keyframes, the new tail and the stored response are written in one transaction:
    a batch is all or nothing.
 5. Only after the commit are the new keyframes added to the map's FAISS index; an index that
@@ -46,6 +47,7 @@ from app.services.pipeline import resize_for_network
 from models.data.kitti import Intrinsics
 from models.geometry import to_homogeneous
 from models.keyframes import KeyframeSelector
+from models.speed import SpeedTrack
 
 log = logging.getLogger(__name__)
 
@@ -176,6 +178,7 @@ def _ingest(
         mount_height_m = drive.mount_height_m
         tail_png = drive.tail_image
         tail_pose = drive.tail_pose
+        speed_track = SpeedTrack.from_bytes(drive.speed_track)
         last_kf = repo.last_keyframe_of_session(db, session_id=session_id)
         map_id = drive.map_id
         next_index = drive.next_index
@@ -211,6 +214,8 @@ def _ingest(
         tail_pose=None if tail_pose is None else to_homogeneous(tail_pose),
         selector=selector,
         encoder_version=encoder_version,
+        timestamps=np.array([f.timestamp for f in meta.frames]),
+        speed_track=speed_track,
     )
     is_keyframe = {int(k) for k in out.keyframes}
     new_frames = [
@@ -231,7 +236,12 @@ def _ingest(
     with services.sessions() as db:
         begin_write(db)
         result = repo.append_frames(
-            db, session_id=session_id, frames=new_frames, tail_image=encode_png(images[-1]), tail_pose=out.poses[-1]
+            db,
+            session_id=session_id,
+            frames=new_frames,
+            tail_image=encode_png(images[-1]),
+            tail_pose=out.poses[-1],
+            speed_track=out.speed_track.to_bytes(),
         )
         kf_of = {k.frame_index: k.id for k in result.keyframes}
         # poses in the map frame as of this commit (the session's own frame while unaligned)

@@ -26,6 +26,7 @@ from models.data.kitti import Intrinsics
 from models.flow import flow_from_key
 from models.keyframes import KeyframeConfig, KeyframeSelector
 from models.mapper import MappingEncoder, embed_images, load_mapper, read_mapper_checkpoint
+from models.speed import SpeedTrack
 from models.vo import VisualOdometry, VOMode, weights_version
 
 DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "models" / "weights"
@@ -48,12 +49,14 @@ class BatchOutput:
     """What one upload batch becomes.
 
     Shape: ``poses`` (N, 4, 4) session-frame T_session_camera; ``embeddings`` (N, D);
-    ``keyframes`` (K,) indices into the batch.
+    ``keyframes`` (K,) indices into the batch; ``speed_track`` what the session keeps for
+    its next batch's VO scale.
     """
 
     poses: np.ndarray
     embeddings: np.ndarray
     keyframes: np.ndarray
+    speed_track: SpeedTrack
 
 
 class EncoderStore:
@@ -201,27 +204,41 @@ class Pipeline:
         tail_pose: np.ndarray | None,
         selector: KeyframeSelector,
         encoder_version: str,
+        timestamps: np.ndarray | None = None,
+        speed_track: SpeedTrack | None = None,
     ) -> BatchOutput:
         """Poses, embeddings and keyframe choice for one upload batch, all stages batched.
 
         ``images`` (N, H, W, 3) uint8 RGB at :attr:`image_size`; ``intrinsics`` at that size.
         ``tail_image``/``tail_pose`` are the session's previous frame and its pose; without
         them the batch starts the session and its first frame has the identity pose.
+        ``timestamps`` (N,) of the frames and ``speed_track`` (the previous batch's, which
+        knows the tail frame's time) let geometric VO smooth its scale along the drive.
         """
         n = len(images)
+        track = speed_track or SpeedTrack.empty()
+        frame_times = np.full(n, np.nan) if timestamps is None else np.asarray(timestamps, dtype=np.float64)
         with self._lock:
             t0 = time.perf_counter()
             if tail_image is None:
-                rel = (
-                    self.vo.estimate(images[:-1], images[1:], intrinsics, camera_height_m)
-                    if n > 1
-                    else np.zeros((0, 4, 4))
-                )
+                if n > 1:
+                    rel, track = self.vo.estimate_drive(
+                        images[:-1], images[1:], intrinsics, frame_times, SpeedTrack.empty(), camera_height_m
+                    )
+                else:
+                    last = float(frame_times[-1]) if np.isfinite(frame_times[-1]) else None
+                    rel, track = np.zeros((0, 4, 4)), SpeedTrack.empty(last)
                 start = np.eye(4)
                 chain = [start]
             else:
-                rel = self.vo.estimate(
-                    np.concatenate([tail_image[None], images[:-1]]), images, intrinsics, camera_height_m
+                tail_time = np.nan if track.last_time is None else track.last_time
+                rel, track = self.vo.estimate_drive(
+                    np.concatenate([tail_image[None], images[:-1]]),
+                    images,
+                    intrinsics,
+                    np.concatenate([[tail_time], frame_times]),
+                    track,
+                    camera_height_m,
                 )
                 start = np.asarray(tail_pose, dtype=np.float64)
                 chain = []
@@ -236,7 +253,7 @@ class Pipeline:
             keyframes = selector.update(poses, embeddings) - (selector.frames_seen - n)
             self.times.add("vo", t1 - t0, n)
             self.times.add("encoder", t2 - t1, n)
-        return BatchOutput(poses=poses, embeddings=embeddings, keyframes=keyframes)
+        return BatchOutput(poses=poses, embeddings=embeddings, keyframes=keyframes, speed_track=track)
 
 
 def resize_for_network(images: Sequence[np.ndarray], size: tuple[int, int]) -> np.ndarray:

@@ -131,7 +131,7 @@ def evaluate_vo(weights: Path, root: Path, sequence: str) -> dict[str, Any]:
         if images is None:
             images = load_grey_images(seq, vo.image_size)
         t0 = time.perf_counter()
-        traj = vo.run(images, seq.intrinsics.scaled(*vo.image_size))
+        traj = vo.run(images, seq.intrinsics.scaled(*vo.image_size), times=seq.times)
         r = evaluate_odometry(seq.require_poses(), traj)
         out[mode] = {
             **r.as_dict(),

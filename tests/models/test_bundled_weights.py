@@ -17,6 +17,7 @@ from models.keyframes import select_keyframes
 from models.mapper import embed_images, load_mapper
 from models.metrics import segment_errors
 from models.reloc import BruteForceIndex
+from models.speed import SpeedSmoother
 from models.train.default_weights import HELDOUT_WORLD_SEED
 from models.vo import VisualOdometry
 from tests.utils.paths import require_kitti00
@@ -41,16 +42,33 @@ def _errors(gt: np.ndarray, est: np.ndarray) -> tuple[float, float]:
     return float(np.mean(seg.t_err) * 100), float(np.degrees(np.mean(seg.r_err_rad)))
 
 
-# measured on this clip (50 and 100 m segments): net 18.7 %, 0.065 deg/m; geometric 5.8 %, 0.024 deg/m
+# measured on this clip (50 and 100 m segments): net 18.7 %, 0.065 deg/m; geometric 2.6 %, 0.012 deg/m
 @pytest.mark.parametrize(("mode", "t_max", "r_max"), [("net", 25.0, 0.1), ("geometric", 10.0, 0.05)])
 def test_vo_accuracy_floor(clip, mode: str, t_max: float, r_max: float) -> None:
     seq, images = clip
     vo = VisualOdometry.from_checkpoint(Path(weights_dir()) / "vo.pt", mode=mode)  # type: ignore[arg-type]
-    traj = vo.run(images, seq.intrinsics)
+    traj = vo.run(images, seq.intrinsics, times=seq.times)
     t_err, r_err = _errors(seq.require_poses(), traj)
     print(f"{mode}: t_err {t_err:.2f} %, r_err {r_err:.4f} deg/m")
     assert t_err < t_max, (t_err, r_err)
     assert r_err < r_max, (t_err, r_err)
+
+
+def test_smoothed_scale_beats_each_pairs_own_on_the_clip(clip) -> None:
+    """Geometric VO along the drive (models.speed) against the same VO pair by pair, judged by the
+    true step lengths; the clip goes through in batches of 32 with its timestamps, as the service
+    sends it."""
+    seq, images = clip
+    gt = seq.require_poses()
+    true = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
+    errors = {}
+    for label, smoother in (("smoothed", SpeedSmoother()), ("per pair", None)):
+        vo = VisualOdometry.from_checkpoint(Path(weights_dir()) / "vo.pt", mode="geometric", smoother=smoother)
+        traj = vo.run(images, seq.intrinsics, times=seq.times)
+        steps = np.linalg.norm(np.diff(traj[:, :3, 3], axis=0), axis=1)
+        errors[label] = float(np.median(np.abs(np.log(steps / true))))
+    print(f"median step-length error: {errors}")
+    assert errors["smoothed"] < 0.8 * errors["per pair"], errors
 
 
 def test_mapper_recognises_places_floor(clip) -> None:

@@ -65,6 +65,7 @@ def append_frames(
     frames: Sequence[NewFrame],
     tail_image: bytes | None,
     tail_pose: npt.ArrayLike | None = None,
+    speed_track: bytes | None = None,
 ) -> AppendResult:
     """Append one batch of frames (and their keyframes) to a session, in the caller's transaction.
 
@@ -72,7 +73,8 @@ def append_frames(
     (else Conflict, which is what a retried batch without Idempotency-Key meets). Keyframes get
     the map's current encoder version and must have the dimension of the map's other
     keyframes of that version (else InvalidInput). The session's tail becomes
-    ``tail_image`` and ``tail_pose`` (default: the pose of the last frame).
+    ``tail_image`` and ``tail_pose`` (default: the pose of the last frame), its speed track
+    ``speed_track`` (``models.speed.SpeedTrack.to_bytes``; None clears it).
 
     A keyframe's map-frame pose is ``T_map_session @ frame.pose`` with the session's alignment
     read under the map's row lock, so a pose-graph optimisation that committed while this batch
@@ -146,6 +148,7 @@ def append_frames(
     drive.next_index = first + len(frames)
     drive.tail_image = tail_image
     drive.tail_pose = pose_to_3x4(frame_rows[-1].pose if tail_pose is None else tail_pose)
+    drive.speed_track = speed_track
     session.flush()
     return AppendResult(session=drive, frames=frame_rows, keyframes=keyframes)
 

@@ -11,6 +11,7 @@ from app.db.engine import begin_write
 from app.db.models import Frame, IdempotencyRecord, Keyframe
 from models import geometry as G
 from models.data.kitti import read_kitti_poses
+from models.keyframes import select_keyframes
 from tests.utils.service import Drive, frames_form
 
 
@@ -45,18 +46,48 @@ def test_ingest_gives_poses_and_keyframes(client: TestClient, session_id: int, d
 
 
 def test_vo_continues_across_batches(client: TestClient, make_client, drive: Drive, session_id: int) -> None:
-    """Three batches, and a service restart between two of them, give the poses of one batch."""
+    """Three batches, and a service restart between two of them, continue one drive: its tail
+    frame, its pose and its speed track (geometric VO's smoothed scale) all carry over."""
     whole = poses_of(upload(client, session_id, drive, 0, 32).json())
     m = client.post("/v1/maps", json={"name": "batched"}).json()
     sid = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "car-2", "camera": drive.camera}).json()["id"]
-    parts = [upload(client, sid, drive, 0, 10).json(), upload(client, sid, drive, 10, 21).json()]
+    bounds = [(0, 10), (10, 21), (21, 32)]
+    parts = [upload(client, sid, drive, *bounds[0]).json(), upload(client, sid, drive, *bounds[1]).json()]
     restarted = make_client()
-    parts.append(upload(restarted, sid, drive, 21, 32).json())
+    parts.append(upload(restarted, sid, drive, *bounds[2]).json())
     batched = np.concatenate([poses_of(p) for p in parts])
-    np.testing.assert_allclose(batched, whole, atol=1e-5)
-    # keyframe selection continues across the batches and the restart too
-    kf_whole = [k["frame_index"] for k in all_keyframes(client, session_id)]
-    assert [k["frame_index"] for k in all_keyframes(client, sid)] == kf_whole
+    # the same drive through the service's VO in memory, with the same batches
+    np.testing.assert_allclose(batched, drive_in_memory(client, drive, bounds), atol=1e-5)
+    # one batch sees further ahead at the cuts; the drives still agree to a few per cent
+    moved = np.linalg.norm(whole[-1, :3, 3])
+    assert np.linalg.norm(batched[-1, :3, 3] - whole[-1, :3, 3]) < 0.05 * moved
+    np.testing.assert_allclose(batched[:, :3, :3], whole[:, :3, :3], atol=1e-5)  # the scale alone differs
+    # keyframe selection continues across the batches and the restart too: as over the whole drive
+    conf = client.app.state.services.pipeline.keyframe_config  # type: ignore[attr-defined]
+    assert conf.max_embedding_distance is None  # (else the embeddings would take part)
+    expected = select_keyframes(batched, conf=conf).tolist()
+    assert [k["frame_index"] for k in all_keyframes(client, sid)] == expected
+
+
+def drive_in_memory(client: TestClient, drive: Drive, bounds: list[tuple[int, int]]) -> np.ndarray:
+    """Session-frame poses of the drive's frames, batch by batch through the service's VO, the
+    speed track carried in memory."""
+    from app.services.images import decode_image
+    from app.services.pipeline import resize_for_network
+    from models.data.kitti import Intrinsics
+
+    pipeline = client.app.state.services.pipeline  # type: ignore[attr-defined]
+    rgb = [decode_image(p, name="frame", max_pixels=10**7) for p in drive.pngs]
+    images = resize_for_network(rgb, pipeline.image_size)
+    intr = Intrinsics(**drive.camera).scaled(*pipeline.image_size)
+    poses, track = [np.eye(4)], None
+    for start, stop in bounds:
+        a = max(start - 1, 0)
+        pairs = (images[a : stop - 1], images[a + 1 : stop])
+        rel, track = pipeline.vo.estimate_drive(*pairs, intr, drive.times[a:stop], track)
+        for T in rel:
+            poses.append(poses[-1] @ T)
+    return np.stack(poses)
 
 
 def all_keyframes(client: TestClient, session_id: int) -> list[dict]:
