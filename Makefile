@@ -43,6 +43,7 @@ bench: $(STAMP)
 	$(PY) -m bench.reloc_latency
 	$(PY) -m bench.shared_map --shared $(SHARED)
 	$(PY) -m bench.drift_sources --shared $(SHARED)
+	$(PY) -m bench.speed_smoothing
 	$(PY) -m bench.load
 
 clean:

@@ -53,6 +53,21 @@ def _run(args: list[str], **kwargs: object) -> subprocess.CompletedProcess[str]:
     return subprocess.run(args, check=True, text=True, **kwargs)  # type: ignore[call-overload]
 
 
+def _run_together(commands: list[list[str]]) -> None:
+    """Run the commands at once (their start-up overlaps) and wait for all; any failure stops the demo."""
+    procs = []
+    for args in commands:
+        print("$ atdn " + " ".join(args[3:]) + " &", flush=True)
+        procs.append(subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+    failed = []
+    for args, proc in zip(commands, procs, strict=True):
+        _, err = proc.communicate()
+        if proc.returncode:
+            failed.append(f"atdn {' '.join(args[3:])} exited {proc.returncode}: {err.strip()[-500:]}")
+    if failed:
+        raise SystemExit("\n".join(failed))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=REPO / "runs" / "demo", help="where everything is written")
@@ -99,9 +114,13 @@ def main(argv: list[str] | None = None) -> None:
     try:
         _say(f"2. render a {n}-frame synthetic street three times: vehicle A, vehicle B, and held-out queries")
         common = ["--out", str(drives), "--frames", str(n), "--seed", str(args.seed), "--photometric", "--vibration"]
-        _run([*ATDN, "synth", "--sequence", "01", *common])
-        _run([*ATDN, "synth", "--sequence", "02", *common, "--photo-seed", str(args.seed + 1000)])
-        _run([*ATDN, "synth", "--sequence", "03", *common, "--photo-seed", str(args.seed + 2000)])
+        _run_together(
+            [
+                [*ATDN, "synth", "--sequence", "01", *common],
+                [*ATDN, "synth", "--sequence", "02", *common, "--photo-seed", str(args.seed + 1000)],
+                [*ATDN, "synth", "--sequence", "03", *common, "--photo-seed", str(args.seed + 2000)],
+            ]
+        )
         seq_a, seq_b, seq_q = (KittiSequence.open(drives, s) for s in ("01", "02", "03"))
         gt = seq_a.require_poses()  # the three passes drive the same poses
 

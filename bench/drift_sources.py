@@ -6,12 +6,13 @@ A diagnostic, not a service figure. Geometric VO runs over the held-out KITTI-00
 bundled weights, the service's default flow); its keyframes are chosen as the service chooses
 them. The pose graph then gets loop edges made from the **truth** (every revisit keyframe, as
 ``bench.shared_map`` defines a revisit, with a given recall, each with a verified edge's noise
-and sigmas), so the loop stage is not what is measured. The same graph is solved three times:
+and sigmas), so the loop stage is not what is measured. The same graph is solved four times:
 
-1. on VO's own odometry;
-2. on VO's odometry with each frame's step length replaced by the true one (VO's rotation and
+1. on VO's own odometry (its step lengths smoothed along the drive, ``models.speed``);
+2. on the same VO with each pair's own road-plane scale, not smoothed (the baseline);
+3. on VO's odometry with each frame's step length replaced by the true one (VO's rotation and
    direction kept);
-3. on VO's odometry with each frame's rotation replaced by the true one (VO's step kept).
+4. on VO's odometry with each frame's rotation replaced by the true one (VO's step kept).
 
 The ATE of each, after one rigid alignment, says which of VO's errors the loops leave behind.
 """
@@ -100,8 +101,13 @@ def main(argv: list[str] | None = None) -> None:
     true_rotation = rel.copy()
     true_rotation[:, :3, :3] = rel_gt[:, :3, :3]
 
+    # the baseline of the smoothing along the drive: each pair's own road-plane scale
+    per_pair = VisualOdometry(vo.model, mode="geometric", smoother=None)
+    traj_pp = per_pair.run(load_grey_images(seq, vo.image_size), seq.intrinsics.scaled(*vo.image_size), times=seq.times)
+
     rows = {
         "VO as it is": solve(traj[kf], loops, gt[kf]),
+        "VO with each pair's own scale (not smoothed over time)": solve(traj_pp[kf], loops, gt[kf]),
         "VO with the true step lengths": solve(trajectory_from_relative(true_speed)[kf], loops, gt[kf]),
         "VO with the true rotations": solve(trajectory_from_relative(true_rotation)[kf], loops, gt[kf]),
     }

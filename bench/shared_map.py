@@ -110,12 +110,13 @@ class Harness:
         pose relative to it (the matching and the VO refinement alone).
         """
         from app.services.relocalize import KeyframePoseCache, RelocHeads, relocalize
+        from models.geometry import to_homogeneous
 
         cache, heads = KeyframePoseCache(), RelocHeads(self.work / "heads")
         gt = seq.require_poses()
         errors, ms, kf_errors, true_map_errors = [], [], [], []
         now = self.keyframes(map_id)
-        poses = {int(i): p for i, p in zip(now.ids, now.poses, strict=True)}
+        poses = {int(i): to_homogeneous(p) for i, p in zip(now.ids, now.poses, strict=True)}
         for i in frames:
             t0 = time.perf_counter()
             body, _ = relocalize(

@@ -4,7 +4,8 @@
     ├── DataFormatError     a file on disk is missing or malformed (names the file and line)
     ├── ShapeError          an array or tensor has the wrong shape (says what it got)
     ├── ConfigError         an option or a combination of options is invalid
-    └── WeightsError        a checkpoint is missing, unreadable or of the wrong kind
+    ├── WeightsError        a checkpoint is missing, unreadable or of the wrong kind
+    └── StoppedError        a long computation was asked to stop before it finished
 
 The CLI turns any of these into one line on stderr and exit code 1.
 """
@@ -39,3 +40,7 @@ class ConfigError(AtdnError, ValueError):
 
 class WeightsError(AtdnError):
     """A checkpoint is missing, unreadable, or not the kind of model asked for."""
+
+
+class StoppedError(AtdnError):
+    """A long computation (a training run) stopped early because its caller asked it to."""

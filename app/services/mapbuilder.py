@@ -183,7 +183,9 @@ class MapBuilder:
             if count < 2:
                 continue
             try:
-                if heads.train(self.services, map_id, version) is not None:
+                if self._stop.is_set():
+                    return False
+                if heads.train(self.services, map_id, version, should_stop=self._stop.is_set) is not None:
                     log.info("map %d: trained its tight-coupling head on %d keyframes", map_id, count)
                     return True
             except Exception:

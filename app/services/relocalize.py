@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,7 @@ from app.services.images import decode_image
 from app.services.maps import pose12
 from app.services.pipeline import resize_for_network
 from models.data.kitti import Intrinsics
+from models.errors import StoppedError
 from models.geometry import to_homogeneous
 from models.reloc import (
     KeyframeSet,
@@ -182,9 +184,16 @@ class RelocHeads:
                 self._heads[map_id] = cached
             return cached[1]
 
-    def train(self, services: Services, map_id: int, encoder_version: str) -> Path | None:
+    def train(
+        self,
+        services: Services,
+        map_id: int,
+        encoder_version: str,
+        should_stop: Callable[[], bool] | None = None,
+    ) -> Path | None:
         """Train the map's head if it has none or has grown by ``HEAD_RETRAIN_GROWTH`` since;
-        returns the new file, or None when the newest one still serves (the worker's call)."""
+        returns the new file, or None when the newest one still serves (the worker's call) or
+        when ``should_stop`` said to stop first (then nothing is written)."""
         from models.train.reloc_head import train_reloc_head
 
         with self._map_lock(map_id):
@@ -197,7 +206,10 @@ class RelocHeads:
                 vec = repo.keyframes_after(db, map_id=map_id, after_id=-1, limit=10**9, encoder_version=encoder_version)
                 poses = repo.keyframe_poses_after(db, map_id=map_id, after_id=-1)
             order = np.searchsorted(poses.ids, vec.ids)
-            head = train_reloc_head(vec.embeddings, to_homogeneous(poses.poses[order]))
+            try:
+                head = train_reloc_head(vec.embeddings, to_homogeneous(poses.poses[order]), should_stop=should_stop)
+            except StoppedError:
+                return None
             path = self.folder / f"map_{map_id}_{encoder_version}_{len(vec)}.pt"
             tmp = path.with_name(f".{path.name}.tmp")
             # the encoder version goes with the head: relocalize_tight refuses other embeddings

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -24,11 +25,12 @@ import numpy as np
 import torch
 import typer
 
-from models.errors import ConfigError, DataFormatError, ShapeError
+from models.errors import ConfigError, DataFormatError, ShapeError, StoppedError
 from models.keyframes import KeyframeConfig, select_keyframes
 from models.reloc import RelocHead, RelocHeadConfig, save_reloc_head
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "weights" / "reloc_head.pt"
+STOP_CHECK_STEPS = 25  # about 0.1 s of training between two looks at should_stop
 
 
 @dataclass(frozen=True)
@@ -64,8 +66,16 @@ def reloc_head_loss(
     return l_pos + rot_weight * l_rot, l_pos, l_rot
 
 
-def train_reloc_head(embeddings: np.ndarray, poses: np.ndarray, conf: RelocHeadTrainConfig | None = None) -> RelocHead:
+def train_reloc_head(
+    embeddings: np.ndarray,
+    poses: np.ndarray,
+    conf: RelocHeadTrainConfig | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> RelocHead:
     """Fit a :class:`RelocHead` to one map's (embedding, pose) pairs; returns it in eval mode.
+
+    ``should_stop`` is asked every :data:`STOP_CHECK_STEPS` steps; when it says so, training
+    ends with :class:`~models.errors.StoppedError` (a worker that is shutting down).
 
     Shape:
         - embeddings: (N, D) float32 keyframe embeddings
@@ -115,6 +125,10 @@ def train_reloc_head(embeddings: np.ndarray, poses: np.ndarray, conf: RelocHeadT
         opt.step()
         sched.step()
         step += 1
+        if should_stop is not None and step % STOP_CHECK_STEPS == 0 and should_stop():
+            if bar is not None:
+                bar.close()
+            raise StoppedError(f"reloc head training stopped at step {step} of {conf.steps}")
         if bar is not None:
             bar.update(1)
             if step % 50 == 0:

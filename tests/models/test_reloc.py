@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from models import geometry as G
-from models.errors import ConfigError, ShapeError, WeightsError
+from models.errors import ConfigError, ShapeError, StoppedError, WeightsError
 from models.mapper import MapperConfig, MappingEncoder, embed_images, save_mapper
 from models.reloc import (
     BruteForceIndex,
@@ -333,3 +333,18 @@ def test_training_a_head_leaves_the_process_rng_alone_and_is_deterministic(smoot
     second = train_reloc_head(smooth_map.embeddings[idx], smooth_map.poses[idx], conf)
     for a, b in zip(first.state_dict().values(), second.state_dict().values(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_head_training_stops_when_asked(smooth_map):
+    """A worker that shuts down must not sit out a whole training run."""
+    idx = np.arange(0, 40, 2)
+    conf = RelocHeadTrainConfig(steps=2000, batch_size=20, hidden=(16,))
+    asked = []
+
+    def stop_after_two_looks() -> bool:
+        asked.append(1)
+        return len(asked) >= 2
+
+    with pytest.raises(StoppedError, match="stopped at step 50 of 2000"):
+        train_reloc_head(smooth_map.embeddings[idx], smooth_map.poses[idx], conf, should_stop=stop_after_two_looks)
+    assert len(asked) == 2

@@ -59,11 +59,20 @@ def test_a_frame_between_keyframes_is_placed_near_its_true_pose(client: TestClie
 
 def test_tight_method_regresses_a_pose(client: TestClient, mapped: dict, drive: Drive) -> None:
     from app.services.mapbuilder import MapBuilder
+    from app.services.relocalize import RelocHeads
 
     url = f"/v1/maps/{mapped['map_id']}/relocalize"
     early = client.post(url, files={"image": ("q.png", drive.pngs[12], "image/png")}, data={"method": "tight"})
     assert early.status_code == 409 and early.json()["code"] == "head_not_ready"  # queries never train
     builder = MapBuilder(client.app.state.services)  # type: ignore[attr-defined]
+    heads = client.app.state.services.settings.data_dir / "heads"  # type: ignore[attr-defined]
+    builder._stop.set()  # a worker that is shutting down trains nothing and writes nothing
+    assert not builder.train_one_head() and not list(heads.glob("*.pt"))
+    builder._stop.clear()
+    version = client.get(f"/v1/maps/{mapped['map_id']}").json()["encoder_version"]
+    services = client.app.state.services  # type: ignore[attr-defined]
+    stopped = RelocHeads(heads).train(services, mapped["map_id"], version, should_stop=lambda: True)
+    assert stopped is None and not list(heads.glob("*")), "a stopped training leaves no file behind"
     assert builder.train_one_head() and not builder.train_one_head()  # trained once, then up to date
     ans = relocalize(client, mapped["map_id"], drive.pngs[12], method="tight")
     assert ans["method"] == "tight"
