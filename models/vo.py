@@ -552,7 +552,9 @@ class VisualOdometry:
             last = float(times[-1]) if len(times) and np.isfinite(times[-1]) else None
             return rel, SpeedTrack.empty(last)
         lengths = np.linalg.norm(rel[:, :3, 3], axis=1)
-        smoothed, track = self.smoother.smooth(track or SpeedTrack.empty(), times, lengths, from_road)
+        # (not `track or ...`: a track with a last time but no steps yet is empty and still counts)
+        start = SpeedTrack.empty() if track is None else track
+        smoothed, track = self.smoother.smooth(start, times, lengths, from_road)
         scale = np.divide(smoothed, lengths, out=np.ones_like(lengths), where=lengths > 1e-9)
         rel[:, :3, 3] *= scale[:, None]
         return rel, track

@@ -216,7 +216,7 @@ class Pipeline:
         knows the tail frame's time) let geometric VO smooth its scale along the drive.
         """
         n = len(images)
-        track = speed_track or SpeedTrack.empty()
+        track = SpeedTrack.empty() if speed_track is None else speed_track  # an empty track may know a time
         frame_times = np.full(n, np.nan) if timestamps is None else np.asarray(timestamps, dtype=np.float64)
         with self._lock:
             t0 = time.perf_counter()

@@ -51,7 +51,7 @@ def test_vo_continues_across_batches(client: TestClient, make_client, drive: Dri
     whole = poses_of(upload(client, session_id, drive, 0, 32).json())
     m = client.post("/v1/maps", json={"name": "batched"}).json()
     sid = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "car-2", "camera": drive.camera}).json()["id"]
-    bounds = [(0, 10), (10, 21), (21, 32)]
+    bounds = [(0, 1), (1, 21), (21, 32)]  # a first batch of one frame: a track with a time and no step
     parts = [upload(client, sid, drive, *bounds[0]).json(), upload(client, sid, drive, *bounds[1]).json()]
     restarted = make_client()
     parts.append(upload(restarted, sid, drive, *bounds[2]).json())
@@ -83,6 +83,8 @@ def drive_in_memory(client: TestClient, drive: Drive, bounds: list[tuple[int, in
     poses, track = [np.eye(4)], None
     for start, stop in bounds:
         a = max(start - 1, 0)
+        if stop - a < 2:  # one frame: no step
+            continue
         pairs = (images[a : stop - 1], images[a + 1 : stop])
         rel, track = pipeline.vo.estimate_drive(*pairs, intr, drive.times[a:stop], track)
         for T in rel:
