@@ -86,8 +86,9 @@ def main(argv: list[str] | None = None) -> None:
     seq = KittiSequence.open(args.work, render_heldout(args.shared, args.work))
     gt = seq.require_poses()
     vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric")
+    images, intr = load_grey_images(seq, vo.image_size), seq.intrinsics.scaled(*vo.image_size)
     t0 = time.perf_counter()
-    traj = vo.run(load_grey_images(seq, vo.image_size), seq.intrinsics.scaled(*vo.image_size), times=seq.times)
+    traj = vo.run(images, intr, times=seq.times)
     vo_seconds = time.perf_counter() - t0
     kf = select_keyframes(traj, conf=KeyframeConfig())
     loops = truth_loops(gt[kf], kf, args.recall, args.seed)
@@ -103,7 +104,7 @@ def main(argv: list[str] | None = None) -> None:
 
     # the baseline of the smoothing along the drive: each pair's own road-plane scale
     per_pair = VisualOdometry(vo.model, mode="geometric", smoother=None)
-    traj_pp = per_pair.run(load_grey_images(seq, vo.image_size), seq.intrinsics.scaled(*vo.image_size), times=seq.times)
+    traj_pp = per_pair.run(images, intr, times=seq.times)
 
     rows = {
         "VO as it is": solve(traj[kf], loops, gt[kf]),

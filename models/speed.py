@@ -47,7 +47,9 @@ class SpeedTrack:
         z = np.zeros(0)
         return cls(last_time, z, z.copy(), z.copy())
 
-    def __len__(self) -> int:
+    @property
+    def steps(self) -> int:
+        """How many steps it holds (not ``len``: a track with a time and no step is still a track)."""
         return len(self.times)
 
     def to_bytes(self) -> bytes:

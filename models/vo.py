@@ -45,7 +45,7 @@ import torch
 from torch import nn
 
 from models.checkpoint import read_checkpoint
-from models.data.kitti import Intrinsics
+from models.data.kitti import KITTI_FRAME_S, Intrinsics
 from models.epipolar import consistent_points, ground_scale, refine_essential
 from models.errors import ConfigError, ShapeError, WeightsError
 from models.flow import FlowEstimator, downsample_flow, flow_from_key
@@ -445,7 +445,6 @@ class VOStats:
     seconds: dict[str, float] = field(default_factory=lambda: {"flow": 0.0, "net": 0.0, "essential": 0.0})
 
 
-KITTI_FRAME_S = 0.1  # KITTI's camera runs at 10 Hz: the default time step of a sequence
 MAX_CACHED_CAMERAS = 64  # ray channels of this many intrinsics are kept (about 200 KB each)
 
 
@@ -546,13 +545,14 @@ class VisualOdometry:
         :attr:`smoother`, each step's length is smoothed over time (``models.speed``); the
         other modes return the pairs' own estimates.
         """
-        rel, from_road = self._estimate(images1, images2, intrinsics, camera_height_m)
         times = np.asarray(times, dtype=np.float64)
-        if self.mode != "geometric" or self.smoother is None or len(rel) == 0:
-            last = float(times[-1]) if len(times) and np.isfinite(times[-1]) else None
+        last = float(times[-1]) if len(times) and np.isfinite(times[-1]) else None
+        if len(images1) == 0:  # one frame: no step, but the track learns its time
+            return np.zeros((0, 4, 4)), dataclasses.replace(track or SpeedTrack.empty(), last_time=last)
+        rel, from_road = self._estimate(images1, images2, intrinsics, camera_height_m)
+        if self.mode != "geometric" or self.smoother is None:
             return rel, SpeedTrack.empty(last)
         lengths = np.linalg.norm(rel[:, :3, 3], axis=1)
-        # (not `track or ...`: a track with a last time but no steps yet is empty and still counts)
         start = SpeedTrack.empty() if track is None else track
         smoothed, track = self.smoother.smooth(start, times, lengths, from_road)
         scale = np.divide(smoothed, lengths, out=np.ones_like(lengths), where=lengths > 1e-9)

@@ -216,18 +216,14 @@ class Pipeline:
         knows the tail frame's time) let geometric VO smooth its scale along the drive.
         """
         n = len(images)
-        track = SpeedTrack.empty() if speed_track is None else speed_track  # an empty track may know a time
+        track = SpeedTrack.empty() if speed_track is None else speed_track
         frame_times = np.full(n, np.nan) if timestamps is None else np.asarray(timestamps, dtype=np.float64)
         with self._lock:
             t0 = time.perf_counter()
             if tail_image is None:
-                if n > 1:
-                    rel, track = self.vo.estimate_drive(
-                        images[:-1], images[1:], intrinsics, frame_times, SpeedTrack.empty(), camera_height_m
-                    )
-                else:
-                    last = float(frame_times[-1]) if np.isfinite(frame_times[-1]) else None
-                    rel, track = np.zeros((0, 4, 4)), SpeedTrack.empty(last)
+                rel, track = self.vo.estimate_drive(
+                    images[:-1], images[1:], intrinsics, frame_times, SpeedTrack.empty(), camera_height_m
+                )
                 start = np.eye(4)
                 chain = [start]
             else:

@@ -60,6 +60,7 @@ class Intrinsics:
 # KITTI odometry sequences 00-02, left colour camera (P2), at the native 1241x376.
 KITTI_00_INTRINSICS = Intrinsics(fx=718.856, fy=718.856, cx=607.1928, cy=185.2157, width=1241, height=376)
 KITTI_STEREO_BASELINE_M = 0.5371
+KITTI_FRAME_S = 0.1  # KITTI's cameras run at 10 Hz
 # Velodyne-to-camera transform of KITTI sequences 00-02, written as the Tr line.
 _KITTI_TR = (
     "4.276802385584e-04 -9.999672484946e-01 -8.084491683471e-03 -1.198459927713e-02 "

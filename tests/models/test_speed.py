@@ -54,7 +54,7 @@ def test_batches_continue_through_the_track_like_one_batch():
     assert np.median(np.abs(np.log(pieces / whole))) < 0.02
     # the track keeps the last second, with the last frame's time
     assert track.last_time == pytest.approx(t[-1])
-    assert 0 < len(track) <= HZ + 1 and track.times.min() >= t[-1] - 1.0
+    assert 0 < track.steps <= HZ + 1 and track.times.min() >= t[-1] - 1.0
     # a fresh start (no track) looks back on nothing: its first steps differ from the continued ones
     cut = 100
     alone, _ = SpeedSmoother().smooth(SpeedTrack.empty(), t[cut : cut + 9], noisy[cut : cut + 8], measured[:8])
@@ -67,7 +67,7 @@ def test_track_round_trips_and_rejects_bad_bytes():
     assert back.last_time == 12.5
     np.testing.assert_array_equal(back.speeds, track.speeds)
     np.testing.assert_array_equal(back.weights, track.weights)
-    assert SpeedTrack.from_bytes(None).last_time is None and len(SpeedTrack.from_bytes(None)) == 0
+    assert SpeedTrack.from_bytes(None).last_time is None and SpeedTrack.from_bytes(None).steps == 0
     assert SpeedTrack.from_bytes(SpeedTrack.empty().to_bytes()).last_time is None
     with pytest.raises(ShapeError, match="1 \\+ 3k float64"):
         SpeedTrack.from_bytes(track.to_bytes()[:-8])

@@ -18,13 +18,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from models.data.kitti import KITTI_FRAME_S
 from models.data.synth.ground import CAMERA_HEIGHT_M
 from models.errors import ConfigError
 from models.geometry import euler_to_matrix, make_pose, se3_inverse
 
 Array = np.ndarray
 
-FRAME_DT_S = 0.1
+FRAME_DT_S = KITTI_FRAME_S  # drives are rendered at KITTI's frame rate
 _STREAM_ROUTE = 11
 
 

@@ -83,8 +83,6 @@ def drive_in_memory(client: TestClient, drive: Drive, bounds: list[tuple[int, in
     poses, track = [np.eye(4)], None
     for start, stop in bounds:
         a = max(start - 1, 0)
-        if stop - a < 2:  # one frame: no step
-            continue
         pairs = (images[a : stop - 1], images[a + 1 : stop])
         rel, track = pipeline.vo.estimate_drive(*pairs, intr, drive.times[a:stop], track)
         for T in rel:
