@@ -22,6 +22,13 @@ from models.data.kitti import Intrinsics
 from models.errors import ShapeError
 from models.geometry import hat, so3_exp
 
+# The Cauchy scale of the Sampson fit, in pixels. DIS's errors are heavy-tailed, and the tail
+# is biased (where the flow varies fast: the near road, object edges), so a tight kernel
+# that leaves most of the weight to the best-fitting tenth of a pixel is what removes the bias.
+# Measured on geometric VO (runs/bench, BENCHMARKS §3): at 0.5 px the held-out route drifts by
+# 0.0054 deg/m, at 0.15 px by 0.0024; on four procedural drives r_err falls by 12-34 %.
+FIT_SCALE_PX = 0.15
+
 
 def essential_from_flow(
     flow: np.ndarray,
@@ -91,13 +98,13 @@ def refine_essential(
     p2: np.ndarray,
     intrinsics: Intrinsics,
     init: np.ndarray,
-    scale_px: float = 0.5,
+    scale_px: float = FIT_SCALE_PX,
     iterations: int = 10,
 ) -> tuple[np.ndarray, np.ndarray, float] | None:
     """The essential matrix of dense correspondences, refined from the net's estimate.
 
-    Minimises the robust (Cauchy, ``scale_px``) Sampson distance over the rotation and the
-    translation direction by iteratively reweighted Gauss-Newton. Started from the net's
+    Minimises the robust (Cauchy, ``scale_px``, :data:`FIT_SCALE_PX`) Sampson distance over the
+    rotation and the translation direction by iteratively reweighted Gauss-Newton. Started from the net's
     motion, it needs no RANSAC: the net is already in the basin, which is what makes a
     per-frame fit affordable at ingest rates. Returns (R, t_unit, inlier share) of T_1_2,
     or None when there are too few points or no baseline.
@@ -216,4 +223,4 @@ def ground_scale(
     return float(camera_height_m / height_units)
 
 
-__all__ = ["consistent_points", "essential_from_flow", "ground_scale", "refine_essential"]
+__all__ = ["FIT_SCALE_PX", "consistent_points", "essential_from_flow", "ground_scale", "refine_essential"]
