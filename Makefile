@@ -4,7 +4,7 @@ PIP     := .venv/bin/pip
 STAMP   := .venv/.installed
 SHARED  ?= ../shared
 
-.PHONY: setup test lint demo weights bench clean
+.PHONY: setup test lint demo weights bench screenshot clean
 
 $(PY):
 	python3.11 -m venv .venv || python3 -m venv .venv
@@ -45,6 +45,11 @@ bench: $(STAMP)
 	$(PY) -m bench.drift_sources --shared $(SHARED)
 	$(PY) -m bench.speed_smoothing
 	$(PY) -m bench.load
+	$(PY) -m bench.replicas
+
+# README's docs/viewer.png: the browser test's steps on a small rendered map (needs chromium)
+screenshot: $(STAMP)
+	$(PY) -m tests.utils.viewer_shot docs/viewer.png
 
 clean:
 	rm -rf .venv .pytest_cache .mypy_cache .ruff_cache

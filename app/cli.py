@@ -8,7 +8,8 @@ launcher does it.
 from __future__ import annotations
 
 import sys
-from typing import TYPE_CHECKING, Annotated
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -17,6 +18,7 @@ if TYPE_CHECKING:
 
     from app.db.repositories.keys import KeyRecord
 
+from app.core.config import Settings, VOMode
 from models.cli import register as register_models
 
 cli = typer.Typer(
@@ -29,6 +31,25 @@ cli = typer.Typer(
 register_models(cli)
 db_app = typer.Typer(help="The service's database.", no_args_is_help=True)
 cli.add_typer(db_app, name="db")
+vo_app = typer.Typer(help="Run visual odometry, as the service does.", no_args_is_help=True)
+cli.add_typer(vo_app, name="vo")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from app import __version__
+
+        typer.echo(f"atdn {__version__}")
+        raise typer.Exit()
+
+
+@cli.callback()
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_print_version, is_eager=True, help="Print the version and exit.")
+    ] = False,
+) -> None:
+    pass
 
 
 keys_app = typer.Typer(help="API keys (on the database ATDN_DATA_DIR / ATDN_DATABASE_URL name).", no_args_is_help=True)
@@ -64,6 +85,66 @@ def serve(
     configure_logging(log_format, log_level if log_level != "trace" else "debug")
     # our request log replaces uvicorn's access log, and our handler its log config
     uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, log_config=None, access_log=False)
+
+
+def _default(field: str) -> str:
+    """How a command-line option that a setting backs says its default (the setting's, one place)."""
+    return f"default: ATDN_{field.upper()}, else {Settings.model_fields[field].default}"
+
+
+def vo_settings(
+    *,
+    weights: Path | None = None,
+    mode: VOMode | None = None,
+    flow: str | None = None,
+    camera_height_m: float | None = None,
+    device: str | None = None,
+) -> Settings:
+    """The service's settings (``ATDN_*``, then their defaults) with the options given on top."""
+    given: dict[str, Any] = {
+        "vo_weights": weights,
+        "vo_mode": mode,
+        "vo_flow": flow,
+        "camera_height_m": camera_height_m,
+        "device": device,
+    }
+    return Settings(**{k: v for k, v in given.items() if v is not None})
+
+
+@vo_app.command("run")
+def vo_run(
+    data: Annotated[Path, typer.Option(help="KITTI-format root.")],
+    sequence: Annotated[str, typer.Option(help="Sequence to run on.")],
+    out: Annotated[Path, typer.Option(help="Estimated trajectory, KITTI pose file.")],
+    weights: Annotated[
+        Path | None, typer.Option(help="VO checkpoint (default: ATDN_VO_WEIGHTS, else the bundled one).")
+    ] = None,
+    mode: Annotated[VOMode | None, typer.Option(help=f"net, hybrid or geometric ({_default('vo_mode')}).")] = None,
+    flow: Annotated[
+        str | None, typer.Option(help="Flow estimator, e.g. dis-fine (default: ATDN_VO_FLOW, else the mode's own).")
+    ] = None,
+    camera_height_m: Annotated[
+        float | None,
+        typer.Option(help=f"Camera height above the road, geometric scale ({_default('camera_height_m')})."),
+    ] = None,
+    device: Annotated[str | None, typer.Option(help=f"cpu or cuda ({_default('device')}).")] = None,
+) -> None:
+    """Compose a sequence's trajectory with VO and write it as a KITTI pose file.
+
+    The VO is the service's: the same settings and defaults (ATDN_VO_MODE, ATDN_VO_FLOW,
+    ATDN_CAMERA_HEIGHT_M, ...), built the same way, so that its figures are the service's.
+    """
+    from app.services.container import build_pipeline
+    from models.data.kitti import KittiSequence, write_kitti_poses
+    from models.train.vo import load_grey_images
+
+    settings = vo_settings(weights=weights, mode=mode, flow=flow, camera_height_m=camera_height_m, device=device)
+    vo = build_pipeline(settings).vo
+    seq = KittiSequence.open(data, sequence)
+    images = load_grey_images(seq, vo.image_size, progress=True)
+    traj = vo.run(images, seq.intrinsics.scaled(*vo.image_size), progress=True, times=seq.times)
+    write_kitti_poses(out, traj)
+    typer.echo(f"wrote {out} ({len(traj)} poses, {settings.vo_mode} mode)")
 
 
 def _key_sessions() -> sessionmaker[Session]:
@@ -130,6 +211,7 @@ def worker(
     from app.core.config import get_settings
     from app.services.container import build_services
     from app.services.mapbuilder import MapBuilder
+    from app.services.replicas import ReplicaSync
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     services = build_services(get_settings())
@@ -145,9 +227,14 @@ def worker(
         done = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: done.set())
+        # place recognition searches this process's indexes: keep them current with what the
+        # `atdn serve` replicas ingest, as a replica does
+        replicas = ReplicaSync(services)
+        replicas.start()
         builder.start()
         done.wait()
         builder.stop()
+        replicas.stop()
     finally:
         services.close()
 

@@ -5,20 +5,20 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from typing import Any
 
 from fastapi import FastAPI
 
+from app import __version__
 from app.api.errors import install_error_handlers
 from app.api.limits import BodySizeLimit
 from app.api.observability import RequestMetrics, RequestObserver
-from app.api.routes import bundles, health, keyframes, maps, sessions
+from app.api.routes import bundles, health, keyframes, maps, sessions, viewer
 from app.api.routes import metrics as metrics_route
 from app.core.config import Settings, get_settings
-from app.schemas import ErrorOut
 from app.services.container import Services, build_services
 from app.services.pipeline import Pipeline
 from app.services.relocalize import KeyframePoseCache, RelocHeads
+from app.services.replicas import ReplicaSync
 
 log = logging.getLogger("atdn")
 
@@ -34,6 +34,9 @@ def create_app(settings: Settings | None = None, *, pipeline: Pipeline | None = 
         metrics.attach(services)
         app.state.pose_cache = KeyframePoseCache()
         app.state.heads = RelocHeads(settings.data_dir / "heads")
+        # other processes' commits to the maps this one serves (several replicas, one database)
+        replicas = ReplicaSync(services, pose_cache=app.state.pose_cache, heads=app.state.heads)
+        replicas.start()
         builder = None
         if settings.worker:
             from app.services.mapbuilder import MapBuilder
@@ -52,6 +55,7 @@ def create_app(settings: Settings | None = None, *, pipeline: Pipeline | None = 
         try:
             yield
         finally:
+            replicas.stop()
             if builder is not None:
                 builder.stop()
             services.close()
@@ -59,7 +63,7 @@ def create_app(settings: Settings | None = None, *, pipeline: Pipeline | None = 
     app = FastAPI(
         title="atdn",
         summary="Keyframe map database for visual SLAM (ATDN vSLAM).",
-        version="0.1.0",
+        version=__version__,
         lifespan=lifespan,
     )
     install_error_handlers(app)
@@ -67,18 +71,9 @@ def create_app(settings: Settings | None = None, *, pipeline: Pipeline | None = 
     app.state.metrics = metrics
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_upload_bytes)
     app.add_middleware(RequestObserver, metrics=metrics)  # outermost: it sees every answer, 413s too
-    errors: dict[int | str, dict[str, Any]] = {
-        status: {"model": ErrorOut, "description": what}
-        for status, what in (
-            (401, "no API key, or one the service does not know (with WWW-Authenticate)"),
-            (403, "the key's role may not do this"),
-            (404, "no such map, session or keyframe (or outside a vehicle key's maps)"),
-            (409, "clashes with the stored state"),
-            (413, "the body, an image or a batch is over its limit"),
-            (422, "the request is well formed but not acceptable"),
-        )
-    }
+    # each route documents the errors it can give (app/api/responses.py)
     for module in (health, maps, sessions, keyframes, bundles):
-        app.include_router(module.router, responses=errors if module is not health else None)
+        app.include_router(module.router)
     app.include_router(metrics_route.router)
+    app.include_router(viewer.router)
     return app

@@ -81,6 +81,11 @@ class SessionOut(BaseModel):
     aligned: bool = Field(description="in the map's frame (its main component); false: in the session's own frame")
 
 
+class SessionList(BaseModel):
+    data: list[SessionOut]
+    count: int
+
+
 class FrameMeta(_Strict):
     index: Annotated[int, Field(ge=0)]
     timestamp: float

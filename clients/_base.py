@@ -51,8 +51,8 @@ USER_AGENT = "atdn-client/0.1"
 IDEMPOTENCY_PREFIX = "atdn-ingest"
 _IMAGE_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}
 _TRAJECTORY_FORMATS = ("kitti", "tum", "json")
-_EXPORT_FORMATS = ("bundle", "kitti", "tum", "json")
-_EXPORT_SUFFIX = {"bundle": ".atdn.zip", "kitti": ".txt", "tum": ".txt", "json": ".json"}
+_EXPORT_FORMATS = ("bundle", "kitti", "tum", "json", "colmap")
+_EXPORT_SUFFIX = {"bundle": ".atdn.zip", "kitti": ".txt", "tum": ".txt", "json": ".json", "colmap": ".colmap.zip"}
 _CHUNK_BYTES = 1 << 16
 
 
@@ -483,6 +483,15 @@ class BaseMapClient:
             f"/v1/maps/{_check_id(map_id, 'map_id')}/sessions",
             idempotent=False,
             json={"vehicle_id": vehicle_id, "camera": camera.to_json()},
+        )
+
+    @staticmethod
+    def _req_list_sessions(map_id: int, offset: int, limit: int) -> RequestSpec:
+        return RequestSpec(
+            "GET",
+            f"/v1/maps/{_check_id(map_id, 'map_id')}/sessions",
+            idempotent=True,
+            params={"offset": offset, "limit": limit},
         )
 
     @staticmethod

@@ -52,6 +52,7 @@ class ExportFormatChoice(StrEnum):
     kitti = "kitti"
     tum = "tum"
     json = "json"
+    colmap = "colmap"
 
 
 @contextmanager

@@ -62,6 +62,7 @@ from clients.schemas import (
     TrajectoryFrame,
     UploadSummary,
     maps_from_json,
+    sessions_from_json,
     trajectory_from_json,
 )
 
@@ -279,6 +280,16 @@ class MapClient(BaseMapClient):
 
     def get_session(self, session_id: int) -> Session:
         return Session.from_json(parse_json(self._send(self._req_get_session(session_id))))
+
+    def list_sessions(self, map_id: int, *, page_size: int = 100) -> list[Session]:
+        """Every session of the map, by id, fetched ``page_size`` at a time."""
+        out: list[Session] = []
+        while True:
+            spec = self._req_list_sessions(map_id, len(out), page_size)
+            page, count = sessions_from_json(parse_json(self._send(spec)))
+            out.extend(page)
+            if _last_page(len(page), page_size, len(out), count):
+                return out
 
     def upload_frames(
         self,
@@ -562,6 +573,16 @@ class AsyncMapClient(BaseMapClient):
 
     async def get_session(self, session_id: int) -> Session:
         return Session.from_json(parse_json(await self._send(self._req_get_session(session_id))))
+
+    async def list_sessions(self, map_id: int, *, page_size: int = 100) -> list[Session]:
+        """See ``MapClient.list_sessions``."""
+        out: list[Session] = []
+        while True:
+            spec = self._req_list_sessions(map_id, len(out), page_size)
+            page, count = sessions_from_json(parse_json(await self._send(spec)))
+            out.extend(page)
+            if _last_page(len(page), page_size, len(out), count):
+                return out
 
     async def upload_frames(
         self,

@@ -51,7 +51,7 @@ Pose = tuple[float, ...]
 
 RelocMethod = Literal["loose", "tight"]
 TrajectoryFormat = Literal["kitti", "tum", "json"]
-ExportFormat = Literal["bundle", "kitti", "tum", "json"]
+ExportFormat = Literal["bundle", "kitti", "tum", "json", "colmap"]
 
 _T = TypeVar("_T")
 
@@ -559,6 +559,12 @@ def maps_from_json(data: object) -> tuple[tuple[Map, ...], int]:
     """A page of ``GET /v1/maps``: (maps, count of all maps)."""
     f = _Fields(data, "maps")
     return f.items("data", Map.from_json), f.integer("count")
+
+
+def sessions_from_json(data: object) -> tuple[tuple[Session, ...], int]:
+    """A page of ``GET /v1/maps/{id}/sessions``: (sessions, count of all the map's sessions)."""
+    f = _Fields(data, "sessions")
+    return f.items("data", Session.from_json), f.integer("count")
 
 
 # --------------------------------------------------------------------------- upload summary

@@ -14,7 +14,6 @@ import typer
 
 eval_app = typer.Typer(help="Evaluate trajectories.", no_args_is_help=True)
 train_app = typer.Typer(help="Train the networks.", no_args_is_help=True)
-vo_app = typer.Typer(help="Run visual odometry.", no_args_is_help=True)
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights"
 
@@ -121,28 +120,6 @@ def train_vo_command(
     typer.echo(f"best {result.best} -> {result.checkpoint}")
 
 
-@vo_app.command("run")
-def vo_run(
-    data: Annotated[Path, typer.Option(help="KITTI-format root.")],
-    sequence: Annotated[str, typer.Option(help="Sequence to run on.")],
-    out: Annotated[Path, typer.Option(help="Estimated trajectory, KITTI pose file.")],
-    weights: Annotated[Path, typer.Option(help="VO checkpoint.")] = DEFAULT_WEIGHTS / "vo.pt",
-    mode: Annotated[str, typer.Option(help="net, hybrid or geometric.")] = "net",
-    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
-) -> None:
-    """Compose a sequence's trajectory with VO and write it as a KITTI pose file."""
-    from models.data.kitti import KittiSequence, write_kitti_poses
-    from models.train.vo import load_grey_images
-    from models.vo import VisualOdometry
-
-    vo = VisualOdometry.from_checkpoint(weights, device=device, mode=mode)
-    seq = KittiSequence.open(data, sequence)
-    images = load_grey_images(seq, vo.image_size, progress=True)
-    traj = vo.run(images, seq.intrinsics.scaled(*vo.image_size), progress=True, times=seq.times)
-    write_kitti_poses(out, traj)
-    typer.echo(f"wrote {out} ({len(traj)} poses)")
-
-
 def _register_training(app: typer.Typer) -> None:
     # these modules import torch at the top; the cost is paid by every atdn start (~2 s)
     from models.train.mapper import train_mapper_command
@@ -158,4 +135,3 @@ def register(cli: typer.Typer) -> None:
     cli.command("synth")(synth)
     cli.add_typer(eval_app, name="eval")
     cli.add_typer(train_app, name="train")
-    cli.add_typer(vo_app, name="vo")

@@ -13,6 +13,8 @@ from typing import Any, Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+VOMode = Literal["net", "hybrid", "geometric"]  # models.vo.VO_MODES, spelt out so that no torch is imported
+
 
 class Settings(BaseSettings):
     """Everything the service can be configured with. Each field is ``ATDN_<FIELD>`` in the env."""
@@ -46,7 +48,7 @@ class Settings(BaseSettings):
     mapper_weights: Path | None = Field(
         default=None, description="Mapping-encoder checkpoint; None: the bundled models/weights/mapper.pt."
     )
-    vo_mode: Literal["net", "hybrid", "geometric"] = Field(
+    vo_mode: VOMode = Field(
         default="geometric", description="net: the regressor; hybrid/geometric: rotation (and direction) from E."
     )
     vo_flow: str | None = Field(
@@ -66,6 +68,18 @@ class Settings(BaseSettings):
     keyframe_min_rotation_deg: float = Field(default=5.0, gt=0, description="New keyframe after this rotation.")
     index_save_every: int = Field(
         default=500, ge=1, description="Save a map's FAISS index after this many new keyframes (and at shutdown)."
+    )
+    # Replicas: several processes over one database, each with its own indexes (app/services/replicas.py).
+    replica_listen: bool = Field(
+        default=True,
+        description="On Postgres, LISTEN for other processes' commits to the maps this one holds and catch up "
+        "at once (SQLite has no NOTIFY: the poll alone).",
+    )
+    replica_poll_s: float = Field(
+        default=5.0,
+        ge=0,
+        description="How often every map held is caught up from the database anyway, the safety net under "
+        "LISTEN/NOTIFY (and all there is on SQLite); 0: never.",
     )
     migrate_on_start: bool = Field(default=True, description="Run the Alembic migrations when the service starts.")
     auth: bool = Field(

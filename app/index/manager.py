@@ -193,10 +193,13 @@ class IndexManager:
         index.add(ids, emb)
         return index
 
-    def sync(self, map_id: int) -> LoadReport:
+    def sync(self, map_id: int, *, verify: bool = False) -> LoadReport:
         """Bring the map's index up to date with the database (what a replica does before searching).
 
         Loads it if needed; rebuilds it if the map's encoder version changed; else catches up.
+        With ``verify`` it first checks the index against the database as a load does (step 2
+        above, one more query) and rebuilds on a mismatch: another process may have put
+        keyframes below the high-water mark (a merge moves a map's keyframes with their ids).
         If the map no longer exists, its index and file are dropped and NotFound is raised.
         """
         with self._map_lock(map_id):
@@ -212,6 +215,10 @@ class IndexManager:
                 if map_row.encoder_version != entry.encoder_version:
                     reason = f"encoder version changed from {entry.encoder_version!r} to {map_row.encoder_version!r}"
                     return self._rebuild(session, map_id, map_row.encoder_version, reason)
+                if verify and entry.index is not None:
+                    mismatch = self._mismatch(session, map_id, entry.encoder_version, entry.index)
+                    if mismatch is not None:
+                        return self._rebuild(session, map_id, entry.encoder_version, mismatch)
                 added = self._catch_up(session, map_id, entry)
             report = LoadReport(map_id, "loaded", None, added)
             self._set_report(report)
@@ -371,6 +378,8 @@ class IndexManager:
                     kind=kind,
                 )
             added += entry.index.add(page.ids, page.embeddings)
+            if len(page) < self.page_size:  # a short page is the last: spare the query that comes back empty
+                break
         if added:
             entry.touch()
         return added

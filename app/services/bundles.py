@@ -1,4 +1,4 @@
-"""Map export (KITTI, TUM, JSON, bundle) and bundle import.
+"""Map export (KITTI, TUM, JSON, a COLMAP model, bundle) and bundle import.
 
 A bundle is one zip archive that a vehicle can relocalize from offline, with no server
 (``models.bundle.load_bundle``)::
@@ -10,6 +10,10 @@ A bundle is one zip archive that a vehicle can relocalize from offline, with no 
     index.faiss       the map's FAISS index (app/index format), ids = keyframe ids
     mapper.pt         the mapping-encoder weights that made the embeddings (the map, §2.2.2)
     images/<id>.jpg   every keyframe image
+
+The COLMAP export (``export_colmap``) is a zip of a COLMAP text model, ``cameras.txt``,
+``images.txt`` and an empty ``points3D.txt``, beside ``images/<id>.jpg``: what hloc needs to
+triangulate a reference model from our poses and localize against it.
 
 Import refuses anything but these names (so no path can escape), checks every size against
 the limits before reading, and every checksum before writing; then it creates a new map
@@ -34,18 +38,18 @@ from typing import IO, Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from app.core.errors import Conflict, InvalidInput, PayloadTooLarge
+from app.core.errors import Conflict, InvalidInput, PayloadTooLarge, ServiceError
 from app.db import repositories as repo
 from app.db.engine import begin_write
 from app.services.container import Services
-from app.services.images import image_format
+from app.services.images import image_format, image_size
 from app.services.mapbuilder import MapBuilder
 from app.services.maps import camera_out, delete_map, get_map, graph_fields, map_out, pose12
 from app.services.merge import merge_maps
 from models.bundle import BUNDLE_FORMAT, BUNDLE_VERSION
-from models.data.kitti import format_kitti_poses, format_tum_trajectory
+from models.data.kitti import Intrinsics, format_kitti_poses, format_tum_trajectory
 from models.errors import WeightsError
-from models.geometry import to_homogeneous
+from models.geometry import matrix_to_quaternion, se3_inverse, to_homogeneous
 
 _IMAGE_NAME = re.compile(r"^images/(\d{1,19})\.jpg$")
 _FIXED = ("manifest.json", "sessions.json", "keyframes.json", "embeddings.npy", "index.faiss", "mapper.pt")
@@ -99,6 +103,12 @@ def _keyframe_rows(db: Session, map_id: int) -> tuple[dict[str, Any], list[dict[
     return {"summary": summary, "sessions": sess, "graph": graph_fields(db, map_id)}, keyframes
 
 
+def _json_map(m: dict[str, Any]) -> dict[str, Any]:
+    """A map's fields as JSON takes them: its times (created, and optimised once the worker has
+    run) as ISO 8601 text."""
+    return {k: (v.isoformat() if hasattr(v, "isoformat") else v) for k, v in m.items()}
+
+
 def export_text(services: Services, *, map_id: int, fmt: str) -> tuple[str, str]:
     """(body, filename) of the keyframe poses as ``kitti`` / ``tum`` text or ``json``."""
     with _snapshot(services) as db:
@@ -112,8 +122,7 @@ def export_text(services: Services, *, map_id: int, fmt: str) -> tuple[str, str]
         body = format_tum_trajectory(stamps, to_homogeneous(poses)) if len(poses) else ""
         return body, f"map_{map_id}_keyframes.tum"
     if fmt == "json":
-        m = map_out(info["summary"], info["graph"])
-        m["created_at"] = m["created_at"].isoformat()
+        m = _json_map(map_out(info["summary"], info["graph"]))
         return json.dumps({"map": m, "sessions": info["sessions"], "keyframes": keyframes}), f"map_{map_id}.json"
     raise InvalidInput(f"unknown export format {fmt!r}; use bundle, kitti, tum or json ({name})")
 
@@ -164,7 +173,7 @@ def _export_bundle(services: Services, db: Session, map_id: int) -> tuple[IO[byt
         manifest = {
             "format": BUNDLE_FORMAT,
             "format_version": BUNDLE_VERSION,
-            "map": {k: (v.isoformat() if hasattr(v, "isoformat") else v) for k, v in m.items()},
+            "map": _json_map(m),
             "counts": {"keyframes": len(keyframes), "sessions": len(info["sessions"])},
             "embedding_dim": int(dim),
             "models": {**services.pipeline.versions(), "mapper": version},
@@ -174,6 +183,91 @@ def _export_bundle(services: Services, db: Session, map_id: int) -> tuple[IO[byt
         z.writestr("manifest.json", json.dumps(manifest, indent=1))
     out.seek(0)
     return out, f"map_{map_id}.atdn.zip"
+
+
+def export_colmap(services: Services, *, map_id: int) -> tuple[IO[bytes], str]:
+    """The map's keyframes as a COLMAP text model beside their images: a temporary zip file
+    (rewound) and its download name, every pose and image read in one snapshot.
+
+    The poses are those of the other exports (map frame for aligned sessions); COLMAP stores
+    the inverse, world to camera. One PINHOLE camera per session and image size.
+    """
+    with _snapshot(services) as db:
+        info, keyframes = _keyframe_rows(db, map_id)
+        wanted = {int(kf["id"]) for kf in keyframes}
+        sizes: dict[int, tuple[int, int]] = {}
+        # handed to the response, which closes it when the download is done
+        out = tempfile.TemporaryFile()  # noqa: SIM115
+        with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as z:
+            for kid, jpeg in repo.keyframe_images(db, map_id=map_id):
+                if kid not in wanted:  # committed after the snapshot's keyframe list
+                    continue
+                size = image_size(jpeg, "jpeg") if image_format(jpeg) == "jpeg" else None
+                if size is None:
+                    raise ServiceError(f"keyframe {kid}: the stored image is not a JPEG with a size")
+                sizes[kid] = size
+                z.writestr(f"images/{kid}.jpg", jpeg, compress_type=zipfile.ZIP_STORED)
+            for name, text in colmap_text_model(info["sessions"], keyframes, sizes).items():
+                z.writestr(name, text)
+    out.seek(0)
+    return out, f"map_{map_id}.colmap.zip"
+
+
+def colmap_text_model(
+    sessions: list[dict[str, Any]], keyframes: list[dict[str, Any]], sizes: dict[int, tuple[int, int]]
+) -> dict[str, str]:
+    """The files of the COLMAP text model (name -> text) of the keyframes (``_keyframe_rows``'
+    shapes), whose stored images have the (width, height) ``sizes`` by keyframe id.
+
+    A session's camera is scaled from its declared size to its images' and moved to COLMAP's
+    pixel convention: COLMAP puts the centre of the top-left pixel at (0.5, 0.5), we (as
+    OpenCV and KITTI) at (0, 0), so cx and cy gain half a pixel. An image is named
+    ``<keyframe id>.jpg`` (under ``images/``) and posed by ``cam_from_world``, the inverse of
+    our ``T_map_camera``: the quaternion qw qx qy qz, then the translation. There are no
+    points (hloc triangulates them from the images and these poses).
+    """
+    declared = {int(s["id"]): s["camera"] for s in sessions}
+    camera_ids: dict[tuple[int, int, int], int] = {}
+    camera_lines = []
+    image_lines = []
+    T_map_camera = to_homogeneous(
+        np.array([np.asarray(kf["pose"]).reshape(3, 4) for kf in keyframes]).reshape(-1, 3, 4)
+    )
+    T_camera_map = se3_inverse(T_map_camera)
+    q_xyzw = matrix_to_quaternion(T_camera_map[:, :3, :3])
+    for kf, T, q in zip(keyframes, T_camera_map, q_xyzw, strict=True):
+        kid, sid = int(kf["id"]), int(kf["session_id"])
+        width, height = sizes[kid]
+        key = (sid, width, height)
+        if key not in camera_ids:
+            camera_ids[key] = len(camera_ids) + 1
+            c = declared[sid]
+            k = Intrinsics(c["fx"], c["fy"], c["cx"], c["cy"], c["width"], c["height"]).scaled(width, height)
+            params = _floats([k.fx, k.fy, k.cx + 0.5, k.cy + 0.5])
+            camera_lines.append(f"{camera_ids[key]} PINHOLE {width} {height} {params}")
+        pose = _floats([q[3], q[0], q[1], q[2], *T[:3, 3]])
+        image_lines.append(f"{kid} {pose} {camera_ids[key]} {kid}.jpg\n\n")  # no 2D points: an empty second line
+    cameras = (
+        "# Camera list with one line of data per camera:\n"
+        "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
+        f"# Number of cameras: {len(camera_lines)}\n" + "".join(line + "\n" for line in camera_lines)
+    )
+    images = (
+        "# Image list with two lines of data per image:\n"
+        "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
+        "#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
+        f"# Number of images: {len(image_lines)}, mean observations per image: 0\n" + "".join(image_lines)
+    )
+    points = (
+        "# 3D point list with one line of data per point:\n"
+        "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
+        "# Number of points: 0, mean track length: 0\n"
+    )
+    return {"cameras.txt": cameras, "images.txt": images, "points3D.txt": points}
+
+
+def _floats(values: Any) -> str:
+    return " ".join(repr(float(v)) for v in values)
 
 
 def _npy(arr: np.ndarray) -> bytes:

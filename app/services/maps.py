@@ -164,6 +164,14 @@ def get_session(services: Services, *, session_id: int) -> dict[str, Any]:
         return session_out(repo.get_session_summary(db, session_id=session_id))
 
 
+def session_page(services: Services, *, map_id: int, offset: int, limit: int) -> dict[str, Any]:
+    """A page of a map's sessions by id; ``count`` is the map's number of sessions in all."""
+    with services.sessions() as db:
+        total = repo.get_map_summary(db, map_id=map_id).session_count
+        data = [session_out(s) for s in repo.session_page(db, map_id=map_id, offset=offset, limit=limit)]
+    return {"data": data, "count": total}
+
+
 TrajectoryFormat = Literal["kitti", "tum", "json"]
 
 

@@ -136,6 +136,11 @@ class KeyframePoseCache:
             self._maps[map_id] = cur
             return cur
 
+    def revisions(self) -> dict[int, int]:
+        """The maps held, each with the revision its poses are of (for ``ReplicaSync``)."""
+        with self._lock:
+            return {map_id: cur.revision for map_id, cur in self._maps.items()}
+
     def drop(self, map_id: int) -> None:
         with self._lock:
             self._maps.pop(map_id, None)

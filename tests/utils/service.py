@@ -5,14 +5,17 @@ from __future__ import annotations
 import json
 import os
 import socket
+import subprocess
+import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 
 from app.core.config import Settings
@@ -88,3 +91,74 @@ def loopback_server(app: Any, start_timeout_s: float = 30.0) -> Iterator[str]:
     finally:
         server.should_exit = True
         thread.join(timeout=30)
+
+
+@dataclass(frozen=True)
+class ServeProcess:
+    """A real `atdn serve` in a process of its own, on a loopback port; its output goes to ``log``."""
+
+    proc: subprocess.Popen[bytes]
+    url: str
+    log: Path
+
+
+def serve_env(data_dir: Path, database_url: str, **settings: object) -> dict[str, str]:
+    """The environment of an `atdn serve` process on this database, with the test weights, API
+    keys off and the worker off (as ``service_settings``), and ``settings`` as ``ATDN_*``."""
+    env = {
+        **os.environ,
+        "ATDN_DATA_DIR": str(data_dir),
+        "ATDN_DATABASE_URL": database_url,
+        "ATDN_VO_WEIGHTS": str(weights_dir() / "vo.pt"),
+        "ATDN_MAPPER_WEIGHTS": str(weights_dir() / "mapper.pt"),
+        "ATDN_WORKER": "false",
+        "ATDN_AUTH": "off",
+    }
+    env.update({f"ATDN_{name.upper()}": str(value) for name, value in settings.items()})
+    return env
+
+
+@contextmanager
+def serve_processes(
+    envs: Sequence[dict[str, str]], log_dir: Path, start_timeout_s: float = 180.0
+) -> Iterator[list[ServeProcess]]:
+    """One `atdn serve` per environment, started side by side on free loopback ports; yields
+    them once each answers /health, and SIGTERMs them (then SIGKILLs) at the end."""
+    servers: list[ServeProcess] = []
+    try:
+        for i, env in enumerate(envs):
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", 0))
+                port = int(s.getsockname()[1])
+            log = log_dir / f"serve-{i}.log"
+            with log.open("ab") as out:
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--log-level", "warning"],
+                    env=env,
+                    stdout=out,
+                    stderr=out,
+                )
+            servers.append(ServeProcess(proc, f"http://127.0.0.1:{port}", log))
+        deadline = time.monotonic() + start_timeout_s
+        for server in servers:
+            while True:
+                if server.proc.poll() is not None:
+                    raise AssertionError(f"atdn serve exited: {server.log.read_text()[-2000:]}")
+                try:
+                    if httpx.get(f"{server.url}/health", timeout=2).status_code == 200:
+                        break
+                except httpx.HTTPError:
+                    pass
+                if time.monotonic() > deadline:
+                    raise AssertionError(f"atdn serve did not start within {start_timeout_s:.0f} s")
+                time.sleep(0.1)
+        yield servers
+    finally:
+        for server in servers:
+            server.proc.terminate()
+        for server in servers:
+            try:
+                server.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                server.proc.kill()
+                server.proc.wait(10)

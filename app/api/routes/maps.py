@@ -9,40 +9,55 @@ from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile,
 from fastapi.responses import JSONResponse
 
 from app.api.deps import Access, HeadsDep, PoseCacheDep, PrincipalDep, ServicesDep
+from app.api.responses import created, errors, set_location
 from app.core.errors import InvalidInput
 from app.schemas import Camera, GraphOut, KeyframeList, MapCreate, MapList, MapOut, MergeRequest, RelocResponse
 from app.services import access, maps, merge, relocalize
 from models.data.kitti import Intrinsics
 
-router = APIRouter(prefix="/v1/maps", tags=["maps"], dependencies=[Access])
+router = APIRouter(prefix="/v1/maps", tags=["maps"], dependencies=[Access], responses=errors(401, 422))
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=MapOut)
-def create_map(body: MapCreate, services: ServicesDep, who: PrincipalDep) -> dict[str, Any]:
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=MapOut,
+    summary="Create a map",
+    responses={**created("map"), **errors(403, (409, "a map of that name exists"), 413)},
+)
+def create_map(
+    body: MapCreate, services: ServicesDep, who: PrincipalDep, request: Request, response: Response
+) -> dict[str, Any]:
+    """An empty map; its sessions come next (POST /v1/maps/{id}/sessions). Admin keys only."""
     access.authorize(who, map_id=None, action="admin")
-    return maps.create_map(services, name=body.name, description=body.description)
+    made = maps.create_map(services, name=body.name, description=body.description)
+    set_location(request, response, "get_map", map_id=made["id"])
+    return made
 
 
-@router.get("", response_model=MapList)
+@router.get("", response_model=MapList, summary="List maps")
 def list_maps(
     services: ServicesDep,
     who: PrincipalDep,
     offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> dict[str, Any]:
+    """A page of maps by id, with their counts (a vehicle key sees its own maps only)."""
     return maps.list_maps(services, offset=offset, limit=limit, only=None if who.is_admin else who.map_ids)
 
 
-@router.get("/{map_id}", response_model=MapOut)
+@router.get("/{map_id}", response_model=MapOut, summary="Read a map", responses=errors(404))
 def get_map(map_id: int, services: ServicesDep, who: PrincipalDep) -> dict[str, Any]:
+    """The map with its counts and the state of its pose graph."""
     access.authorize(who, map_id=map_id, action="read")
     return maps.get_map(services, map_id=map_id)
 
 
-@router.delete("/{map_id}", status_code=status.HTTP_204_NO_CONTENT)
+@router.delete("/{map_id}", status_code=status.HTTP_204_NO_CONTENT, summary="Delete a map", responses=errors(403, 404))
 def delete_map(
     map_id: int, services: ServicesDep, who: PrincipalDep, pose_cache: PoseCacheDep, heads: HeadsDep
 ) -> Response:
+    """The map with its sessions, frames, keyframes and index. Admin keys only."""
     access.authorize(who, map_id=map_id, action="admin")
     maps.delete_map(services, map_id=map_id)
     pose_cache.drop(map_id)
@@ -50,14 +65,19 @@ def delete_map(
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-@router.get("/{map_id}/graph", response_model=GraphOut)
+@router.get("/{map_id}/graph", response_model=GraphOut, summary="Read a map's pose graph", responses=errors(404))
 def get_graph(map_id: int, services: ServicesDep, who: PrincipalDep) -> dict[str, Any]:
     """The pose graph: keyframes (map-frame poses), edges (odometry, loop, inter-session) and components."""
     access.authorize(who, map_id=map_id, action="read")
     return maps.graph(services, map_id=map_id)
 
 
-@router.post("/{map_id}/merge", response_model=MapOut)
+@router.post(
+    "/{map_id}/merge",
+    response_model=MapOut,
+    summary="Merge another map into this one",
+    responses=errors(403, 404, (409, "the two maps share no verified overlap (nothing changes)"), 413),
+)
 def merge_map(
     map_id: int, body: MergeRequest, services: ServicesDep, who: PrincipalDep, request: Request
 ) -> dict[str, Any]:
@@ -66,7 +86,7 @@ def merge_map(
     return merge.merge_maps(services, target_id=map_id, source_id=body.source_map_id, builder=request.app.state.builder)
 
 
-@router.get("/{map_id}/keyframes", response_model=KeyframeList)
+@router.get("/{map_id}/keyframes", response_model=KeyframeList, summary="List a map's keyframes", responses=errors(404))
 def list_keyframes(
     map_id: int,
     services: ServicesDep,
@@ -74,11 +94,21 @@ def list_keyframes(
     offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 100,
 ) -> dict[str, Any]:
+    """A page of the map's keyframes by id, with their map-frame and raw VO poses."""
     access.authorize(who, map_id=map_id, action="read")
     return maps.keyframe_page(services, map_id=map_id, offset=offset, limit=limit)
 
 
-@router.post("/{map_id}/relocalize", response_model=RelocResponse)
+@router.post(
+    "/{map_id}/relocalize",
+    response_model=RelocResponse,
+    summary="Relocalize an image against the map",
+    responses=errors(
+        (404, "no such map, or it holds no keyframes yet"),
+        (409, "method=tight before the map-building worker trained the map's head (head_not_ready)"),
+        413,
+    ),
+)
 def relocalize_image(
     map_id: int,
     services: ServicesDep,

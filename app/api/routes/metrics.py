@@ -6,12 +6,18 @@ from fastapi import APIRouter, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
 from app.api.deps import PrincipalDep
+from app.api.responses import errors
 from app.services import access
 
 router = APIRouter(tags=["operations"])
 
 
-@router.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}})
+@router.get(
+    "/metrics",
+    response_class=Response,
+    summary="Prometheus metrics",
+    responses={200: {"content": {"text/plain": {}}}, **errors(401, 403)},
+)
 def metrics(request: Request, who: PrincipalDep) -> Response:
     """Requests by route and status, latency histograms, frames and keyframes ingested,
     relocalizations by outcome, per-stage timings, index sizes and the worker's lag."""

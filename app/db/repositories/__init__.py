@@ -103,6 +103,7 @@ from app.db.repositories.sessions import (
     get_session_summary,
     last_keyframe_of_session,
     list_sessions,
+    session_page,
     set_session_alignment,
 )
 from app.db.repositories.trajectories import (
@@ -182,6 +183,7 @@ __all__ = [
     "revoke_key",
     "session_keyframe_poses",
     "session_links",
+    "session_page",
     "session_trajectory",
     "sessions_with_keyframes",
     "set_edge_status",

@@ -18,6 +18,7 @@ from app.db.models import (
     Frame,
     Keyframe,
 )
+from app.db.notify import announce_map_change
 from app.db.repositories.maps import lock_map_for_ingest
 from app.db.repositories.sessions import get_session
 from app.db.types import (
@@ -81,6 +82,7 @@ def append_frames(
     was computed is applied to it, never overwritten by a stale alignment.
 
     Nothing is committed; on any error the caller rolls back and nothing of the batch is stored.
+    The commit tells the other replicas of the map (``announce_map_change``) if keyframes came.
     """
     if not frames:
         raise InvalidInput("a batch must contain at least one frame")
@@ -150,6 +152,8 @@ def append_frames(
     drive.tail_pose = pose_to_3x4(frame_rows[-1].pose if tail_pose is None else tail_pose)
     drive.speed_track = speed_track
     session.flush()
+    if keyframes:
+        announce_map_change(session, map_id=map_row.id)
     return AppendResult(session=drive, frames=frame_rows, keyframes=keyframes)
 
 
@@ -195,4 +199,5 @@ def import_keyframes(session: Session, *, map_id: int, keyframes: Sequence[Impor
         )
     session.add_all(rows)
     session.flush()
+    announce_map_change(session, map_id=map_id)
     return [r.id for r in rows]

@@ -24,6 +24,7 @@ from app.db.models import (
     Map,
     MapBuilderState,
 )
+from app.db.notify import announce_map_change
 from app.db.repositories._common import column, pose_column
 from app.db.types import pose_to_3x4, unpack_embedding, utcnow
 
@@ -338,12 +339,15 @@ def set_session_frame(session: Session, *, session_id: int, T_map_session: npt.A
 
 
 def bump_revision(session: Session, *, map_id: int) -> int:
+    """Mark the map's poses as rewritten (an optimisation): caches reload them, and the other
+    replicas hear of it at commit (``announce_map_change``)."""
     row = session.get(Map, map_id)
     if row is None:
         raise NotFound(f"map {map_id} does not exist")
     row.revision = int(row.revision) + 1
     row.optimised_at = utcnow()
     session.flush()
+    announce_map_change(session, map_id=map_id)
     return row.revision
 
 
@@ -411,6 +415,7 @@ def move_map_contents(session: Session, *, source_id: int, target_id: int) -> li
             .values(aligned=False)
             .execution_options(synchronize_session=False)
         )
+    announce_map_change(session, map_id=target_id)  # keyframes arrive below its high-water mark
     return [int(i) for i in moved]
 
 

@@ -22,6 +22,7 @@ from app.db.models import (
     Map,
     MapBuilderState,
 )
+from app.db.notify import announce_map_change
 from app.db.repositories._common import check_id, check_text
 
 
@@ -103,10 +104,12 @@ def get_map_summary(session: Session, *, map_id: int) -> MapSummary:
 def delete_map(session: Session, *, map_id: int) -> None:
     """Delete a map; the database cascades to its sessions, frames and keyframes. Raises NotFound.
 
-    The map's FAISS index is not the database's business: drop it after the commit.
+    The map's FAISS index is not the database's business: drop it after the commit (the other
+    replicas drop theirs when they hear of it, ``announce_map_change``).
     """
     session.delete(get_map(session, map_id=map_id))
     session.flush()
+    announce_map_change(session, map_id=map_id)
 
 
 def lock_map_for_ingest(session: Session, *, map_id: int) -> Map:

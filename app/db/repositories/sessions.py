@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy.typing as npt
-from sqlalchemy import func, select
+from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
 from app.core.errors import (
@@ -112,18 +112,27 @@ class SessionSummary:
     keyframe_count: int
 
 
-def get_session_summary(session: Session, *, session_id: int) -> SessionSummary:
-    """One session with its counts, in one query. Raises NotFound."""
+def _session_summaries() -> Select[DriveSession, int, int]:
     frames = select(func.count(Frame.id)).where(Frame.session_id == DriveSession.id).correlate(DriveSession)
     keyframes = select(func.count(Keyframe.id)).where(Keyframe.session_id == DriveSession.id).correlate(DriveSession)
-    row = session.execute(
-        select(DriveSession, frames.scalar_subquery(), keyframes.scalar_subquery()).where(
-            DriveSession.id == check_id("session", session_id)
-        )
-    ).one_or_none()
+    return select(DriveSession, frames.scalar_subquery(), keyframes.scalar_subquery())
+
+
+def get_session_summary(session: Session, *, session_id: int) -> SessionSummary:
+    """One session with its counts, in one query. Raises NotFound."""
+    row = session.execute(_session_summaries().where(DriveSession.id == check_id("session", session_id))).one_or_none()
     if row is None:
         raise NotFound(f"session {session_id} does not exist")
     return SessionSummary(row[0], int(row[1]), int(row[2]))
+
+
+def session_page(session: Session, *, map_id: int, offset: int = 0, limit: int = 100) -> list[SessionSummary]:
+    """A page of a map's sessions by id, each with its counts, in one query (raises NotFound for an unknown map)."""
+    get_map(session, map_id=map_id)
+    rows = session.execute(
+        _session_summaries().where(DriveSession.map_id == map_id).order_by(DriveSession.id).offset(offset).limit(limit)
+    ).all()
+    return [SessionSummary(s, int(f), int(k)) for s, f, k in rows]
 
 
 @dataclass(frozen=True)

@@ -86,6 +86,8 @@ def _call(w: World, caller: str, route: str, drive: Drive) -> Any:
         return c.post(f"/v1/maps/{m}/sessions", json={"vehicle_id": "x", "camera": drive.camera}, headers=headers)
     if route == "get_session":
         return c.get(f"/v1/sessions/{s}", headers=headers)
+    if route == "list_sessions":
+        return c.get(f"/v1/maps/{m}/sessions", headers=headers)
     if route == "trajectory":
         return c.get(f"/v1/sessions/{s}/trajectory", headers=headers)
     if route == "upload":
@@ -121,6 +123,7 @@ EXPECTED = {
     "merge": (422, 403, 404),
     "create_session": (201, 201, 404),
     "get_session": (200, 200, 404),
+    "list_sessions": (200, 200, 404),
     "trajectory": (200, 200, 404),
     "upload": (200, 200, 404),
     "keyframe_image": (200, 200, 404),
@@ -130,11 +133,34 @@ EXPECTED = {
 }
 
 
+# the operation of each route in the OpenAPI document
+OPERATIONS = {
+    "health": ("get", "/health"),
+    "create_map": ("post", "/v1/maps"),
+    "list_maps": ("get", "/v1/maps"),
+    "get_map": ("get", "/v1/maps/{map_id}"),
+    "delete_map": ("delete", "/v1/maps/{map_id}"),
+    "keyframes": ("get", "/v1/maps/{map_id}/keyframes"),
+    "graph": ("get", "/v1/maps/{map_id}/graph"),
+    "merge": ("post", "/v1/maps/{map_id}/merge"),
+    "create_session": ("post", "/v1/maps/{map_id}/sessions"),
+    "get_session": ("get", "/v1/sessions/{session_id}"),
+    "list_sessions": ("get", "/v1/maps/{map_id}/sessions"),
+    "trajectory": ("get", "/v1/sessions/{session_id}/trajectory"),
+    "upload": ("post", "/v1/sessions/{session_id}/frames"),
+    "keyframe_image": ("get", "/v1/keyframes/{keyframe_id}/image"),
+    "relocalize": ("post", "/v1/maps/{map_id}/relocalize"),
+    "export": ("get", "/v1/maps/{map_id}/export"),
+    "import": ("post", "/v1/maps/import"),
+}
+
+
 def test_every_route_with_every_caller(world: World, drive: Drive) -> None:
     # every /v1 route of the app is in the table, so a new route cannot skip it
     schema = world.client.get("/openapi.json").json()
-    operations = [(verb, path) for path, item in schema["paths"].items() if path.startswith("/v1") for verb in item]
-    assert len(operations) == len(EXPECTED) - 1, sorted(operations)  # all but /health
+    operations = {(verb, path) for path, item in schema["paths"].items() if path.startswith("/v1") for verb in item}
+    assert operations == {op for op in OPERATIONS.values() if op[1].startswith("/v1")}, sorted(operations)
+    assert set(OPERATIONS) == set(EXPECTED)
     failures = []
     for route, (admin, vin, vout) in EXPECTED.items():
         for caller in CALLERS:
@@ -145,6 +171,9 @@ def test_every_route_with_every_caller(world: World, drive: Drive) -> None:
             if r.status_code != want:
                 failures.append(f"{route} as {caller}: {r.status_code} (wanted {want}) {r.text[:120]}")
                 continue
+            verb, path = OPERATIONS[route]
+            if str(want) not in schema["paths"][path][verb]["responses"]:  # what a caller gets is documented
+                failures.append(f"{route} as {caller}: {want} is not among the responses of {verb} {path}")
             if want == 401:
                 assert r.headers.get("WWW-Authenticate", "").startswith("Bearer")
                 assert r.json()["code"] == "unauthenticated"

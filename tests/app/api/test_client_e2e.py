@@ -34,6 +34,9 @@ def test_async_client_in_process(make_client, drive: Drive) -> None:
             again = await client.upload_sequence(s, paths[:20], batch_size=8, progress=False)
             assert again.frames_sent == 0
             assert (await client.get_session(s.id)).next_index == 20
+            other = await client.create_session(m.id, vehicle_id="bot-2", camera=_camera(drive))
+            listed = await client.list_sessions(m.id, page_size=1)  # two pages
+            assert [x.id for x in listed] == [s.id, other.id] and listed[0].frame_count == 20
             ans = await client.relocalize(m.id, paths[13])
             assert ans.keyframe_id is not None
             with pytest.raises(NotFoundError):
@@ -54,6 +57,7 @@ def test_sync_client_over_a_real_uvicorn(migrated_url: str, data_dir, pipeline, 
             traj = client.trajectory(s.id, "json")
             assert len(traj) == len(paths)
             np.testing.assert_allclose(pose_matrix(traj[0].pose), np.eye(4)[:3], atol=1e-9)
+            assert [x.id for x in client.list_sessions(m.id)] == [s.id]
             keyframes = list(client.iter_keyframes(m.id, page_size=5))
             assert len(keyframes) == client.get_map(m.id).keyframe_count == summary.keyframes_added
             assert client.keyframe_image(keyframes[0].id)[:3] == b"\xff\xd8\xff"

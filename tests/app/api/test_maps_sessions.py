@@ -1,6 +1,6 @@
 from fastapi.testclient import TestClient
 
-from tests.utils.service import Drive
+from tests.utils.service import Drive, frames_form
 
 
 def test_health_reports_database_and_models(client: TestClient, backend: str) -> None:
@@ -82,3 +82,55 @@ def test_openapi_docs_are_served(client: TestClient) -> None:
     ):
         assert path in spec["paths"], path
     assert client.get("/docs").status_code == 200
+
+
+def test_a_maps_sessions_are_listed_in_pages(client: TestClient, drive: Drive) -> None:
+    m = client.post("/v1/maps", json={"name": "fleet"}).json()
+    other = client.post("/v1/maps", json={"name": "elsewhere"}).json()
+    made = [
+        client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": f"car-{k}", "camera": drive.camera}).json()
+        for k in range(3)
+    ]
+    client.post(f"/v1/maps/{other['id']}/sessions", json={"vehicle_id": "stranger", "camera": drive.camera})
+    files, data = frames_form(drive, 0, 6)
+    assert client.post(f"/v1/sessions/{made[1]['id']}/frames", files=files, data=data).status_code == 200
+
+    listed = client.get(f"/v1/maps/{m['id']}/sessions")
+    assert listed.status_code == 200, listed.text
+    body = listed.json()
+    assert body["count"] == 3
+    assert [s["id"] for s in body["data"]] == [s["id"] for s in made]  # by id, the other map's left out
+    # each entry is the session as GET /v1/sessions/{id} reads it, counts included
+    assert body["data"] == [client.get(f"/v1/sessions/{s['id']}").json() for s in made]
+    assert body["data"][1]["frame_count"] == 6 and body["data"][1]["keyframe_count"] >= 1
+    assert (body["data"][0]["aligned"], body["data"][1]["aligned"]) == (True, False)  # the first is the map frame
+
+    page = client.get(f"/v1/maps/{m['id']}/sessions", params={"offset": 1, "limit": 1}).json()
+    assert [s["id"] for s in page["data"]] == [made[1]["id"]] and page["count"] == 3
+    past = client.get(f"/v1/maps/{m['id']}/sessions", params={"offset": 10}).json()
+    assert past == {"data": [], "count": 3}
+    assert client.get("/v1/maps/987654/sessions").status_code == 404
+    for bad in ({"limit": 0}, {"limit": 1001}, {"offset": -1}):
+        assert client.get(f"/v1/maps/{m['id']}/sessions", params=bad).status_code == 422, bad
+
+
+def test_a_201_carries_the_location_of_what_it_made(client: TestClient, drive: Drive) -> None:
+    r = client.post("/v1/maps", json={"name": "located"})
+    assert r.status_code == 201
+    assert r.headers["location"] == f"/v1/maps/{r.json()['id']}"
+    assert client.get(r.headers["location"]).json() == r.json()
+
+    s = client.post(f"/v1/maps/{r.json()['id']}/sessions", json={"vehicle_id": "v", "camera": drive.camera})
+    assert s.status_code == 201
+    assert s.headers["location"] == f"/v1/sessions/{s.json()['id']}"
+    assert client.get(s.headers["location"]).json() == s.json()
+
+    files, data = frames_form(drive, 0, 6)
+    assert client.post(f"/v1/sessions/{s.json()['id']}/frames", files=files, data=data).status_code == 200
+    bundle = client.get(f"/v1/maps/{r.json()['id']}/export").content
+    imported = client.post(
+        "/v1/maps/import", files={"bundle": ("m.zip", bundle, "application/zip")}, data={"name": "located copy"}
+    )
+    assert imported.status_code == 201, imported.text
+    assert imported.headers["location"] == f"/v1/maps/{imported.json()['id']}" != r.headers["location"]
+    assert client.get(imported.headers["location"]).json() == imported.json()

@@ -115,6 +115,75 @@ def test_exports(client: TestClient, mapped: dict, tmp_path) -> None:
     assert client.get(f"/v1/maps/{map_id}/export", params={"format": "rar"}).status_code == 422
 
 
+def _cam_from_world(pose12: list[float]) -> np.ndarray:
+    """COLMAP's (3, 4) world-to-camera pose of one of the API's camera-to-map poses."""
+    return G.se3_inverse(G.to_homogeneous(np.array(pose12)))[:3]
+
+
+def test_colmap_export_reads_back_with_pycolmap(client: TestClient, mapped: dict, tmp_path) -> None:
+    import cv2
+    import pycolmap
+
+    from app.db import repositories as repo
+    from app.db.engine import begin_write
+
+    map_id = mapped["map_id"]
+    # the keyframes' map poses moved off their raw VO poses, as an optimisation would: the
+    # export must carry the map-frame pose, not the session's own
+    services = client.app.state.services  # type: ignore[attr-defined]
+    shift = G.make_pose(G.so3_exp(np.array([0.02, -0.3, 0.01])), np.array([4.0, -1.0, 7.5]))
+    with services.sessions() as db:
+        begin_write(db)
+        kfs = repo.keyframe_poses_after(db, map_id=map_id, after_id=-1)
+        repo.set_keyframe_poses(
+            db, poses={int(k): shift @ G.to_homogeneous(p) for k, p in zip(kfs.ids, kfs.poses, strict=True)}
+        )
+        db.commit()
+    keyframes = client.get(f"/v1/maps/{map_id}/keyframes", params={"limit": 1000}).json()["data"]
+    assert keyframes and all(not np.allclose(k["pose"], k["pose_session"], atol=1e-3) for k in keyframes)
+
+    r = client.get(f"/v1/maps/{map_id}/export", params={"format": "colmap"})
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/zip"
+    assert f'filename="map_{map_id}.colmap.zip"' in r.headers["content-disposition"]
+    with zipfile.ZipFile(io.BytesIO(r.content)) as z:
+        z.extractall(tmp_path / "colmap")
+    model = pycolmap.Reconstruction()
+    model.read_text(str(tmp_path / "colmap"))
+
+    camera = client.get(f"/v1/sessions/{mapped['session_id']}").json()["camera"]
+    (cam,) = model.cameras.values()
+    first = cv2.imread(str(tmp_path / "colmap" / "images" / f"{keyframes[0]['id']}.jpg"))
+    assert cam.model == pycolmap.CameraModelId.PINHOLE
+    assert (cam.width, cam.height) == (first.shape[1], first.shape[0]) == (416, 128)
+    # the drive is at the stored size, so the intrinsics are the session's, moved half a pixel
+    np.testing.assert_allclose(
+        cam.params, [camera["fx"], camera["fy"], camera["cx"] + 0.5, camera["cy"] + 0.5], atol=1e-9
+    )
+
+    images = {img.name: img for img in model.images.values()}
+    assert set(images) == {f"{k['id']}.jpg" for k in keyframes}
+    for k in keyframes:
+        img = images[f"{k['id']}.jpg"]
+        assert img.image_id == k["id"] and img.camera_id == cam.camera_id
+        assert (tmp_path / "colmap" / "images" / img.name).is_file()
+        np.testing.assert_allclose(img.cam_from_world().matrix(), _cam_from_world(k["pose"]), atol=1e-5)
+        # and the camera centre is where the API says the camera is
+        np.testing.assert_allclose(img.projection_center(), np.array(k["pose"]).reshape(3, 4)[:, 3], atol=1e-5)
+    assert model.num_points3D() == 0
+    assert (tmp_path / "colmap" / "points3D.txt").read_text().startswith("# 3D point list")
+
+    # a map with no keyframes yet is a well-formed, empty model
+    empty = client.post("/v1/maps", json={"name": "empty"}).json()
+    r = client.get(f"/v1/maps/{empty['id']}/export", params={"format": "colmap"})
+    with zipfile.ZipFile(io.BytesIO(r.content)) as z:
+        assert sorted(z.namelist()) == ["cameras.txt", "images.txt", "points3D.txt"]
+        z.extractall(tmp_path / "empty")
+    model = pycolmap.Reconstruction()
+    model.read_text(str(tmp_path / "empty"))
+    assert (model.num_cameras(), model.num_images()) == (0, 0)
+
+
 def test_bundle_round_trip_answers_as_the_original(client: TestClient, mapped: dict, drive: Drive, tmp_path) -> None:
     map_id = mapped["map_id"]
     r = client.get(f"/v1/maps/{map_id}/export", params={"format": "bundle"})

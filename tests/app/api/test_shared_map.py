@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from datetime import datetime
 
 import httpx
 import numpy as np
@@ -84,6 +85,11 @@ def test_two_overlapping_vehicles_end_up_in_one_frame(make_client, street, islan
     assert got["components"] == 2  # A+B, and the island
     assert client.get(f"/v1/sessions/{b}").json()["aligned"] is True
     assert client.get(f"/v1/sessions/{c}").json()["aligned"] is False
+    for fmt in ("json", "kitti", "tum", "colmap", "bundle"):  # an optimised map exports in every format
+        assert client.get(f"/v1/maps/{m['id']}/export", params={"format": fmt}).status_code == 200, fmt
+    exported = client.get(f"/v1/maps/{m['id']}/export", params={"format": "json"}).json()
+    stamp = datetime.fromisoformat(exported["map"]["optimised_at"])
+    assert stamp == datetime.fromisoformat(got["optimised_at"])
     ate_after = _map_ate_sessions(services, m["id"], truth, {a, b})
     assert ate_before > 10.0, ate_before  # B started in its own frame, tens of metres off
     assert ate_after < 1.5, (ate_before, ate_after)
