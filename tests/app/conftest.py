@@ -30,6 +30,8 @@ from tests.utils.db import (
     create_postgres_database,
     drop_postgres_database,
     empty_postgres_database,
+    make_map,
+    make_session,
     postgres_unavailable_reason,
     postgres_url,
 )
@@ -142,3 +144,13 @@ def db(session_factory: sessionmaker[Session]) -> Iterator[Session]:
     """A session on a fresh migrated database; the test commits what it wants to keep."""
     with session_factory() as session:
         yield session
+
+
+@pytest.fixture
+def empty_session(session_factory: sessionmaker[Session]) -> tuple[int, int]:
+    """(map id, session id) of a new map with one session and nothing in it."""
+    with session_factory() as db:
+        m = make_map(db)
+        s = make_session(db, map_id=m.id)
+        db.commit()
+        return m.id, s.id

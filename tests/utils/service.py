@@ -41,6 +41,26 @@ class Drive:
         return cls(root, sequence, [p.read_bytes() for p in seq.image_paths], seq.times, seq.require_poses(), camera)
 
 
+def street_twice(root: Path, *, frames: int, seed: int) -> tuple[Drive, Drive]:
+    """One procedural street (416x128) rendered twice, the second with other exposure and
+    noise: two vehicles' drives through one world, as sequences 00 and 01 under ``root``."""
+    from models.data.synth.generate import generate_sequence
+
+    for seq, photo in (("00", None), ("01", 99)):
+        generate_sequence(
+            root,
+            seq,
+            frames=frames,
+            width=416,
+            height=128,
+            seed=seed,
+            photometric=True,
+            photo_seed=photo,
+            progress=False,
+        )
+    return Drive.open(root, "00"), Drive.open(root, "01")
+
+
 def weights_dir() -> Path:
     """The weights the service tests load: the bundled ones, or ``ATDN_TEST_WEIGHTS_DIR``."""
     from app.services.pipeline import DEFAULT_WEIGHTS_DIR

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import httpx
 
-from tests.utils.service import Drive, frames_form
+from tests.utils.service import Drive, frames_form, street_twice
 
 if TYPE_CHECKING:
     from playwright.sync_api import Download, Page
@@ -166,13 +166,7 @@ def walk(view: Viewer, *, key: str, map_id: int, keyframe_id: int, query: bytes,
 def _street(root: Path) -> tuple[Drive, Drive]:
     """One procedural street with a corner (seed 46 turns 80 degrees), rendered twice with other
     exposure and noise: two vehicles' drives."""
-    from models.data.synth.generate import generate_sequence
-
-    for seq, photo in (("00", None), ("01", 99)):
-        generate_sequence(
-            root, seq, frames=110, width=416, height=128, seed=46, photometric=True, photo_seed=photo, progress=False
-        )
-    return Drive.open(root, "00"), Drive.open(root, "01")
+    return street_twice(root, frames=110, seed=46)
 
 
 def main(argv: Sequence[str] | None = None) -> Path:

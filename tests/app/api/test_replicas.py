@@ -26,10 +26,9 @@ from app.db.notify import libpq_url
 from app.services.container import build_services
 from app.services.mapbuilder import MapBuilder
 from app.services.pipeline import Pipeline
-from models.data.synth.generate import generate_sequence
 from tests.app.conftest import POSTGRES
 from tests.utils.db import POSTGRES_ADMIN_URL
-from tests.utils.service import Drive, frames_form, serve_env, serve_processes, service_settings
+from tests.utils.service import Drive, frames_form, serve_env, serve_processes, service_settings, street_twice
 
 pytestmark = pytest.mark.parametrize("backend", [POSTGRES], indirect=True)  # NOTIFY is Postgres's
 
@@ -43,12 +42,7 @@ PROMPTLY_S = 5.0
 @pytest.fixture(scope="module")
 def street(tmp_path_factory: pytest.TempPathFactory) -> tuple[Drive, Drive]:
     """One procedural street rendered twice: the same world, other exposure and noise."""
-    root = tmp_path_factory.mktemp("street")
-    for seq, photo in (("00", None), ("01", 99)):
-        generate_sequence(
-            root, seq, frames=FRAMES, width=416, height=128, seed=31, photometric=True, photo_seed=photo, progress=False
-        )
-    return Drive.open(root, "00"), Drive.open(root, "01")
+    return street_twice(tmp_path_factory.mktemp("street"), frames=FRAMES, seed=31)
 
 
 def _index_vectors(http: httpx.Client, map_id: int) -> int | None:

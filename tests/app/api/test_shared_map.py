@@ -22,7 +22,7 @@ from app.services import mapbuilder
 from app.services.mapbuilder import MapBuilder
 from models.data.synth.generate import generate_sequence
 from models.geometry import umeyama_alignment
-from tests.utils.service import Drive, frames_form, loopback_server, service_settings, weights_dir
+from tests.utils.service import Drive, frames_form, loopback_server, service_settings, street_twice, weights_dir
 
 FRAMES = 110
 A_FRAMES = (0, 70)  # vehicle A
@@ -32,12 +32,7 @@ B_FRAMES = (35, 110)  # vehicle B starts where A is midway, in its own frame, on
 @pytest.fixture(scope="module")
 def street(tmp_path_factory: pytest.TempPathFactory) -> tuple[Drive, Drive]:
     """One procedural street rendered twice: the same world, other exposure and noise."""
-    root = tmp_path_factory.mktemp("street")
-    for seq, photo in (("00", None), ("01", 99)):
-        generate_sequence(
-            root, seq, frames=FRAMES, width=416, height=128, seed=31, photometric=True, photo_seed=photo, progress=False
-        )
-    return Drive.open(root, "00"), Drive.open(root, "01")
+    return street_twice(tmp_path_factory.mktemp("street"), frames=FRAMES, seed=31)
 
 
 @pytest.fixture(scope="module")

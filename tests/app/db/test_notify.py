@@ -16,7 +16,7 @@ from app.db import repositories as repo
 from app.db.engine import begin_write
 from app.db.notify import MapChangeListener, announce_map_change
 from tests.app.conftest import POSTGRES
-from tests.utils.db import make_frames, make_map, make_session
+from tests.utils.db import make_frames, make_map
 
 pytestmark = pytest.mark.parametrize("backend", [POSTGRES], indirect=True)  # SQLite has no NOTIFY
 
@@ -33,15 +33,6 @@ def listener(migrated_url: str) -> Iterator[MapChangeListener]:
         os.close(wake_w)
 
 
-@pytest.fixture
-def drive(session_factory: sessionmaker[Session]) -> tuple[int, int]:
-    with session_factory() as db:
-        m = make_map(db)
-        s = make_session(db, map_id=m.id)
-        db.commit()
-        return m.id, s.id
-
-
 def _append(db: Session, session_id: int) -> None:
     begin_write(db)
     start = repo.get_session(db, session_id=session_id).next_index
@@ -49,9 +40,9 @@ def _append(db: Session, session_id: int) -> None:
 
 
 def test_an_ingest_is_heard_at_its_commit_and_not_before(
-    listener: MapChangeListener, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    listener: MapChangeListener, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     with session_factory() as db:
         _append(db, sid)
         assert listener.wait(0.3) == set()  # queued in the writer's transaction, not sent
@@ -61,9 +52,9 @@ def test_an_ingest_is_heard_at_its_commit_and_not_before(
 
 
 def test_a_rolled_back_ingest_is_never_heard(
-    listener: MapChangeListener, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    listener: MapChangeListener, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    _, sid = drive
+    _, sid = empty_session
     with session_factory() as db:
         _append(db, sid)
         db.rollback()
@@ -71,9 +62,9 @@ def test_a_rolled_back_ingest_is_never_heard(
 
 
 def test_every_write_that_moves_a_map_is_heard(
-    listener: MapChangeListener, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    listener: MapChangeListener, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, _ = drive
+    map_id, _ = empty_session
     with session_factory() as db:
         other = make_map(db)
         db.commit()
@@ -89,9 +80,9 @@ def test_every_write_that_moves_a_map_is_heard(
 
 
 def test_a_batch_without_keyframes_is_not_announced(
-    listener: MapChangeListener, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    listener: MapChangeListener, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    _, sid = drive
+    _, sid = empty_session
     with session_factory() as db:
         begin_write(db)
         frames = [dataclasses.replace(f, keyframe=None) for f in make_frames(start=0, count=2)]
@@ -101,9 +92,9 @@ def test_a_batch_without_keyframes_is_not_announced(
 
 
 def test_a_notification_ends_a_wait_at_once_and_a_lost_connection_raises(
-    listener: MapChangeListener, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    listener: MapChangeListener, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, _ = drive
+    map_id, _ = empty_session
     with session_factory() as db:
         announce_map_change(db, map_id=map_id)
         db.commit()

@@ -118,20 +118,10 @@ def test_session_alignment_round_trips(session_factory: sessionmaker[Session]) -
 # --------------------------------------------------------------------------- ingest
 
 
-@pytest.fixture
-def drive(session_factory: sessionmaker[Session]) -> tuple[int, int]:
-    """(map id, session id) of an empty session."""
-    with session_factory() as db:
-        m = make_map(db)
-        s = make_session(db, map_id=m.id)
-        db.commit()
-        return m.id, s.id
-
-
 def test_append_frames_stores_frames_keyframes_and_tail(
-    session_factory: sessionmaker[Session], drive: tuple[int, int]
+    session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     frames = make_frames(start=0, count=5, dim=8, keyframe_every=2)
     with session_factory() as db:
         begin_write(db)
@@ -154,8 +144,10 @@ def test_append_frames_stores_frames_keyframes_and_tail(
         assert stored[2].image_jpeg == frames[4].keyframe.image_jpeg  # type: ignore[union-attr]
 
 
-def test_append_frames_continues_across_batches(session_factory: sessionmaker[Session], drive: tuple[int, int]) -> None:
-    _, sid = drive
+def test_append_frames_continues_across_batches(
+    session_factory: sessionmaker[Session], empty_session: tuple[int, int]
+) -> None:
+    _, sid = empty_session
     ingest(session_factory, session_id=sid, count=3)
     ingest(session_factory, session_id=sid, count=2)
     with session_factory() as db:
@@ -173,15 +165,19 @@ def test_append_frames_continues_across_batches(session_factory: sessionmaker[Se
     ids=["gap-before", "gap-inside", "empty"],
 )
 def test_append_frames_rejects_batches_that_do_not_continue_the_session(
-    session_factory: sessionmaker[Session], drive: tuple[int, int], frames: list[NewFrame], error: type, match: str
+    session_factory: sessionmaker[Session],
+    empty_session: tuple[int, int],
+    frames: list[NewFrame],
+    error: type,
+    match: str,
 ) -> None:
-    _, sid = drive
+    _, sid = empty_session
     with session_factory() as db, pytest.raises(error, match=match):
         repo.append_frames(db, session_id=sid, frames=frames, tail_image=None)
 
 
-def test_a_failed_batch_stores_nothing(session_factory: sessionmaker[Session], drive: tuple[int, int]) -> None:
-    map_id, sid = drive
+def test_a_failed_batch_stores_nothing(session_factory: sessionmaker[Session], empty_session: tuple[int, int]) -> None:
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=2, dim=8)
     frames = make_frames(start=2, count=3, dim=8)
     bad = NewKeyframe(embedding=np.zeros(9, dtype=np.float32), image_jpeg=b"j")
@@ -198,9 +194,9 @@ def test_a_failed_batch_stores_nothing(session_factory: sessionmaker[Session], d
 
 
 def test_keyframes_take_the_maps_current_encoder_version(
-    session_factory: sessionmaker[Session], drive: tuple[int, int]
+    session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=2, dim=8)
     with session_factory() as db:
         repo.get_map(db, map_id=map_id).encoder_version = "enc-v2"
@@ -216,9 +212,9 @@ def test_keyframes_take_the_maps_current_encoder_version(
 
 
 def test_keyframes_after_pages_in_id_order_with_exact_embeddings(
-    session_factory: sessionmaker[Session], drive: tuple[int, int]
+    session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     frames_a = make_frames(start=0, count=5, dim=6, seed=1)
     frames_b = make_frames(start=5, count=4, dim=6, seed=2)
     with session_factory() as db:
@@ -254,8 +250,8 @@ def test_keyframes_after_pages_in_id_order_with_exact_embeddings(
             repo.keyframes_after(db, map_id=map_id, after_id=0, limit=0)
 
 
-def test_keyframe_page_and_lookups(session_factory: sessionmaker[Session], drive: tuple[int, int]) -> None:
-    map_id, sid = drive
+def test_keyframe_page_and_lookups(session_factory: sessionmaker[Session], empty_session: tuple[int, int]) -> None:
+    map_id, sid = empty_session
     result = ingest(session_factory, session_id=sid, count=6)
     ids = [kf.id for kf in result.keyframes]
     with session_factory() as db:
@@ -272,8 +268,10 @@ def test_keyframe_page_and_lookups(session_factory: sessionmaker[Session], drive
             repo.get_keyframe(db, keyframe_id=ids[1], map_id=map_id + 1000)
 
 
-def test_keyframe_pages_do_not_load_images(session_factory: sessionmaker[Session], drive: tuple[int, int]) -> None:
-    map_id, sid = drive
+def test_keyframe_pages_do_not_load_images(
+    session_factory: sessionmaker[Session], empty_session: tuple[int, int]
+) -> None:
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=2)
     with session_factory() as db:
         page = repo.keyframe_page(db, map_id=map_id)
@@ -374,10 +372,10 @@ def test_a_stale_in_flight_claim_is_taken_over(session_factory: sessionmaker[Ses
 
 
 def test_concurrent_ingests_never_hide_a_keyframe_below_a_seen_high_water_mark(
-    session_factory: sessionmaker[Session], drive: tuple[int, int]
+    session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
     """A reader that catches up by high-water mark while writers ingest must end up with every row."""
-    map_id, _ = drive
+    map_id, _ = empty_session
     with session_factory() as db:
         sessions = [make_session(db, map_id=map_id).id for _ in range(2)]
         db.commit()

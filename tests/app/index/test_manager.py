@@ -18,7 +18,7 @@ from app.db import repositories as repo
 from app.db.models import Keyframe
 from app.index import IndexManager, IndexParams, MapIndex
 from app.index import manager as manager_module
-from tests.utils.db import ingest, make_map, make_session
+from tests.utils.db import ingest
 
 DIM = 16
 PARAMS = IndexParams(flat_max=25, hnsw_m=16, hnsw_ef_search=64)
@@ -40,15 +40,6 @@ def new_manager(index_dir: Path, session_factory: sessionmaker[Session]) -> NewM
     return make
 
 
-@pytest.fixture
-def drive(session_factory: sessionmaker[Session]) -> tuple[int, int]:
-    with session_factory() as db:
-        m = make_map(db)
-        s = make_session(db, map_id=m.id)
-        db.commit()
-        return m.id, s.id
-
-
 def _db_vectors(factory: sessionmaker[Session], map_id: int) -> tuple[np.ndarray, np.ndarray]:
     with factory() as db:
         page = repo.keyframes_after(db, map_id=map_id, after_id=0, limit=10_000)
@@ -65,9 +56,9 @@ def _assert_index_matches_db(manager: IndexManager, factory: sessionmaker[Sessio
 
 
 def test_a_map_without_keyframes_has_no_index_until_the_first_add(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int], index_dir: Path
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int], index_dir: Path
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     manager = new_manager()
     assert manager.index(map_id) is None
     assert manager.report(map_id).outcome == "created"  # type: ignore[union-attr]
@@ -84,9 +75,9 @@ def test_a_map_without_keyframes_has_no_index_until_the_first_add(
 
 
 def test_add_then_search_returns_the_nearest_keyframes(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     manager = new_manager()
     manager.index(map_id)
     result = ingest(session_factory, session_id=sid, count=12)
@@ -105,9 +96,9 @@ def test_add_then_search_returns_the_nearest_keyframes(
 
 
 def test_save_and_reload(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=10)
     first = new_manager()
     first.sync(map_id)
@@ -119,9 +110,9 @@ def test_save_and_reload(
 
 
 def test_reload_catches_up_on_keyframes_committed_after_the_save(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=6)
     first = new_manager()
     first.index(map_id)
@@ -134,9 +125,9 @@ def test_reload_catches_up_on_keyframes_committed_after_the_save(
 
 
 def test_a_missing_file_is_rebuilt_from_the_database(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=9)
     manager = new_manager()
     _assert_index_matches_db(manager, session_factory, map_id)
@@ -166,10 +157,10 @@ def _saved(new_manager: NewManager, map_id: int) -> Path:
 def test_a_corrupt_file_is_rebuilt(
     new_manager: NewManager,
     session_factory: sessionmaker[Session],
-    drive: tuple[int, int],
+    empty_session: tuple[int, int],
     damage: Callable[[bytes], bytes],
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=8)
     path = _saved(new_manager, map_id)
     path.write_bytes(damage(path.read_bytes()))
@@ -204,11 +195,11 @@ def _kf_ids(factory: sessionmaker[Session], map_id: int) -> list[int]:
 def test_a_file_that_disagrees_with_the_database_is_rebuilt(
     new_manager: NewManager,
     session_factory: sessionmaker[Session],
-    drive: tuple[int, int],
+    empty_session: tuple[int, int],
     forge: Callable[[list[int]], dict[str, Any]],
     reason: str,
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=6)
     manager = new_manager()
     _write_foreign_index(manager, map_id, **forge(_kf_ids(session_factory, map_id)))
@@ -218,9 +209,9 @@ def test_a_file_that_disagrees_with_the_database_is_rebuilt(
 
 
 def test_a_file_of_another_map_is_rebuilt(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=3)
     manager = new_manager()
     other = MapIndex(map_id=map_id + 1, dim=DIM, encoder_version="enc-v1", params=PARAMS)
@@ -231,9 +222,9 @@ def test_a_file_of_another_map_is_rebuilt(
 
 
 def test_a_large_rebuild_goes_straight_to_hnsw_and_stays_exact_on_stored_vectors(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=40)  # > flat_max = 25
     manager = new_manager()
     index = manager.index(map_id)
@@ -242,9 +233,9 @@ def test_a_large_rebuild_goes_straight_to_hnsw_and_stays_exact_on_stored_vectors
 
 
 def test_adds_past_the_threshold_switch_a_loaded_index_to_hnsw(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     manager = new_manager()
     for seed in range(4):
         result = ingest(session_factory, session_id=sid, count=10, seed=seed)
@@ -258,10 +249,10 @@ def test_adds_past_the_threshold_switch_a_loaded_index_to_hnsw(
 
 
 def test_an_out_of_order_add_catches_up_instead_of_skipping(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
     """Two ingest threads: batch A commits first, but batch B reaches ``add`` first."""
-    map_id, sid = drive
+    map_id, sid = empty_session
     manager = new_manager()
     manager.index(map_id)
     a = ingest(session_factory, session_id=sid, count=3, seed=1)
@@ -274,9 +265,9 @@ def test_an_out_of_order_add_catches_up_instead_of_skipping(
 
 
 def test_add_before_commit_adds_nothing_that_the_database_lacks(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, _ = drive
+    map_id, _ = empty_session
     manager = new_manager()
     manager.index(map_id)
     assert manager.add(map_id, [10_000], np.ones((1, DIM))) == 0  # no such committed row
@@ -284,9 +275,9 @@ def test_add_before_commit_adds_nothing_that_the_database_lacks(
 
 
 def test_sync_sees_what_another_replica_committed(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=4)
     replica = new_manager()
     replica.index(map_id)
@@ -297,9 +288,9 @@ def test_sync_sees_what_another_replica_committed(
 
 
 def test_sync_rebuilds_when_the_map_changes_encoder(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=4)
     manager = new_manager()
     assert manager.index(map_id).encoder_version == "enc-v1"  # type: ignore[union-attr]
@@ -318,9 +309,9 @@ def test_sync_rebuilds_when_the_map_changes_encoder(
 
 
 def test_rebuild_on_request(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=4)
     manager = new_manager()
     manager.index(map_id)
@@ -332,10 +323,10 @@ def test_rebuild_on_request(
 def test_save_is_atomic_and_leaves_no_temp_files(
     new_manager: NewManager,
     session_factory: sessionmaker[Session],
-    drive: tuple[int, int],
+    empty_session: tuple[int, int],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=5)
     manager = new_manager()
     manager.index(map_id)
@@ -362,9 +353,9 @@ def test_save_is_atomic_and_leaves_no_temp_files(
 
 
 def test_drop_removes_the_index_and_its_files(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=3)
     manager = new_manager()
     manager.index(map_id)
@@ -379,9 +370,9 @@ def test_drop_removes_the_index_and_its_files(
 
 
 def test_a_deleted_map_is_not_found_and_its_file_goes(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=3)
     manager = new_manager()
     manager.index(map_id)
@@ -397,9 +388,9 @@ def test_a_deleted_map_is_not_found_and_its_file_goes(
 
 
 def test_concurrent_adds_and_searches_from_threads(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     manager = new_manager()
     manager.index(map_id)
     batches = [ingest(session_factory, session_id=sid, count=4, seed=s) for s in range(6)]
@@ -433,10 +424,10 @@ def test_from_settings_puts_indexes_under_the_data_dir(tmp_path: Path, session_f
 
 
 def test_a_save_that_races_a_drop_does_not_bring_the_file_back(
-    new_manager: NewManager, session_factory: sessionmaker[Session], drive: tuple[int, int], monkeypatch
+    new_manager: NewManager, session_factory: sessionmaker[Session], empty_session: tuple[int, int], monkeypatch
 ) -> None:
     """A periodic save that read the entry just before the map was deleted must not rewrite it."""
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=3)
     manager = new_manager()
     manager.index(map_id)

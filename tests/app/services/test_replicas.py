@@ -62,15 +62,6 @@ def new_sync(services: Services) -> Iterator[NewSync]:
         sync.stop()
 
 
-@pytest.fixture
-def drive(session_factory: sessionmaker[Session]) -> tuple[int, int]:
-    with session_factory() as db:
-        m = make_map(db)
-        s = make_session(db, map_id=m.id)
-        db.commit()
-        return m.id, s.id
-
-
 def _until(condition: Callable[[], bool], within_s: float = PROMPTLY_S) -> None:
     """Wait for ``condition()``; fail past ``within_s``."""
     t0 = time.monotonic()
@@ -100,9 +91,9 @@ def _terminate(services: Services, application_name: str) -> list[bool]:
 
 @postgres_only
 def test_a_keyframe_committed_elsewhere_reaches_the_index_through_notify(
-    services: Services, new_sync: NewSync, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    services: Services, new_sync: NewSync, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=4)
     sync = new_sync()
     _until(lambda: sync.connections == 1)
@@ -114,11 +105,11 @@ def test_a_keyframe_committed_elsewhere_reaches_the_index_through_notify(
 
 @postgres_only
 def test_what_this_process_commits_itself_is_passed_over(
-    services: Services, new_sync: NewSync, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    services: Services, new_sync: NewSync, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
     """Its own ingest adds to its index after the commit (app/services/ingest.py): a catch-up
     on hearing of it would only hold that ingest up on the map's lock."""
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=2)
     sync = new_sync()
     _until(lambda: sync.connections == 1)
@@ -131,10 +122,10 @@ def test_what_this_process_commits_itself_is_passed_over(
 
 
 def test_the_poll_alone_catches_up(
-    services: Services, new_sync: NewSync, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    services: Services, new_sync: NewSync, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
     """SQLite (no NOTIFY), and Postgres with the listener off: the poll is what is left."""
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=3)
     sync = new_sync(replica_listen=False, replica_poll_s=0.2)
     assert services.index.index(map_id).ntotal == 3  # type: ignore[union-attr]
@@ -145,9 +136,9 @@ def test_the_poll_alone_catches_up(
 
 @postgres_only
 def test_the_listener_reconnects_and_catches_up_what_it_missed(
-    services: Services, new_sync: NewSync, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    services: Services, new_sync: NewSync, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=3)
     sync = new_sync()  # reconnects 1 s after a loss: the ingest below is never notified to it
     _until(lambda: sync.connections == 1)
@@ -165,13 +156,13 @@ def test_a_map_deleted_elsewhere_is_dropped_here(
     services: Services,
     new_sync: NewSync,
     session_factory: sessionmaker[Session],
-    drive: tuple[int, int],
+    empty_session: tuple[int, int],
     backend: str,
     listen: bool,
 ) -> None:
     if listen and backend != POSTGRES:
         pytest.skip("SQLite has no NOTIFY: the poll alone runs there")
-    map_id, sid = drive
+    map_id, sid = empty_session
     ingest(session_factory, session_id=sid, count=3)
     poses = KeyframePoseCache()
     new_sync(pose_cache=poses, replica_listen=listen, replica_poll_s=60.0 if listen else 0.2)
@@ -189,9 +180,9 @@ def test_a_map_deleted_elsewhere_is_dropped_here(
 
 @postgres_only
 def test_an_optimisation_elsewhere_reloads_the_cached_poses(
-    services: Services, new_sync: NewSync, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    services: Services, new_sync: NewSync, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
-    map_id, sid = drive
+    map_id, sid = empty_session
     ids = [kf.id for kf in ingest(session_factory, session_id=sid, count=4).keyframes]
     poses = KeyframePoseCache()
     sync = new_sync(pose_cache=poses)
@@ -211,10 +202,10 @@ def test_an_optimisation_elsewhere_reloads_the_cached_poses(
 
 @postgres_only
 def test_keyframes_merged_in_below_the_mark_rebuild_the_index(
-    services: Services, new_sync: NewSync, session_factory: sessionmaker[Session], drive: tuple[int, int]
+    services: Services, new_sync: NewSync, session_factory: sessionmaker[Session], empty_session: tuple[int, int]
 ) -> None:
     """A merge keeps the moved keyframes' ids, so they land below this replica's high-water mark."""
-    map_id, sid = drive
+    map_id, sid = empty_session
     with session_factory() as db:
         other = make_map(db)
         other_sid = make_session(db, map_id=other.id).id
