@@ -5,7 +5,6 @@ doubled, and the index holds exactly the database's keyframes."""
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import socket
 import subprocess
@@ -21,7 +20,7 @@ from app.core.config import Settings
 from app.db import repositories as repo
 from app.db.engine import engine_from_settings, session_factory
 from app.index.manager import IndexManager
-from tests.utils.service import Drive, frames_form, weights_dir
+from tests.utils.service import Drive, frames_form, serve_env
 
 BATCH = 8
 RETRY_WITHIN_S = 30.0
@@ -63,15 +62,7 @@ def test_sigkill_mid_upload_then_the_retry_succeeds_within_seconds(  # type: ign
     migrated_url: str, tmp_path: Path, drive: Drive
 ) -> None:
     data_dir = tmp_path / "data"
-    env = {
-        **os.environ,
-        "ATDN_DATA_DIR": str(data_dir),
-        "ATDN_DATABASE_URL": migrated_url,
-        "ATDN_VO_WEIGHTS": str(weights_dir() / "vo.pt"),
-        "ATDN_MAPPER_WEIGHTS": str(weights_dir() / "mapper.pt"),
-        "ATDN_WORKER": "false",
-        "ATDN_AUTH": "off",
-    }
+    env = serve_env(data_dir, migrated_url)
     port = _port()
     url = f"http://127.0.0.1:{port}"
     log = tmp_path / "serve.log"
