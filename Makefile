@@ -41,6 +41,7 @@ bench: $(STAMP)
 	$(PY) -m bench.speed
 	$(PY) -m bench.ingest
 	$(PY) -m bench.reloc_latency
+	$(PY) -m bench.cost_curves
 	$(PY) -m bench.shared_map --shared $(SHARED)
 	$(PY) -m bench.drift_sources --shared $(SHARED)
 	$(PY) -m bench.speed_smoothing

@@ -346,7 +346,9 @@ def main(argv: list[str] | None = None) -> None:
     import httpx
 
     tag = uuid.uuid4().hex[:8]
-    overrides: dict[str, Any] = {}
+    # the map-building worker off: these maps are a grid of repeated keyframes whose "loops"
+    # mean nothing, and its verification would hold the pipeline while the queries are timed
+    overrides: dict[str, Any] = {"worker": False}
     if args.index_flat_max is not None:
         overrides["index_flat_max"] = args.index_flat_max
     results: list[dict[str, Any]] = []

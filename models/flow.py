@@ -88,10 +88,24 @@ class _OpenCVFlow(ABC):
         return self.name
 
     def __call__(self, images1: np.ndarray, images2: np.ndarray) -> np.ndarray:
+        g1, g2 = self._greys(images1, images2)
+        return self._run(g1, g2)
+
+    def forward_backward(self, images1: np.ndarray, images2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The flows 1 -> 2 and 2 -> 1 of each pair, all 2B in one pass over the thread pool
+        (one pair's two directions run at once, which halves a lone pair's wall time)."""
+        g1, g2 = self._greys(images1, images2)
+        both = self._run(np.concatenate([g1, g2]), np.concatenate([g2, g1]))
+        return both[: len(g1)], both[len(g1) :]
+
+    def _greys(self, images1: np.ndarray, images2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         g1 = to_grey(_as_batch(images1, f"{self.name} images1"))
         g2 = to_grey(_as_batch(images2, f"{self.name} images2"))
         if g1.shape != g2.shape:
             raise ShapeError(f"{self.name}: image batches differ in shape, {g1.shape} vs {g2.shape}")
+        return g1, g2
+
+    def _run(self, g1: np.ndarray, g2: np.ndarray) -> np.ndarray:
         if len(g1) == 1 or self.threads == 1:
             flows = [self._one(a, b) for a, b in zip(g1, g2, strict=True)]
         else:
@@ -250,6 +264,16 @@ class RAFTFlow:
         with torch.inference_mode():
             flows = self.model(prep(a), prep(b), num_flow_updates=self.num_updates)
         return flows[-1].float().cpu().numpy()
+
+
+def forward_backward(flow: FlowEstimator, images1: np.ndarray, images2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(flow 1 -> 2, flow 2 -> 1) of each pair: concurrently where the estimator can
+    (:meth:`_OpenCVFlow.forward_backward`), else one direction after the other."""
+    both = getattr(flow, "forward_backward", None)
+    if both is not None:
+        fwd, bwd = both(images1, images2)
+        return fwd, bwd
+    return flow(images1, images2), flow(images2, images1)
 
 
 def make_flow(

@@ -85,7 +85,8 @@ class EmbeddingIndex(Protocol):
 
     def distances_to_all(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(D,) float32 -> (distances (M,) float32, ids (M,) int64) to every keyframe, or to a
-        large uniform sample of them (M <= N) for indexes too big to scan per query."""
+        large uniform sample of them (M <= N) for indexes too big to scan per query (the
+        nearest other place then comes from the search, see :func:`relocalize_loose`)."""
         ...
 
 
@@ -228,6 +229,10 @@ class LooseRelocConfig:
     """Options of :func:`relocalize_loose`; see the module docstring for the tests."""
 
     k: int = 10  # candidates returned (and searched first)
+    # the search asks for at least this many neighbours: where the index answers the
+    # distance distribution from a sample, the nearest "other place" of the ratio test is
+    # the first far one among them (the sample would miss it)
+    search_k: int = 64
     far_m: float = 10.0  # keyframes farther than this from the best match are "other places"
     # provisional, from a mapper trained on a synthetic drive: true matches (non-keyframes,
     # photometrically perturbed) had ratio median 0.54-0.59 (p90 0.7-0.82) and z median 3.3
@@ -284,10 +289,16 @@ def match_statistics(
     distances: np.ndarray,
     positions: np.ndarray,
     conf: LooseRelocConfig,
+    neighbours: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[float, float | None, float | None]:
     """(confidence, ratio, z) of a best match against the distances to the rest of the map.
 
-    Shape: best_position (3,); distances (M,); positions (M, 3) of the same keyframes.
+    ``distances`` may be to a uniform sample of the map: the median and spread of z need no
+    more. The ratio needs the nearest other place itself, which ``neighbours`` (the search's
+    nearest keyframes, as distances and positions) supply where the sample misses it.
+
+    Shape: best_position (3,); distances (M,); positions (M, 3) of the same keyframes;
+    neighbours ((K,), (K, 3)).
     """
     far = np.linalg.norm(positions - best_position[None], axis=1) > conf.far_m
     d_far = np.asarray(distances, dtype=np.float64)[far]
@@ -295,7 +306,13 @@ def match_statistics(
     ratio: float | None = None
     z: float | None = None
     if len(d_far) >= conf.min_far_keyframes:
-        ratio = float(best_distance / max(float(d_far.min()), 1e-12))
+        nearest_far = float(d_far.min())
+        if neighbours is not None:
+            nd, npos = neighbours
+            n_far = np.linalg.norm(np.asarray(npos) - best_position[None], axis=1) > conf.far_m
+            if n_far.any():
+                nearest_far = min(nearest_far, float(np.asarray(nd, dtype=np.float64)[n_far].min()))
+        ratio = float(best_distance / max(nearest_far, 1e-12))
         med = float(np.median(d_far))
         mad = float(np.median(np.abs(d_far - med)))
         # a floor on the spread: a map whose other places are all equidistant is not evidence
@@ -363,15 +380,18 @@ def relocalize_loose(
     if len(index) == 0 or len(keyframes) == 0:
         raise ConfigError("relocalize_loose: the map has no keyframes")
 
-    top_d, top_ids = index.search(q[None], conf.k)
-    keep = top_ids[0] >= 0
-    top_d, top_ids = top_d[0][keep].astype(np.float64), top_ids[0][keep]
-    top_poses = keyframes.poses[keyframes.rows(top_ids)]
+    wide_d, wide_ids = index.search(q[None], max(conf.k, conf.search_k))
+    keep = wide_ids[0] >= 0
+    wide_d, wide_ids = wide_d[0][keep].astype(np.float64), wide_ids[0][keep]
+    wide_poses = keyframes.poses[keyframes.rows(wide_ids)]
+    top_d, top_ids, top_poses = wide_d[: conf.k], wide_ids[: conf.k], wide_poses[: conf.k]
     best_id, best_d, T_world_kf = int(top_ids[0]), float(top_d[0]), top_poses[0]
 
     all_d, all_ids = index.distances_to_all(q)
     all_pos = keyframes.poses[keyframes.rows(all_ids), :3, 3]
-    confidence, ratio, z = match_statistics(best_d, T_world_kf[:3, 3], all_d, all_pos, conf)
+    confidence, ratio, z = match_statistics(
+        best_d, T_world_kf[:3, 3], all_d, all_pos, conf, neighbours=(wide_d, wide_poses[:, :3, 3])
+    )
 
     pose, method = T_world_kf.copy(), "loose"
     kf_image = keyframes.image(best_id) if relative_pose_fn is not None and query_image is not None else None

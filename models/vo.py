@@ -48,7 +48,7 @@ from models.checkpoint import read_checkpoint
 from models.data.kitti import KITTI_FRAME_S, Intrinsics
 from models.epipolar import consistent_points, ground_scale, refine_essential
 from models.errors import ConfigError, ShapeError, WeightsError
-from models.flow import FlowEstimator, downsample_flow, flow_from_key
+from models.flow import FlowEstimator, downsample_flow, flow_from_key, forward_backward
 from models.geometry import make_pose, so3_exp, so3_log, vec_to_pose
 from models.speed import SpeedSmoother, SpeedTrack
 
@@ -453,7 +453,10 @@ class VisualOdometry:
 
     ``estimate`` works on batches of image pairs already at the configured image size. Without
     a ``flow``, ``net`` mode uses the flow the net was trained on (the checkpoint's) and the
-    other modes :data:`GEOMETRIC_FLOW`.
+    other modes :data:`GEOMETRIC_FLOW`. ``mirror_tta`` averages the net with its mirror image,
+    in every mode: ``geometric`` uses the net only to start the fit and where no road is seen,
+    but without the mirror its ATE on the held-out route was 6.2 m against 5.2 m, for about 3 %
+    of a frame's time (BENCHMARKS §11), so it stays.
     """
 
     def __init__(
@@ -572,9 +575,11 @@ class VisualOdometry:
                 f"got {images1.shape[2]}x{images1.shape[1]}"
             )
         t0 = time.perf_counter()
-        flow = self.flow(images1, images2)
         # the backward flow is what tells reliable correspondences from biased ones
-        back = self.flow(images2, images1) if self.mode != "net" else None
+        if self.mode == "net":
+            flow, back = self.flow(images1, images2), None
+        else:
+            flow, back = forward_backward(self.flow, images1, images2)
         t1 = time.perf_counter()
         vecs = self.predict_vec(downsample_flow(flow, self.config.downsample), intrinsics)
         t2 = time.perf_counter()

@@ -36,6 +36,12 @@ class Settings(BaseSettings):
     index_flat_max: int = Field(default=20_000, ge=1, description="Above this many vectors a map uses HNSW.")
     hnsw_m: int = Field(default=32, ge=4, le=64, description="HNSW graph degree M (faiss: 4 to 64).")
     hnsw_ef_search: int = Field(default=128, ge=1, description="HNSW search breadth efSearch.")
+    reloc_distribution_rows: int = Field(
+        default=16_384,
+        ge=256,
+        description="Relocalization's outlier test reads the distances to at most this many keyframes of a map "
+        "(an even stride past it), so a query's cost stays flat as the map grows.",
+    )
 
     max_upload_mb: int = Field(default=64, ge=1, description="Largest request body accepted, in MiB.")
     max_batch_frames: int = Field(default=64, ge=1, description="Most frames in one ingest batch.")

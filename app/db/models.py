@@ -121,6 +121,8 @@ class Keyframe(Base):
     __table_args__ = (
         # Index catch-up reads "keyframes of map m with id > hwm, by id".
         Index("ix_keyframes_map_id_id", "map_id", "id"),
+        # ...and checks it with counts per encoder, read from this index alone (no JPEG rows)
+        Index("ix_keyframes_map_encoder", "map_id", "encoder_version", "embedding_dim", "id"),
         UniqueConstraint("session_id", "frame_index"),
         CheckConstraint("embedding_dim > 0", name="embedding_dim_positive"),
         CheckConstraint("length(embedding) = 4 * embedding_dim", name="embedding_is_f32_of_dim"),

@@ -134,13 +134,14 @@ class IndexManager:
             return empty_search(query, k)
         return index.search(query, k)
 
-    def distances_to_all(self, map_id: int, query: npt.ArrayLike) -> tuple[Distances, Ids]:
-        """``MapIndex.distances_to_all``: exact distances (Q, N) to every keyframe, ids (N,)."""
+    def distances_to_all(self, map_id: int, query: npt.ArrayLike, max_rows: int | None = None) -> tuple[Distances, Ids]:
+        """``MapIndex.distances_to_all``: exact distances (Q, M) to every keyframe, or to an even
+        stride of ``max_rows`` of them, and their ids (M,)."""
         index = self.index(map_id)
         if index is None:
             q = np.asarray(query)
             return np.zeros((1 if q.ndim == 1 else q.shape[0], 0), dtype=np.float32), np.zeros(0, dtype=np.int64)
-        return index.distances_to_all(query)
+        return index.distances_to_all(query, max_rows)
 
     # ------------------------------------------------------------------ keeping up with the database
 

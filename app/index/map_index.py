@@ -194,12 +194,15 @@ class MapIndex:
         distances = np.where(ids < 0, np.float32(np.inf), distances).astype(np.float32)
         return distances, ids.astype(np.int64)
 
-    def distances_to_all(self, query: npt.ArrayLike) -> tuple[Distances, Ids]:
-        """Exact squared L2 distance from each query to every keyframe (the paper's Fig. 6).
+    def distances_to_all(self, query: npt.ArrayLike, max_rows: int | None = None) -> tuple[Distances, Ids]:
+        """Exact squared L2 distance from each query to every keyframe (the paper's Fig. 6),
+        or, past ``max_rows`` keyframes, to an even stride of ``max_rows`` of them.
 
-        Shape: ``query`` (Q, dim) or (dim,) -> distances (Q, N) and ids (N,), in id order.
-        Brute force over the stored vectors for both kinds (HNSWFlat keeps them in a flat
-        storage), so an outlier test on the distribution sees every keyframe.
+        Shape: ``query`` (Q, dim) or (dim,) -> distances (Q, M) and ids (M,), in id order,
+        M = min(N, max_rows). Brute force over the stored vectors for both kinds (HNSWFlat
+        keeps them in a flat storage). The stride keeps a query's cost flat as the map grows:
+        the outlier test reads the distribution's median and spread, which a few thousand
+        keyframes spread over the whole map give as well as all of them.
         """
         q = _as_queries(query, self.dim)
         with self._lock:
@@ -212,8 +215,12 @@ class MapIndex:
             vectors = self._vectors()
             if self._sq_norms.shape[0] != n:
                 self._sq_norms = np.einsum("nd,nd->n", vectors, vectors, dtype=np.float64)
-            cross = vectors @ q.T  # (N, Q) float32
-            out = self._sq_norms[None, :] - 2.0 * cross.T.astype(np.float64)
+            sq_norms = self._sq_norms
+            if max_rows is not None and n > max_rows:
+                rows = np.linspace(0, n - 1, max(1, max_rows)).round().astype(np.int64)
+                vectors, sq_norms, ids = vectors[rows], sq_norms[rows], ids[rows]
+            cross = vectors @ q.T  # (M, Q) float32
+            out = sq_norms[None, :] - 2.0 * cross.T.astype(np.float64)
         out += np.einsum("qd,qd->q", q, q, dtype=np.float64)[:, None]
         return np.maximum(out, 0.0).astype(np.float32), ids
 

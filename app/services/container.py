@@ -53,23 +53,51 @@ class Services:
     # set after an ingest commits keyframes: wakes the in-process map-building worker
     worker_wake: threading.Event = field(default_factory=threading.Event)
     counters: Counters = field(default_factory=Counters)
+    # maps whose index is due a save, for the saver thread (started on the first one)
+    _save_due: set[int] = field(default_factory=set, repr=False)
+    _save_wake: threading.Event = field(default_factory=threading.Event, repr=False)
+    _saver: threading.Thread | None = field(default=None, repr=False)
+    _closing: bool = field(default=False, repr=False)
 
     @property
     def database_kind(self) -> str:
         return "postgresql" if self.engine.dialect.name == "postgresql" else "sqlite"
 
     def note_added(self, map_id: int, count: int) -> None:
-        """Count new keyframes of a map; save its index every ``index_save_every`` of them."""
+        """Count new keyframes of a map; every ``index_save_every`` of them its index is saved,
+        by a background thread: serialising grows with the map (1.4 s at 100k keyframes,
+        bench.cost_curves), and the upload that crossed the line should not wait for it."""
         with self.lock:
             self.unsaved[map_id] = self.unsaved.get(map_id, 0) + count
-            due = self.unsaved[map_id] >= self.settings.index_save_every
-            if due:
-                self.unsaved[map_id] = 0
-        if due:
-            self.index.save(map_id)
+            if self.unsaved[map_id] < self.settings.index_save_every or self._closing:
+                return
+            self.unsaved[map_id] = 0
+            self._save_due.add(map_id)
+            if self._saver is None:
+                self._saver = threading.Thread(target=self._save_loop, name="index-saver", daemon=True)
+                self._saver.start()
+        self._save_wake.set()
+
+    def _save_loop(self) -> None:
+        while True:
+            self._save_wake.wait()
+            with self.lock:
+                self._save_wake.clear()
+                due, self._save_due = self._save_due, set()
+                closing = self._closing
+            for map_id in sorted(due):
+                self.index.save(map_id)
+            if closing:
+                return
 
     def close(self) -> None:
         """Persist every index (the database stays the truth; this only saves catch-up work)."""
+        with self.lock:
+            self._closing = True
+            saver = self._saver
+        if saver is not None:
+            self._save_wake.set()
+            saver.join()
         self.index.save_all()
         self.engine.dispose()
 

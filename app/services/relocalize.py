@@ -16,6 +16,7 @@ the candidates need), caught up from the database by keyframe id like the FAISS 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import threading
 import time
 from collections.abc import Callable
@@ -63,7 +64,12 @@ class _FaissAdapter:
         self.seconds = 0.0  # time spent inside FAISS, for the Server-Timing header
 
     def _is_known(self, ids: np.ndarray) -> np.ndarray:
-        return np.isin(ids, self.known)
+        # ``known`` ascends: a binary search per id, not np.isin's sort of the whole map
+        pos = np.searchsorted(self.known, ids)
+        inside = pos < len(self.known)
+        hit = np.zeros(np.shape(ids), dtype=bool)
+        hit[inside] = self.known[pos[inside]] == ids[inside]
+        return hit
 
     def __len__(self) -> int:
         idx = self.services.index.index(self.map_id)
@@ -85,7 +91,9 @@ class _FaissAdapter:
 
     def distances_to_all(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t0 = time.perf_counter()
-        d2, ids = self.services.index.distances_to_all(self.map_id, np.asarray(query)[None])
+        d2, ids = self.services.index.distances_to_all(
+            self.map_id, np.asarray(query)[None], self.services.settings.reloc_distribution_rows
+        )
         self.seconds += time.perf_counter() - t0
         keep = self._is_known(ids)
         return np.sqrt(np.maximum(d2[0][keep], 0.0)).astype(np.float32), ids[keep]
@@ -98,6 +106,9 @@ class _MapPoses:
     sessions: np.ndarray  # (N,) int64
     revision: int = -1
     aligned: dict[int, bool] = field(default_factory=dict)  # session id -> aligned
+    # the same keyframes as relocalize_loose reads them, built once per refresh: building it
+    # sorts and checks every id, 16 ms a query at a million keyframes (bench.cost_curves)
+    keyframes: KeyframeSet | None = None
 
 
 class KeyframePoseCache:
@@ -111,6 +122,17 @@ class KeyframePoseCache:
     def __init__(self) -> None:
         self._maps: dict[int, _MapPoses] = {}
         self._lock = threading.Lock()
+
+    def keyframes(self, services: Services, map_id: int, revision: int) -> tuple[_MapPoses, KeyframeSet]:
+        """The map's poses (as :meth:`get`) and, once per refresh, their ``KeyframeSet``, whose
+        images are read from the database on demand."""
+        cur = self.get(services, map_id, revision)
+        with self._lock:
+            if cur.keyframes is None:
+                cur.keyframes = KeyframeSet(
+                    poses=cur.poses, ids=cur.ids, images=functools.partial(keyframe_image, services)
+                )
+            return cur, cur.keyframes
 
     def get(self, services: Services, map_id: int, revision: int) -> _MapPoses:
         empty = _MapPoses(np.zeros(0, np.int64), np.zeros((0, 4, 4)), np.zeros(0, np.int64))
@@ -232,6 +254,14 @@ class RelocHeads:
             p.unlink(missing_ok=True)
 
 
+def keyframe_image(services: Services, keyframe_id: int) -> np.ndarray:
+    """A keyframe's stored image, decoded: (H, W, 3) uint8 RGB at the pipeline's size."""
+    width, height = services.pipeline.image_size
+    with services.sessions() as db:
+        jpeg = bytes(repo.get_keyframe(db, keyframe_id=keyframe_id).image_jpeg)
+    return decode_image(jpeg, name=f"keyframe {keyframe_id}", max_pixels=width * height)
+
+
 def relocalize(
     services: Services,
     *,
@@ -261,7 +291,7 @@ def relocalize(
         map_row = repo.get_map(db, map_id=map_id)
         version = map_row.encoder_version
         revision = int(map_row.revision)
-    kf = pose_cache.get(services, map_id, revision)
+    kf, keyframes = pose_cache.keyframes(services, map_id, revision)
     if len(kf.ids) == 0:
         raise NotFound(f"map {map_id} has no keyframes to relocalize against")
     net_size = pipeline.image_size
@@ -271,11 +301,6 @@ def relocalize(
     t_embed = time.perf_counter() - t_embed
     index = _FaissAdapter(services, map_id, kf.ids)
     vo_seconds = [0.0]
-
-    def keyframe_image(keyframe_id: int) -> np.ndarray:
-        with services.sessions() as db:
-            jpeg = bytes(repo.get_keyframe(db, keyframe_id=keyframe_id).image_jpeg)
-        return decode_image(jpeg, name=f"keyframe {keyframe_id}", max_pixels=net_size[0] * net_size[1])
 
     # VO needs the query's intrinsics: as given, else the camera of the nearest keyframe's session
     if camera is None:
@@ -299,7 +324,7 @@ def relocalize(
             vo_seconds[0] += time.perf_counter() - t0
 
     result = relocalize_loose(
-        KeyframeSet(poses=kf.poses, ids=kf.ids, images=keyframe_image),
+        keyframes,
         query_embedding=embedding,
         query_image=query,
         index=index,

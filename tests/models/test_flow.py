@@ -4,7 +4,15 @@ import pytest
 import torch
 
 from models.errors import ConfigError, ShapeError, WeightsError
-from models.flow import FlowCache, FlowCacheKey, RAFTFlow, dataset_key, downsample_flow, make_flow
+from models.flow import (
+    FlowCache,
+    FlowCacheKey,
+    RAFTFlow,
+    dataset_key,
+    downsample_flow,
+    forward_backward,
+    make_flow,
+)
 
 
 def textured_pair(shift_x: int = 3, shift_y: int = 1, size=(96, 32), batch: int = 2):
@@ -42,6 +50,37 @@ def test_threaded_batch_equals_one_by_one():
     f2 = make_flow("dis", preset="medium", threads=2)(a, b)
     f1 = np.concatenate([make_flow("dis", preset="medium", threads=1)(a[i : i + 1], b[i : i + 1]) for i in range(6)])
     np.testing.assert_allclose(f2, f1, atol=1e-6)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_forward_backward_equals_the_two_directions_one_after_the_other(batch):
+    a, b = textured_pair(batch=batch)
+    flow = make_flow("dis", preset="fast")
+    fwd, bwd = forward_backward(flow, a, b)
+    np.testing.assert_array_equal(fwd, flow(a, b))
+    np.testing.assert_array_equal(bwd, flow(b, a))
+    assert np.median(bwd[:, 0, 8:-8, 8:-8]) == pytest.approx(3.0, abs=0.15)  # the shift, reversed
+
+
+class _OneWayFlow:
+    """An estimator without forward_backward (as RAFT): the helper falls back to two calls."""
+
+    name, key = "one-way", "one-way"
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def __call__(self, images1, images2):
+        self.calls += 1
+        return make_flow("dis", preset="fast")(images1, images2)
+
+
+def test_forward_backward_of_an_estimator_without_it_calls_it_twice():
+    a, b = textured_pair()
+    flow = _OneWayFlow()
+    fwd, bwd = forward_backward(flow, a, b)
+    assert flow.calls == 2 and np.median(fwd[:, 0, 8:-8, 8:-8]) == pytest.approx(-3.0, abs=0.15)
+    assert np.median(bwd[:, 0, 8:-8, 8:-8]) == pytest.approx(3.0, abs=0.15)
 
 
 def test_bad_inputs():

@@ -223,6 +223,26 @@ def test_a_plugged_index_with_database_ids(smooth_map):
         relocalize_loose(kfs, query_embedding=smooth_map.embeddings[77])
 
 
+def test_a_sampled_distribution_still_finds_the_nearest_other_place(smooth_map):
+    """The ratio test's nearest far keyframe comes from the search where the distance sample
+    misses it: a look-alike of the query at another place, outside the sample, still flags it."""
+    emb = smooth_map.embeddings.copy()
+    u = np.ones(emb.shape[1], np.float32) / np.sqrt(emb.shape[1])
+    q = emb[40] + 0.05 * u
+    gaps = np.linalg.norm(smooth_map.poses[:, :3, 3] - smooth_map.poses[40, :3, 3], axis=1)
+    odd = np.arange(1, len(emb), 2)  # SampledIndex leaves odd rows out of its sample
+    lookalike = int(odd[np.argmax(gaps[odd])])
+    emb[lookalike] = emb[40] + 0.1025 * u  # 5 % farther from the query than the true place
+    ids = np.arange(len(emb))
+    kfs = KeyframeSet(poses=smooth_map.poses, ids=ids)
+    exact = relocalize_loose(kfs, query_embedding=q, index=BruteForceIndex(emb, ids))
+    sampled = relocalize_loose(kfs, query_embedding=q, index=SampledIndex(emb, ids))
+    assert exact.keyframe_id == sampled.keyframe_id == 40
+    assert exact.ratio == pytest.approx(1 / 1.05, rel=1e-3) and exact.is_outlier
+    assert sampled.ratio == pytest.approx(exact.ratio) and sampled.is_outlier
+    assert len(sampled.candidates) == LooseRelocConfig().k  # the wider search is not returned
+
+
 def test_small_map_cannot_judge_and_says_so():
     poses = SmoothMap.pose(np.arange(3) * 1.5)
     emb = np.eye(3, 8, dtype=np.float32)

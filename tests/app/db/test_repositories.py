@@ -279,6 +279,33 @@ def test_keyframe_pages_do_not_load_images(
         assert page[0].image_jpeg.startswith(b"\xff\xd8")
 
 
+def test_keyframe_stats_read_an_index_not_the_rows(
+    session_factory: sessionmaker[Session], engine: sa.Engine, empty_session: tuple[int, int]
+) -> None:
+    """Every index load checks these counts; read from the rows, a 100k-keyframe map's JPEGs
+    made it 3 s of start-up. The plan must name an index that covers the query (SQLite says
+    so; Postgres plans by its statistics, so only the answer is checked there)."""
+    map_id, sid = empty_session
+    ingest(session_factory, session_id=sid, count=4, keyframe_every=2)
+    statements: list[tuple[str, object]] = []
+
+    def keep(conn: object, cursor: object, statement: str, parameters: object, *args: object) -> None:
+        statements.append((statement, parameters))
+
+    with session_factory() as db:
+        version = repo.get_map(db, map_id=map_id).encoder_version
+        sa.event.listen(engine, "before_cursor_execute", keep)
+        try:
+            stats = repo.keyframe_stats(db, map_id=map_id, encoder_version=version, up_to_id=10**9)
+        finally:
+            sa.event.remove(engine, "before_cursor_execute", keep)
+        assert (stats.count, stats.count_up_to) == (2, 2)
+        if engine.dialect.name == "sqlite":
+            ((statement, parameters),) = statements
+            plan = db.connection().exec_driver_sql("EXPLAIN QUERY PLAN " + statement, parameters).fetchall()
+            assert any("COVERING INDEX ix_keyframes_map_encoder" in str(row) for row in plan), plan
+
+
 def test_trajectory_of_an_unknown_session_is_not_found(db: Session) -> None:
     with pytest.raises(NotFound):
         repo.session_trajectory(db, session_id=424242)

@@ -85,6 +85,19 @@ def test_distances_to_all_are_exact_and_in_id_order(n: int) -> None:
     np.testing.assert_allclose(distances, _brute_force(queries, vectors), rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("n", [30, 100], ids=["flat", "hnsw"])
+def test_distances_past_max_rows_are_an_even_exact_stride(n: int) -> None:
+    index, vectors = _index(n)
+    queries = _vectors(2, seed=4)
+    distances, ids = index.distances_to_all(queries, max_rows=10)
+    rows = (ids - 1) // 3
+    assert distances.shape == (2, 10) and rows[0] == 0 and rows[-1] == n - 1  # first to last
+    assert np.ptp(np.diff(rows)) <= 1  # evenly spaced over the map
+    np.testing.assert_allclose(distances, _brute_force(queries, vectors[rows]), rtol=1e-4, atol=1e-5)
+    everything, all_ids = index.distances_to_all(queries, max_rows=n)  # at the limit: every keyframe
+    assert everything.shape == (2, n) and len(all_ids) == n
+
+
 def test_the_index_switches_to_hnsw_past_flat_max_and_still_finds_exact_matches() -> None:
     index = MapIndex(map_id=1, dim=DIM, encoder_version="v", params=PARAMS)
     vectors = _vectors(120, seed=3)
