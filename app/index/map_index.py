@@ -108,6 +108,9 @@ class MapIndex:
         self._index = self._new_index(kind)
         self._ids: Ids = np.zeros(0, dtype=np.int64)  # in insertion order, which is id order
         self._sq_norms: npt.NDArray[np.float64] = np.zeros(0)  # |x|^2 of the stored vectors, lazily
+        # the stride of distances_to_all past max_rows, kept until the index grows:
+        # (ntotal, max_rows) -> (vectors, |x|^2, ids) of the sampled rows
+        self._stride: tuple[tuple[int, int], npt.NDArray[np.float32], npt.NDArray[np.float64], Ids] | None = None
 
     # ------------------------------------------------------------------ state
 
@@ -207,9 +210,8 @@ class MapIndex:
         q = _as_queries(query, self.dim)
         with self._lock:
             n = self.ntotal
-            ids = self._ids.copy()
             if n == 0:
-                return np.zeros((q.shape[0], 0), dtype=np.float32), ids
+                return np.zeros((q.shape[0], 0), dtype=np.float32), self._ids.copy()
             # one matrix product over FAISS's own vector storage (a view, no copy): |x|^2 - 2 x.q + |q|^2.
             # A search with k = N would sort every distance: measured 10x slower at 100k keyframes.
             vectors = self._vectors()
@@ -217,8 +219,14 @@ class MapIndex:
                 self._sq_norms = np.einsum("nd,nd->n", vectors, vectors, dtype=np.float64)
             sq_norms = self._sq_norms
             if max_rows is not None and n > max_rows:
-                rows = np.linspace(0, n - 1, max(1, max_rows)).round().astype(np.int64)
-                vectors, sq_norms, ids = vectors[rows], sq_norms[rows], ids[rows]
+                if self._stride is None or self._stride[0] != (n, max_rows):
+                    # gathered once per size of the index: 16 ms at a million vectors
+                    rows = np.linspace(0, n - 1, max(1, max_rows)).round().astype(np.int64)
+                    self._stride = ((n, max_rows), vectors[rows], sq_norms[rows], self._ids[rows])
+                _, vectors, sq_norms, ids = self._stride
+                ids = ids.copy()
+            else:
+                ids = self._ids.copy()
             cross = vectors @ q.T  # (M, Q) float32
             out = sq_norms[None, :] - 2.0 * cross.T.astype(np.float64)
         out += np.einsum("qd,qd->q", q, q, dtype=np.float64)[:, None]

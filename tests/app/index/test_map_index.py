@@ -96,6 +96,11 @@ def test_distances_past_max_rows_are_an_even_exact_stride(n: int) -> None:
     np.testing.assert_allclose(distances, _brute_force(queries, vectors[rows]), rtol=1e-4, atol=1e-5)
     everything, all_ids = index.distances_to_all(queries, max_rows=n)  # at the limit: every keyframe
     assert everything.shape == (2, n) and len(all_ids) == n
+    more = _vectors(5, seed=9)
+    index.add(np.arange(5) * 3 + all_ids[-1] + 3, more)  # the kept stride follows the index as it grows
+    grown, grown_ids = index.distances_to_all(queries, max_rows=10)
+    assert grown_ids[-1] == all_ids[-1] + 15
+    np.testing.assert_allclose(grown[:, -1], _brute_force(queries, more[-1:])[:, 0], rtol=1e-4, atol=1e-5)
 
 
 def test_the_index_switches_to_hnsw_past_flat_max_and_still_finds_exact_matches() -> None:
