@@ -22,8 +22,8 @@ recognition over their keyframes while they are timed.
    ``distances_to_all`` over all N (the Fig. 6 distribution the outlier test reads); of that
    distribution as the service reads it (``relocalize``'s ``_FaissAdapter`` with the service's
    settings, filtered by the pose snapshot: all N, or a sample where the settings ask for one);
-   and of the service's whole index step of a loose query: ``relocalize`` builds a
-   ``KeyframeSet`` of the map's poses, asks its adapter for the 8 nearest (the nearest
+   and of the service's whole index step of a loose query: with the map's ``KeyframeSet``
+   (which the service's pose cache builds once), ``relocalize`` asks its adapter for the 8 nearest (the nearest
    keyframe's camera), and ``relocalize_loose`` asks it for its nearest and the distribution
    and runs ``match_statistics`` (everything but decode, embed, the database reads and VO;
    whatever the service's code does when the benchmark runs). Timed queries stop after
@@ -224,16 +224,15 @@ def build_index(kind: str, ids: np.ndarray, vectors: np.ndarray, params: Any, *,
     return index, seconds, settled_rss() - rss0
 
 
-def service_index_step(services: Any, poses: np.ndarray, ids: np.ndarray, query: np.ndarray) -> Any:
-    """What ``relocalize`` does with the index for one loose query, without decode, embed, database or VO."""
+def service_index_step(services: Any, keyframes: Any, query: np.ndarray) -> Any:
+    """What ``relocalize`` does with the index for one loose query, without decode, embed, database
+    or VO; ``keyframes`` is the map's ``KeyframeSet``, which the service's pose cache keeps."""
     from app.services.relocalize import _FaissAdapter
-    from models.reloc import KeyframeSet, LooseRelocConfig, relocalize_loose
+    from models.reloc import LooseRelocConfig, relocalize_loose
 
-    adapter = _FaissAdapter(services, 0, ids)
+    adapter = _FaissAdapter(services, 0, keyframes)
     adapter.search(query[None], CAMERA_K)  # the nearest keyframe's session camera (the query gave none)
-    return relocalize_loose(
-        KeyframeSet(poses=poses, ids=ids), query_embedding=query, index=adapter, conf=LooseRelocConfig(k=5)
-    )
+    return relocalize_loose(keyframes, query_embedding=query, index=adapter, conf=LooseRelocConfig(k=5))
 
 
 def time_queries(
@@ -251,14 +250,16 @@ def time_queries(
     from types import SimpleNamespace
 
     from app.services.relocalize import _FaissAdapter
+    from models.reloc import KeyframeSet
 
     services = SimpleNamespace(index=_HeldIndex(index), settings=settings)
-    adapter = _FaissAdapter(cast(Any, services), 0, ids)
+    keyframes = KeyframeSet(poses=poses, ids=ids)
+    adapter = _FaissAdapter(cast(Any, services), 0, keyframes)
     steps: dict[str, Any] = {
         "search_k5": lambda q: index.search(q, 5),
         "distances_to_all": lambda q: index.distances_to_all(q),
         "service_distribution": lambda q: adapter.distances_to_all(q),
-        "service_index_step": lambda q: service_index_step(services, poses, ids, q),
+        "service_index_step": lambda q: service_index_step(services, keyframes, q),
     }
     for q in queries[:WARMUP]:
         for fn in steps.values():

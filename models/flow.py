@@ -92,8 +92,9 @@ class _OpenCVFlow(ABC):
         return self._run(g1, g2)
 
     def forward_backward(self, images1: np.ndarray, images2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The flows 1 -> 2 and 2 -> 1 of each pair, all 2B in one pass over the thread pool
-        (one pair's two directions run at once, which halves a lone pair's wall time)."""
+        """The flows 1 -> 2 and 2 -> 1 of each pair, all 2B in one pass over the thread pool, so
+        that a lone pair's two directions run at once (DIS already spreads one call over the
+        cores, so that saves less than half: 54 -> 50 ms a pair here, BENCHMARKS §11a)."""
         g1, g2 = self._greys(images1, images2)
         both = self._run(np.concatenate([g1, g2]), np.concatenate([g2, g1]))
         return both[: len(g1)], both[len(g1) :]

@@ -195,15 +195,25 @@ class KeyframeSet:
     def __len__(self) -> int:
         return len(self.poses)
 
+    def _find(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(positions in the sorted ids, whether each id is there), by binary search."""
+        ids = np.asarray(ids, dtype=np.int64)
+        pos = np.minimum(np.searchsorted(self._sorted_ids, ids), max(len(self._sorted_ids) - 1, 0))
+        if len(self._sorted_ids) == 0:
+            return pos, np.zeros(ids.shape, dtype=bool)
+        return pos, self._sorted_ids[pos] == ids
+
+    def has(self, ids: np.ndarray) -> np.ndarray:
+        """Whether each keyframe id is in the set: a boolean array of the shape of ``ids``."""
+        return self._find(ids)[1]
+
     def rows(self, ids: np.ndarray) -> np.ndarray:
         """Row numbers of keyframe ids; raises ConfigError for an id that is not in the set."""
-        ids = np.asarray(ids, dtype=np.int64)
-        pos = np.searchsorted(self._sorted_ids, ids)
-        pos_c = np.minimum(pos, max(len(self._sorted_ids) - 1, 0))
-        if len(self._sorted_ids) == 0 or np.any(self._sorted_ids[pos_c] != ids):
-            missing = ids[(len(self._sorted_ids) == 0) | (self._sorted_ids[pos_c] != ids)]
+        pos, found = self._find(ids)
+        if not found.all():
+            missing = np.asarray(ids, dtype=np.int64)[~found]
             raise ConfigError(f"keyframe ids {missing[:5].tolist()} are not in the keyframe set")
-        return self._order[pos_c]
+        return self._order[pos]
 
     def pose(self, keyframe_id: int) -> np.ndarray:
         return self.poses[int(self.rows(np.array([keyframe_id]))[0])].copy()

@@ -48,7 +48,7 @@ from app.db.models import (
     EDGE_PENDING,
 )
 from app.services.container import Services
-from app.services.images import decode_image
+from app.services.maps import decoded_keyframe_image
 from models.data.kitti import Intrinsics
 from models.geometry import rotation_angle, se3_inverse, to_homogeneous
 from models.loops import (
@@ -452,13 +452,6 @@ class MapBuilder:
         height = session.mount_height_m or self.services.settings.camera_height_m
         return camera, float(height)
 
-    def keyframe_image(self, keyframe_id: int) -> np.ndarray:
-        """A keyframe's stored image, decoded, at the network resolution."""
-        net = self.services.pipeline.image_size
-        with self.services.sessions() as db:
-            jpeg = bytes(repo.get_keyframe(db, keyframe_id=keyframe_id).image_jpeg)
-        return decode_image(jpeg, name=f"keyframe {keyframe_id}", max_pixels=net[0] * net[1])
-
     def hypotheses(
         self,
         *,
@@ -492,14 +485,14 @@ class MapBuilder:
         if not cands:
             return [], 0
         query_camera, _ = self._camera(query.camera)
-        query_image = self.keyframe_image(query.keyframe_id)
+        query_image = decoded_keyframe_image(self.services, query.keyframe_id)
         pipeline = self.services.pipeline
         out = []
         for c in cands:
             m = int(np.searchsorted(table.ids, c.keyframe_id))
             # the road plane is fitted in the matched camera's frame: its intrinsics and height
             camera, height = self._camera(cameras[int(table.sessions[m])])
-            match_image = self.keyframe_image(c.keyframe_id)
+            match_image = decoded_keyframe_image(self.services, c.keyframe_id)
             with pipeline.inference():
                 v = verify_relative_pose(
                     pipeline.vo.flow, match_image, query_image, camera, height, self.loops, intrinsics_b=query_camera

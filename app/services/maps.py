@@ -16,6 +16,7 @@ from app.db import repositories as repo
 from app.db.engine import begin_write
 from app.db.models import DriveSession, Keyframe
 from app.services.container import Services
+from app.services.images import decode_image
 from models.data.kitti import format_kitti_poses, format_tum_trajectory
 from models.geometry import interpolate_corrections, se3_inverse, to_homogeneous
 from models.unionfind import UnionFind
@@ -258,3 +259,11 @@ def keyframe_page(services: Services, *, map_id: int, offset: int, limit: int) -
 def keyframe_image(services: Services, *, keyframe_id: int) -> bytes:
     with services.sessions() as db:
         return bytes(repo.get_keyframe(db, keyframe_id=keyframe_id).image_jpeg)
+
+
+def decoded_keyframe_image(services: Services, keyframe_id: int) -> np.ndarray:
+    """A keyframe's stored image, decoded: (H, W, 3) uint8 RGB at the pipeline's size (what
+    relocalization's refinement and loop verification compare a query with)."""
+    width, height = services.pipeline.image_size
+    jpeg = keyframe_image(services, keyframe_id=keyframe_id)
+    return decode_image(jpeg, name=f"keyframe {keyframe_id}", max_pixels=width * height)

@@ -30,7 +30,7 @@ from app.core.errors import HeadNotReady, InvalidInput, NotFound
 from app.db import repositories as repo
 from app.services.container import Services
 from app.services.images import decode_image
-from app.services.maps import pose12
+from app.services.maps import decoded_keyframe_image, pose12
 from app.services.pipeline import resize_for_network
 from models.data.kitti import Intrinsics
 from models.errors import StoppedError
@@ -52,24 +52,19 @@ MAX_K = 100
 class _FaissAdapter:
     """The map's FAISS index as ``models.reloc.EmbeddingIndex`` (which wants plain L2 distances).
 
-    Only keyframes of the query's pose snapshot (``known``, ascending) are answered: an ingest
-    that commits between the snapshot and the search adds ids the snapshot has no pose for,
-    and they are left out (padded with -1, as FAISS pads missing neighbours) rather than failing.
+    Only keyframes of the query's pose snapshot (``known``) are answered: an ingest that
+    commits between the snapshot and the search adds ids the snapshot has no pose for, and
+    they are left out (padded with -1, as FAISS pads missing neighbours) rather than failing.
     """
 
-    def __init__(self, services: Services, map_id: int, known: np.ndarray) -> None:
+    def __init__(self, services: Services, map_id: int, known: KeyframeSet) -> None:
         self.services = services
         self.map_id = map_id
         self.known = known
         self.seconds = 0.0  # time spent inside FAISS, for the Server-Timing header
 
     def _is_known(self, ids: np.ndarray) -> np.ndarray:
-        # ``known`` ascends: a binary search per id, not np.isin's sort of the whole map
-        pos = np.searchsorted(self.known, ids)
-        inside = pos < len(self.known)
-        hit = np.zeros(np.shape(ids), dtype=bool)
-        hit[inside] = self.known[pos[inside]] == ids[inside]
-        return hit
+        return self.known.has(ids)
 
     def __len__(self) -> int:
         idx = self.services.index.index(self.map_id)
@@ -130,7 +125,7 @@ class KeyframePoseCache:
         with self._lock:
             if cur.keyframes is None:
                 cur.keyframes = KeyframeSet(
-                    poses=cur.poses, ids=cur.ids, images=functools.partial(keyframe_image, services)
+                    poses=cur.poses, ids=cur.ids, images=functools.partial(decoded_keyframe_image, services)
                 )
             return cur, cur.keyframes
 
@@ -254,14 +249,6 @@ class RelocHeads:
             p.unlink(missing_ok=True)
 
 
-def keyframe_image(services: Services, keyframe_id: int) -> np.ndarray:
-    """A keyframe's stored image, decoded: (H, W, 3) uint8 RGB at the pipeline's size."""
-    width, height = services.pipeline.image_size
-    with services.sessions() as db:
-        jpeg = bytes(repo.get_keyframe(db, keyframe_id=keyframe_id).image_jpeg)
-    return decode_image(jpeg, name=f"keyframe {keyframe_id}", max_pixels=width * height)
-
-
 def relocalize(
     services: Services,
     *,
@@ -299,7 +286,7 @@ def relocalize(
     t_embed = time.perf_counter()
     embedding = pipeline.embed(query[None], version)[0]
     t_embed = time.perf_counter() - t_embed
-    index = _FaissAdapter(services, map_id, kf.ids)
+    index = _FaissAdapter(services, map_id, keyframes)
     vo_seconds = [0.0]
 
     # VO needs the query's intrinsics: as given, else the camera of the nearest keyframe's session

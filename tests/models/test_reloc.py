@@ -243,6 +243,16 @@ def test_a_sampled_distribution_still_finds_the_nearest_other_place(smooth_map):
     assert len(sampled.candidates) == LooseRelocConfig().k  # the wider search is not returned
 
 
+def test_keyframe_set_says_which_ids_it_holds():
+    kfs = KeyframeSet(poses=SmoothMap.pose(np.arange(4) * 1.5), ids=np.array([40, 10, 30, 20]))
+    np.testing.assert_array_equal(kfs.has(np.array([[10, 11], [40, 50]])), [[True, False], [True, False]])
+    np.testing.assert_array_equal(kfs.rows(np.array([20, 40])), [3, 0])
+    with pytest.raises(ConfigError, match=r"\[11\]"):
+        kfs.rows(np.array([10, 11]))
+    empty = KeyframeSet(poses=np.zeros((0, 4, 4)), ids=np.zeros(0, np.int64))
+    assert not empty.has(np.array([1])).any()
+
+
 def test_small_map_cannot_judge_and_says_so():
     poses = SmoothMap.pose(np.arange(3) * 1.5)
     emb = np.eye(3, 8, dtype=np.float32)
