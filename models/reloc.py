@@ -428,18 +428,20 @@ def relocalize_loose(
 # --------------------------------------------------------------------------- tight coupling
 
 RELOC_HEAD_KIND = "atdn.reloc_head"
-RELOC_HEAD_FORMAT = 1
+RELOC_HEAD_FORMAT = 2  # 1 was a plain pose regressor (27.6 m median on the held-out route)
 
 
 @dataclass(frozen=True)
 class RelocHeadConfig:
-    """Build arguments of :class:`RelocHead`; stored in its checkpoint."""
+    """Build arguments of :class:`RelocHead`; stored in its checkpoint. ``anchors`` is how
+    many anchor poses the head classifies among (chosen by :func:`select_anchors` at training)."""
 
     embedding_dim: int = 128
     hidden: tuple[int, ...] = (256, 256)
+    anchors: int = 1
 
     def __post_init__(self) -> None:
-        if self.embedding_dim < 1 or any(h < 1 for h in self.hidden):
+        if self.embedding_dim < 1 or any(h < 1 for h in self.hidden) or self.anchors < 1:
             raise ConfigError(f"invalid RelocHeadConfig {self}")
 
     def to_dict(self) -> dict[str, Any]:
@@ -452,6 +454,45 @@ class RelocHeadConfig:
             raise ConfigError(f"unknown RelocHeadConfig fields {sorted(unknown)}")
         kw: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         return cls(**kw)
+
+
+# two poses at one place whose viewing directions differ by 45 degrees are one anchor spacing
+# apart: |f1 - f2| = 2 sin(22.5 deg) for unit forward axes f
+_HEADING_CHORD_45 = 2.0 * math.sin(math.radians(22.5))
+
+
+def pose_features(poses: np.ndarray, spacing_m: float) -> np.ndarray:
+    """(N, 6) points whose Euclidean distance is the anchors' pose distance: the camera position
+    and its forward axis scaled so that 45 degrees of heading weigh ``spacing_m`` metres.
+
+    Shape: poses (N, 4, 4) T_world_camera.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ShapeError(f"pose_features: expected (N, 4, 4) poses, got {poses.shape}")
+    return np.concatenate([poses[:, :3, 3], poses[:, :3, 2] * (spacing_m / _HEADING_CHORD_45)], axis=1)
+
+
+def select_anchors(poses: np.ndarray, spacing_m: float, max_anchors: int) -> tuple[np.ndarray, float]:
+    """Anchor keyframes for the tight head: (indices (K,), covering distance in metres).
+
+    Farthest-point sampling in :func:`pose_features` space, from the first keyframe, until every
+    keyframe is within ``spacing_m`` of an anchor or ``max_anchors`` are chosen; on a map too
+    large for that many, the covering distance is what the cap allows (larger than asked).
+    Deterministic, and O(N K) in time.
+    """
+    if spacing_m <= 0 or max_anchors < 1:
+        raise ConfigError(f"anchor spacing must be positive and max_anchors >= 1, got {spacing_m}, {max_anchors}")
+    X = pose_features(poses, spacing_m)
+    if not len(X):
+        raise ConfigError("select_anchors: no keyframes")
+    chosen = [0]
+    d = np.linalg.norm(X - X[0], axis=1)
+    while len(chosen) < max_anchors and float(d.max()) > spacing_m:
+        i = int(np.argmax(d))
+        chosen.append(i)
+        d = np.minimum(d, np.linalg.norm(X - X[i], axis=1))
+    return np.asarray(chosen, dtype=np.int64), max(float(d.max()), spacing_m)
 
 
 def rotation_6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
@@ -479,16 +520,22 @@ def matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
 
 
 class RelocHead(nn.Module):
-    """MLP from a mapping embedding to the global pose (the paper's tightly coupled option).
+    """The tightly coupled head: a dense network from a mapping embedding to the global pose.
 
-    Inputs are standardised and positions normalised with statistics of the map it is
-    trained on; they are buffers, so they travel in the state dict and the checkpoint.
+    A plain regressor from embedding to pose fits a 3.7 km map to only about 26 m (BENCHMARKS
+    §4): the pose is far from a smooth function of the embedding over a whole map. So the head
+    regresses the way anchor-point PoseNets do (Saha et al., BMVC 2018): it classifies which of
+    the map's anchor poses (:func:`select_anchors`, about every 10 m and 45 degrees of heading)
+    the query is at, and regresses, per anchor, the offset from it (in units of the anchor
+    spacing) and the rotation (6D, :func:`rotation_6d_to_matrix`). The answer is the most
+    probable anchor's. Embeddings are standardised with the map's statistics; the anchors and
+    statistics are buffers, so they travel in the state dict and the checkpoint.
     """
 
     embedding_mean: torch.Tensor
     embedding_std: torch.Tensor
-    position_center: torch.Tensor
-    position_scale: torch.Tensor
+    anchor_positions: torch.Tensor
+    anchor_scale: torch.Tensor
 
     def __init__(self, config: RelocHeadConfig | None = None) -> None:
         super().__init__()
@@ -499,22 +546,28 @@ class RelocHead(nn.Module):
         for h in config.hidden:
             layers += [nn.Linear(width, h), nn.SiLU()]
             width = h
-        layers.append(nn.Linear(width, 9))
-        self.mlp = nn.Sequential(*layers)
+        self.trunk = nn.Sequential(*layers)
+        # per anchor: a logit, a 3-vector offset and a 6D rotation
+        self.out = nn.Linear(width, config.anchors * 10)
         self.register_buffer("embedding_mean", torch.zeros(config.embedding_dim))
         self.register_buffer("embedding_std", torch.ones(config.embedding_dim))
-        self.register_buffer("position_center", torch.zeros(3))
-        self.register_buffer("position_scale", torch.ones(()))
+        self.register_buffer("anchor_positions", torch.zeros(config.anchors, 3))
+        self.register_buffer("anchor_scale", torch.ones(()))
 
-    def set_normalisation(self, embeddings: torch.Tensor, positions: torch.Tensor) -> None:
-        """Standardise inputs and centre/scale positions with the map's own statistics."""
+    def set_map(self, embeddings: torch.Tensor, anchor_positions: torch.Tensor, anchor_scale: float) -> None:
+        """Standardise inputs with the map's statistics; set the anchors (K, 3) and their spacing."""
+        if tuple(anchor_positions.shape) != (self.config.anchors, 3):
+            raise ShapeError(
+                f"RelocHead: expected ({self.config.anchors}, 3) anchors, got {tuple(anchor_positions.shape)}"
+            )
         self.embedding_mean.copy_(embeddings.mean(0))
         self.embedding_std.copy_(embeddings.std(0, unbiased=False).clamp_min(1e-6))
-        self.position_center.copy_(positions.mean(0))
-        self.position_scale.copy_((positions - positions.mean(0)).norm(dim=1).max().clamp_min(1.0))
+        self.anchor_positions.copy_(anchor_positions)
+        self.anchor_scale.fill_(float(anchor_scale))
 
-    def forward(self, embeddings: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Embeddings -> (normalised positions (B, 3), rotation matrices (B, 3, 3)).
+    def forward(self, embeddings: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Embeddings -> (anchor logits (B, K), offsets (B, K, 3) in anchor spacings,
+        rotation matrices (B, K, 3, 3)).
 
         Shape: embeddings (B, embedding_dim).
         """
@@ -522,23 +575,23 @@ class RelocHead(nn.Module):
             raise ShapeError(
                 f"RelocHead: expected (B, {self.config.embedding_dim}) embeddings, got {tuple(embeddings.shape)}"
             )
-        out = self.mlp((embeddings - self.embedding_mean) / self.embedding_std)
+        B, K = len(embeddings), self.config.anchors
+        out = self.out(self.trunk((embeddings - self.embedding_mean) / self.embedding_std))
+        logits, offsets, r6 = out[:, :K], out[:, K : 4 * K].view(B, K, 3), out[:, 4 * K :].view(B, K, 6)
         # start the 6D part near the identity, so early rotations are sane
-        r6 = out[:, 3:] + torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], dtype=out.dtype, device=out.device)
-        return out[:, :3], rotation_6d_to_matrix(r6)
+        r6 = r6 + torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], dtype=out.dtype, device=out.device)
+        return logits, offsets, rotation_6d_to_matrix(r6)
 
-    def normalise_positions(self, positions: torch.Tensor) -> torch.Tensor:
-        return (positions - self.position_center) / self.position_scale
-
-    def predict_poses(self, embeddings: torch.Tensor) -> torch.Tensor:
-        """Embeddings (B, D) -> T_world_camera (B, 4, 4) in metres."""
-        pos_n, R = self(embeddings)
-        t = pos_n * self.position_scale + self.position_center
-        T = torch.zeros((len(R), 4, 4), dtype=R.dtype, device=R.device)
-        T[:, :3, :3] = R
-        T[:, :3, 3] = t
+    def predict_poses(self, embeddings: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Embeddings (B, D) -> (T_world_camera (B, 4, 4) in metres, the chosen anchor's probability (B,))."""
+        logits, offsets, R = self(embeddings)
+        prob, a = F.softmax(logits, dim=1).max(dim=1)
+        rows = torch.arange(len(a), device=a.device)
+        T = torch.zeros((len(a), 4, 4), dtype=R.dtype, device=R.device)
+        T[:, :3, :3] = R[rows, a]
+        T[:, :3, 3] = self.anchor_positions[a] + offsets[rows, a] * self.anchor_scale
         T[:, 3, 3] = 1.0
-        return T
+        return T, prob
 
 
 @torch.inference_mode()
@@ -557,11 +610,11 @@ def relocalize_tight(head: RelocHead, embedding: np.ndarray, encoder_version: st
     single = e.ndim == 1
     if single:
         e = e[None]
-    device = head.position_center.device
+    device = head.anchor_positions.device
     was_training = head.training
     head.eval()
     try:
-        T = head.predict_poses(torch.from_numpy(np.ascontiguousarray(e)).to(device)).double().cpu().numpy()
+        T = head.predict_poses(torch.from_numpy(np.ascontiguousarray(e)).to(device))[0].double().cpu().numpy()
     finally:
         head.train(was_training)
     return T[0] if single else T
@@ -587,6 +640,11 @@ def save_reloc_head(head: RelocHead, path: str | Path, metadata: Mapping[str, An
 def load_reloc_head(path: str | Path, device: str | torch.device = "cpu") -> RelocHead:
     """Rebuild a :class:`RelocHead` from its checkpoint alone, in eval mode."""
     payload = read_checkpoint(path, RELOC_HEAD_KIND, "reloc head")
+    if payload.get("format") != RELOC_HEAD_FORMAT:
+        raise WeightsError(
+            f"{path}: reloc head format {payload.get('format')!r}, this version reads {RELOC_HEAD_FORMAT}; retrain it "
+            "(the map-building worker does so for the service's maps)"
+        )
     try:
         head = RelocHead(RelocHeadConfig.from_dict(payload["config"]))
         head.load_state_dict(payload["state_dict"])

@@ -46,12 +46,15 @@ from app.services.images import image_format, image_size
 from app.services.mapbuilder import MapBuilder
 from app.services.maps import camera_out, delete_map, get_map, graph_fields, map_out, pose12
 from app.services.merge import merge_maps
+from app.services.relocalize import heads_of
 from models.bundle import BUNDLE_FORMAT, BUNDLE_VERSION
 from models.data.kitti import Intrinsics, format_kitti_poses, format_tum_trajectory
 from models.errors import WeightsError
 from models.geometry import matrix_to_quaternion, se3_inverse, to_homogeneous
+from models.reloc import RELOC_HEAD_FORMAT
 
 _IMAGE_NAME = re.compile(r"^images/(\d{1,19})\.jpg$")
+HEAD_MEMBER = "reloc_head.pt"  # optional: the map's tight-coupling head, when one is trained
 _FIXED = ("manifest.json", "sessions.json", "keyframes.json", "embeddings.npy", "index.faiss", "mapper.pt")
 
 
@@ -157,6 +160,10 @@ def _export_bundle(services: Services, db: Session, map_id: int) -> tuple[IO[byt
         "index.faiss": index.to_bytes() if index is not None else b"",
         "mapper.pt": services.pipeline.encoders.path(version).read_bytes(),
     }
+    # the map's tight-coupling head travels with it, if the worker trained one on these poses
+    head = heads_of(services).current(map_id, version, int(summary.map.revision))
+    if head is not None:
+        members[HEAD_MEMBER] = head.path.read_bytes()
     # handed to the response, which closes it when the download is done
     out = tempfile.TemporaryFile()  # noqa: SIM115
     with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as z:
@@ -180,6 +187,8 @@ def _export_bundle(services: Services, db: Session, map_id: int) -> tuple[IO[byt
             "image_size": list(services.pipeline.image_size),
             "checksums": checksums,
         }
+        if head is not None:
+            manifest["reloc_head"] = {"file": HEAD_MEMBER, "keyframes": head.keyframes, "format": RELOC_HEAD_FORMAT}
         z.writestr("manifest.json", json.dumps(manifest, indent=1))
     out.seek(0)
     return out, f"map_{map_id}.atdn.zip"
@@ -312,7 +321,7 @@ def _import_bundle(services: Services, *, bundle: IO[bytes], name: str | None, m
     with z:
         infos = {i.filename: i for i in z.infolist()}
         for fname in infos:
-            if fname not in _FIXED and not _IMAGE_NAME.match(fname):
+            if fname not in _FIXED and fname != HEAD_MEMBER and not _IMAGE_NAME.match(fname):
                 raise InvalidInput(f"bundle member {fname!r} is not part of the bundle format")
         missing = [f for f in _FIXED if f not in infos]
         if missing:
@@ -340,6 +349,7 @@ def _import_bundle(services: Services, *, bundle: IO[bytes], name: str | None, m
             keyframes = json.loads(read("keyframes.json"))
             embeddings = np.load(io.BytesIO(read("embeddings.npy")), allow_pickle=False)
             mapper_bytes = read("mapper.pt")
+            head_bytes = read(HEAD_MEMBER) if HEAD_MEMBER in infos else None
             source_map = manifest["map"]
         except (ValueError, KeyError, TypeError) as exc:
             raise InvalidInput(f"bundle manifest or tables are malformed ({exc.__class__.__name__}: {exc})") from None
@@ -414,7 +424,17 @@ def _import_bundle(services: Services, *, bundle: IO[bytes], name: str | None, m
         except (KeyError, ValueError, TypeError) as exc:
             raise InvalidInput(f"keyframes.json is malformed ({exc.__class__.__name__}: {exc})") from None
         repo.import_keyframes(db, map_id=row.id, keyframes=items)
-        db.commit()
+        if head_bytes is not None:
+            # before the commit: a head that is not one refuses the whole import
+            try:
+                heads_of(services).install(row.id, version, int(row.revision), head_bytes)
+            except WeightsError as exc:
+                raise InvalidInput(f"the bundle's {HEAD_MEMBER} is not a usable relocalization head ({exc})") from None
+        try:
+            db.commit()
+        except BaseException:
+            heads_of(services).drop(row.id)
+            raise
         map_id = row.id
     services.index.rebuild(map_id)
     return map_out_by_id(services, map_id)

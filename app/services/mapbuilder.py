@@ -174,9 +174,9 @@ class MapBuilder:
 
     def train_one_head(self) -> bool:
         """Train the tight-coupling head of one map that lacks one or outgrew it; True if one was."""
-        from app.services.relocalize import RelocHeads
+        from app.services.relocalize import heads_of
 
-        heads = RelocHeads(self.services.settings.data_dir / "heads")
+        heads = heads_of(self.services)
         with self.services.sessions() as db:
             maps = [(m.map.id, m.map.encoder_version, m.keyframe_count) for m in repo.list_maps(db, limit=10**6)]
         for map_id, version, count in maps:

@@ -150,6 +150,9 @@ def delete_map(services: Services, *, map_id: int) -> None:
         repo.delete_map(db, map_id=map_id)
         db.commit()
     services.index.drop(map_id)
+    from app.services.relocalize import heads_of  # relocalize imports this module
+
+    heads_of(services).drop(map_id)
 
 
 def create_session(services: Services, *, map_id: int, vehicle_id: str, camera: dict[str, Any]) -> dict[str, Any]:

@@ -30,6 +30,7 @@ from app.db.models import EDGE_ACCEPTED, EDGE_INTER_SESSION
 from app.services.container import Services
 from app.services.mapbuilder import MapBuilder, Query
 from app.services.maps import get_map
+from app.services.relocalize import heads_of
 from models.geometry import to_homogeneous
 from models.loops import KeyframeTable, LoopHypothesis, consistent_groups
 
@@ -78,6 +79,7 @@ def merge_maps(services: Services, *, target_id: int, source_id: int, builder: M
         repo.delete_map(db, map_id=source_id)
         db.commit()
     services.index.drop(source_id)
+    heads_of(services).drop(source_id)
     services.index.rebuild(target_id)
     # one optimisation now; the in-process worker may hold the map's lease for a moment (if
     # it holds it longer, the map's pending optimisation is its next job)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -33,9 +34,10 @@ from app.services.images import decode_image
 from app.services.maps import decoded_keyframe_image, pose12
 from app.services.pipeline import resize_for_network
 from models.data.kitti import Intrinsics
-from models.errors import StoppedError
+from models.errors import StoppedError, WeightsError
 from models.geometry import to_homogeneous
 from models.reloc import (
+    RELOC_HEAD_FORMAT,
     KeyframeSet,
     LooseRelocConfig,
     RelocHead,
@@ -163,10 +165,33 @@ class KeyframePoseCache:
             self._maps.pop(map_id, None)
 
 
+@dataclass(frozen=True)
+class HeadFile:
+    """One stored head: its file, the keyframes it was trained on and the map revision they
+    had (``map_<id>_<encoder>_f<format>_r<revision>_k<keyframes>.pt``)."""
+
+    path: Path
+    keyframes: int
+    revision: int
+
+    @classmethod
+    def parse(cls, path: Path) -> HeadFile | None:
+        try:
+            rev, count = path.stem.rsplit("_", 2)[1:]
+            if rev[0] != "r" or count[0] != "k":
+                return None
+            return cls(path, int(count[1:]), int(rev[1:]))
+        except (ValueError, IndexError):
+            return None
+
+
 class RelocHeads:
     """Per-map tight-coupling heads: trained by the map-building worker (``train``), off the
-    request path, kept on disk as ``map_<id>_<encoder>_<keyframes>.pt``; queries load the
-    newest one (``get``) and never train."""
+    request path, kept on disk as :class:`HeadFile` names; queries load the newest one
+    (``get``) and never train. The format is in the name so that a head of an older format
+    (``models.reloc.RELOC_HEAD_FORMAT``) counts as none, and the map's revision so that a head
+    trained before an optimisation moved the poses is retrained: the worker trains a new one,
+    which replaces it."""
 
     def __init__(self, folder: Path) -> None:
         self.folder = folder
@@ -178,17 +203,20 @@ class RelocHeads:
         with self._lock:
             return self._map_locks.setdefault(map_id, threading.Lock())
 
-    def newest(self, map_id: int, encoder_version: str) -> tuple[Path, int] | None:
-        """The newest head file of a map and encoder, and how many keyframes it was trained on."""
-        best: tuple[Path, int] | None = None
-        for path in self.folder.glob(f"map_{int(map_id)}_{encoder_version}_*.pt"):
-            try:
-                count = int(path.stem.rsplit("_", 1)[1])
-            except ValueError:
-                continue
-            if best is None or count > best[1]:
-                best = (path, count)
-        return best
+    def _name(self, map_id: int, encoder_version: str, revision: int, keyframes: int) -> Path:
+        return (
+            self.folder
+            / f"map_{int(map_id)}_{encoder_version}_f{RELOC_HEAD_FORMAT}_r{int(revision)}_k{int(keyframes)}.pt"
+        )
+
+    def newest(self, map_id: int, encoder_version: str) -> HeadFile | None:
+        """The newest head of a map and encoder in this format: the latest revision, then the most keyframes."""
+        found = [
+            h
+            for path in self.folder.glob(f"map_{int(map_id)}_{encoder_version}_f{RELOC_HEAD_FORMAT}_r*_k*.pt")
+            if (h := HeadFile.parse(path)) is not None
+        ]
+        return max(found, key=lambda h: (h.revision, h.keyframes), default=None)
 
     def get(self, services: Services, map_id: int, encoder_version: str) -> RelocHead:
         """The map's newest head. Raises HeadNotReady until the worker has trained one."""
@@ -198,11 +226,10 @@ class RelocHeads:
                 f"map {map_id} has no tight-coupling head yet: the map-building worker trains it when "
                 "it is idle; use method=loose meanwhile"
             )
-        path, _ = found
         with self._map_lock(map_id):
             cached = self._heads.get(map_id)
-            if cached is None or cached[0] != path:
-                cached = (path, load_reloc_head(path))
+            if cached is None or cached[0] != found.path:
+                cached = (found.path, load_reloc_head(found.path))
                 self._heads[map_id] = cached
             return cached[1]
 
@@ -213,18 +240,26 @@ class RelocHeads:
         encoder_version: str,
         should_stop: Callable[[], bool] | None = None,
     ) -> Path | None:
-        """Train the map's head if it has none or has grown by ``HEAD_RETRAIN_GROWTH`` since;
-        returns the new file, or None when the newest one still serves (the worker's call) or
-        when ``should_stop`` said to stop first (then nothing is written)."""
+        """Train the map's head if it has none, has grown by ``HEAD_RETRAIN_GROWTH`` since, or
+        was trained at an earlier revision of the map; returns the new file, or None when the
+        newest one still serves (the worker's call) or when ``should_stop`` said to stop first
+        (then nothing is written)."""
         from models.train.reloc_head import train_reloc_head
 
         with self._map_lock(map_id):
             with services.sessions() as db:
                 stats = repo.keyframe_stats(db, map_id=map_id, encoder_version=encoder_version)
+                revision = int(repo.get_map(db, map_id=map_id).revision)
             found = self.newest(map_id, encoder_version)
-            if stats.count < 2 or (found is not None and stats.count <= found[1] * (1 + HEAD_RETRAIN_GROWTH)):
+            if stats.count < 2 or (
+                found is not None
+                and found.revision == revision
+                and stats.count <= found.keyframes * (1 + HEAD_RETRAIN_GROWTH)
+            ):
                 return None
+            # one snapshot: the poses must be of the revision the file name will say
             with services.sessions() as db:
+                revision = int(repo.get_map(db, map_id=map_id).revision)
                 vec = repo.keyframes_after(db, map_id=map_id, after_id=-1, limit=10**9, encoder_version=encoder_version)
                 poses = repo.keyframe_poses_after(db, map_id=map_id, after_id=-1)
             order = np.searchsorted(poses.ids, vec.ids)
@@ -232,21 +267,54 @@ class RelocHeads:
                 head = train_reloc_head(vec.embeddings, to_homogeneous(poses.poses[order]), should_stop=should_stop)
             except StoppedError:
                 return None
-            path = self.folder / f"map_{map_id}_{encoder_version}_{len(vec)}.pt"
-            tmp = path.with_name(f".{path.name}.tmp")
             # the encoder version goes with the head: relocalize_tight refuses other embeddings
-            save_reloc_head(head, tmp, {**head.metadata, "mapper_version": encoder_version})
-            tmp.replace(path)  # a query never loads a half-written head
-            for old in self.folder.glob(f"map_{map_id}_*.pt"):  # heads of fewer keyframes
-                if old != path:
-                    old.unlink(missing_ok=True)
-            return path
+            head.metadata = {**head.metadata, "mapper_version": encoder_version, "map_revision": revision}
+            return self._store(map_id, encoder_version, revision, len(vec), lambda tmp: save_reloc_head(head, tmp))
+
+    def _store(
+        self, map_id: int, encoder_version: str, revision: int, keyframes: int, write: Callable[[Path], Any]
+    ) -> Path:
+        path = self._name(map_id, encoder_version, revision, keyframes)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        write(tmp)
+        tmp.replace(path)  # a query never loads a half-written head
+        for old in self.folder.glob(f"map_{int(map_id)}_*.pt"):  # older heads, or of an older format
+            if old != path:
+                old.unlink(missing_ok=True)
+        return path
+
+    def current(self, map_id: int, encoder_version: str, revision: int) -> HeadFile | None:
+        """The head a bundle of the map at ``revision`` carries: the newest, if trained at that revision."""
+        found = self.newest(map_id, encoder_version)
+        return found if found is not None and found.revision == revision else None
+
+    def install(self, map_id: int, encoder_version: str, revision: int, data: bytes) -> Path:
+        """Store a head that came with a bundle as the map's; WeightsError if it is not a head of
+        this format trained on ``encoder_version``."""
+        with tempfile.TemporaryDirectory() as tmp:
+            probe = Path(tmp) / "head.pt"
+            probe.write_bytes(data)
+            head = load_reloc_head(probe)
+        if head.metadata.get("mapper_version") != encoder_version:
+            raise WeightsError(
+                f"the head was trained on mapper {head.metadata.get('mapper_version')!r}, not {encoder_version}"
+            )
+        keyframes = int(head.metadata.get("keyframes", 0))
+        with self._map_lock(map_id):
+            return self._store(map_id, encoder_version, revision, keyframes, lambda t: t.write_bytes(data))
 
     def drop(self, map_id: int) -> None:
         with self._lock:
             self._heads.pop(map_id, None)
-        for p in self.folder.glob(f"map_{map_id}_*.pt"):
+        for p in self.folder.glob(f"map_{int(map_id)}_*.pt"):
             p.unlink(missing_ok=True)
+
+
+def heads_of(services: Services) -> RelocHeads:
+    """The heads folder of a service, for callers that store or remove heads (the worker,
+    bundles, map deletion); queries use the app's one :class:`RelocHeads`, which caches them."""
+    return RelocHeads(services.settings.data_dir / "heads")
 
 
 def relocalize(

@@ -3,9 +3,15 @@
 "The tightly coupled alternative for relocalization is the construction of a dense neural
 network that estimates position and orientation directly from mapping embeddings." The
 head is trained on one map's keyframes (embedding -> T_world_keyframe), so like the mapper
-itself it is part of the map. Loss: squared position error in the map's normalised units
-(centre and scale stored in the head) plus ``rot_weight`` times the squared Frobenius
-(chordal) distance between rotation matrices from the 6D representation.
+itself it is part of the map. It classifies the map's anchor poses and regresses the offset
+from each (``models.reloc.RelocHead``). Loss, per keyframe:
+
+* cross-entropy of the anchor logits against soft targets, a Gaussian of the keyframe's pose
+  distance to each anchor (sigma half the spacing), so that neighbouring anchors are near
+  misses rather than as wrong as the far end of the map;
+* the squared offset from its nearest anchor, in anchor spacings;
+* ``rot_weight`` times the squared Frobenius (chordal) distance between that anchor's
+  rotation and the keyframe's.
 
 Embeddings are jittered with Gaussian noise during training (``embedding_noise``, in units
 of the per-dimension standard deviation): a query is never exactly a keyframe, and the
@@ -23,11 +29,12 @@ from typing import Annotated, Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F  # noqa: N812  (the universal spelling)
 import typer
 
 from models.errors import ConfigError, DataFormatError, ShapeError, StoppedError
 from models.keyframes import KeyframeConfig, select_keyframes
-from models.reloc import RelocHead, RelocHeadConfig, save_reloc_head
+from models.reloc import RelocHead, RelocHeadConfig, pose_features, save_reloc_head, select_anchors
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "weights" / "reloc_head.pt"
 STOP_CHECK_STEPS = 25  # about 0.1 s of training between two looks at should_stop
@@ -35,16 +42,25 @@ STOP_CHECK_STEPS = 25  # about 0.1 s of training between two looks at should_sto
 
 @dataclass(frozen=True)
 class RelocHeadTrainConfig:
+    # on the held-out route (BENCHMARKS §4, one-off sweep, loaded machine): this trains in
+    # 18 s, the plain regressor's time, to a revisit median of 1.22 m; (512, 512) at batch 128
+    # reached 0.90 m in 67 s, and 1000 steps 1.47 m
     hidden: tuple[int, ...] = (256, 256)
     # optimiser steps, not epochs: a map of 100 keyframes needs as many steps as one of 5000
-    steps: int = 3000
+    steps: int = 2000
     batch_size: int = 64
+    # anchors about every 10 m (and 45 degrees of heading); a map too large for max_anchors
+    # gets them farther apart (models.reloc.select_anchors). On the held-out route (BENCHMARKS
+    # §4, one-off sweep): 5 m gave a revisit median of 0.72 m for twice the training time of
+    # 10 m's 0.91 m, and 20 m gave 1.79 m
+    anchor_spacing_m: float = 10.0
+    max_anchors: int = 1024
     # a small MLP on a few hundred pairs: 3e-3 converges in far fewer steps than 1e-3
     lr_max: float = 3e-3
     lr_min: float = 1e-5
     weight_decay: float = 1e-4
     rot_weight: float = 1.0
-    embedding_noise: float = 0.05
+    embedding_noise: float = 0.15
     seed: int = 0
     device: str = "cpu"
     progress: bool = False
@@ -54,16 +70,55 @@ class RelocHeadTrainConfig:
             raise ConfigError(f"steps and batch_size must be >= 1, got {self.steps}, {self.batch_size}")
         if not 0 < self.lr_min <= self.lr_max:
             raise ConfigError(f"need 0 < lr_min <= lr_max, got {self.lr_min}, {self.lr_max}")
+        if not self.anchor_spacing_m > 0 or self.max_anchors < 1:
+            raise ConfigError(
+                f"need anchor_spacing_m > 0 and max_anchors >= 1, got {self.anchor_spacing_m}, {self.max_anchors}"
+            )
+
+
+@dataclass(frozen=True)
+class AnchorTargets:
+    """What each training keyframe should make the head answer: its nearest anchor (N,) and its
+    offset from it in spacings (N, 3); :meth:`soft` gives a batch's anchor distributions. The
+    keyframes' and anchors' :func:`~models.reloc.pose_features` are kept, not the (N, K)
+    distances: at 100k keyframes and 1024 anchors those would be 800 MB."""
+
+    features: torch.Tensor
+    anchor_features: torch.Tensor
+    spacing_m: float
+    nearest: torch.Tensor
+    offsets: torch.Tensor
+
+    @classmethod
+    def of(cls, poses: np.ndarray, anchors: np.ndarray, spacing_m: float) -> AnchorTargets:
+        X = torch.from_numpy(pose_features(poses, spacing_m))
+        XA = X[torch.from_numpy(anchors)]
+        nearest = torch.cat([torch.cdist(X[s : s + 4096], XA).argmin(1) for s in range(0, len(X), 4096)])
+        offsets = (poses[:, :3, 3] - poses[anchors[nearest.numpy()], :3, 3]) / spacing_m
+        return cls(X, XA, spacing_m, nearest, torch.from_numpy(offsets).float())
+
+    def soft(self, idx: torch.Tensor) -> torch.Tensor:
+        """(B, K): a Gaussian of each keyframe's pose distance to every anchor, sigma half the spacing."""
+        d2 = torch.cdist(self.features[idx], self.anchor_features).pow(2)
+        return torch.softmax(-d2 / (2 * (self.spacing_m / 2) ** 2), dim=1).float()
 
 
 def reloc_head_loss(
-    head: RelocHead, embeddings: torch.Tensor, positions: torch.Tensor, rotations: torch.Tensor, rot_weight: float
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(total, position term, rotation term); positions in metres (normalised inside)."""
-    pos_n, R = head(embeddings)
-    l_pos = (pos_n - head.normalise_positions(positions)).pow(2).sum(-1).mean()
-    l_rot = (R - rotations).pow(2).sum((-1, -2)).mean()
-    return l_pos + rot_weight * l_rot, l_pos, l_rot
+    head: RelocHead,
+    embeddings: torch.Tensor,
+    targets: AnchorTargets,
+    idx: torch.Tensor,
+    rotations: torch.Tensor,
+    rot_weight: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(total, anchor cross-entropy, offset term, rotation term) of the keyframes ``idx``."""
+    logits, offsets, R = head(embeddings)
+    a = targets.nearest[idx].to(logits.device)
+    rows = torch.arange(len(a), device=logits.device)
+    l_cls = -(targets.soft(idx).to(logits.device) * F.log_softmax(logits, dim=1)).sum(1).mean()
+    l_off = (offsets[rows, a] - targets.offsets[idx].to(logits.device)).pow(2).sum(-1).mean()
+    l_rot = (R[rows, a] - rotations).pow(2).sum((-1, -2)).mean()
+    return l_cls + l_off + rot_weight * l_rot, l_cls, l_off, l_rot
 
 
 def train_reloc_head(
@@ -91,17 +146,18 @@ def train_reloc_head(
         )
     if len(emb) < 2:
         raise ConfigError(f"train_reloc_head needs at least 2 keyframes, got {len(emb)}")
+    anchors, spacing = select_anchors(poses, conf.anchor_spacing_m, conf.max_anchors)
+    targets = AnchorTargets.of(poses, anchors, spacing)
     gen = torch.Generator().manual_seed(conf.seed)
     dev = conf.device
     E = torch.from_numpy(emb).to(dev)
-    P = torch.from_numpy(poses[:, :3, 3]).float().to(dev)
     R = torch.from_numpy(poses[:, :3, :3]).float().to(dev)
     # a deterministic initialisation without touching the process's global RNG (the service
     # trains heads while other requests run): seed a forked RNG, restored on the way out
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(conf.seed)
-        head = RelocHead(RelocHeadConfig(embedding_dim=emb.shape[1], hidden=conf.hidden)).to(dev)
-    head.set_normalisation(E, P)
+        head = RelocHead(RelocHeadConfig(embedding_dim=emb.shape[1], hidden=conf.hidden, anchors=len(anchors))).to(dev)
+    head.set_map(E, torch.from_numpy(poses[anchors, :3, 3]).float().to(dev), spacing)
     opt = torch.optim.AdamW(head.parameters(), lr=conf.lr_max, weight_decay=conf.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=conf.steps, eta_min=conf.lr_min)
     bar: Any = None
@@ -114,12 +170,12 @@ def train_reloc_head(
     while step < conf.steps:
         if cursor >= len(E):  # next epoch: a fresh permutation
             order, cursor = torch.randperm(len(E), generator=gen), 0
-        idx = order[cursor : cursor + conf.batch_size].to(dev)
+        idx = order[cursor : cursor + conf.batch_size]
         cursor += conf.batch_size
-        e = E[idx]
+        e = E[idx.to(dev)]
         if conf.embedding_noise > 0:
             e = e + torch.randn(e.shape, generator=gen).to(dev) * conf.embedding_noise * head.embedding_std
-        loss, _, _ = reloc_head_loss(head, e, P[idx], R[idx], conf.rot_weight)
+        loss, _, _, _ = reloc_head_loss(head, e, targets, idx, R[idx.to(dev)], conf.rot_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -137,12 +193,17 @@ def train_reloc_head(
         bar.close()
     head.eval()
     with torch.no_grad():
-        _, l_pos, l_rot = reloc_head_loss(head, E, P, R, conf.rot_weight)
+        T, _ = head.predict_poses(E)
+        fit = (T[:, :3, 3].double().cpu().numpy() - poses[:, :3, 3]) if len(E) else np.zeros((0, 3))
+        chosen = head(E)[0].argmax(1).cpu()
     head.metadata = {
         "train_config": dataclasses.asdict(conf),
         "keyframes": len(E),
-        "fit_position_rmse_m": float(l_pos.sqrt() * head.position_scale),
-        "fit_rotation_chordal": float(l_rot),
+        "anchors": len(anchors),
+        "anchor_spacing_m": spacing,
+        "fit_position_rmse_m": float(np.sqrt((fit**2).sum(1).mean())),
+        "fit_position_median_m": float(np.median(np.linalg.norm(fit, axis=1))),
+        "fit_anchor_accuracy": float((chosen == targets.nearest).float().mean()),
     }
     return head
 
@@ -203,7 +264,7 @@ def train_reloc_head_command(
     mapper: Annotated[Path, typer.Option(help="Mapper checkpoint whose embeddings the head reads.")],
     out: Annotated[Path, typer.Option(help="Where the head checkpoint goes.")] = DEFAULT_OUT,
     poses: Annotated[Path | None, typer.Option(help="KITTI pose file (e.g. VO) instead of ground truth.")] = None,
-    steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 3000,
+    steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 2000,
     kf_translation_m: Annotated[float, typer.Option(help="Keyframe translation threshold.")] = 1.5,
     kf_rotation_deg: Annotated[float, typer.Option(help="Keyframe rotation threshold.")] = 5.0,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",

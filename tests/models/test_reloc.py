@@ -14,10 +14,12 @@ from models.reloc import (
     LooseRelocConfig,
     load_reloc_head,
     matrix_to_rotation_6d,
+    pose_features,
     relocalize_loose,
     relocalize_tight,
     rotation_6d_to_matrix,
     save_reloc_head,
+    select_anchors,
 )
 from models.train.reloc_head import RelocHeadTrainConfig, train_reloc_head
 
@@ -327,10 +329,64 @@ def test_tight_head_checkpoint_round_trip(fitted_head, smooth_map, tmp_path):
     q = smooth_map.embeddings[:5]
     np.testing.assert_array_equal(relocalize_tight(back, q), relocalize_tight(head, q))
     assert back.config == head.config
-    assert float(back.position_scale) == float(head.position_scale) > 1.0
+    torch.testing.assert_close(back.anchor_positions, head.anchor_positions, rtol=0, atol=0)
+    assert float(back.anchor_scale) == float(head.anchor_scale) == 10.0
     assert relocalize_tight(back, q[0], encoder_version="abc123def456").shape == (4, 4)
     with pytest.raises(WeightsError, match="trained on mapper abc123def456"):
         relocalize_tight(back, q[0], encoder_version="000000000000")
+
+
+def test_reloc_head_loader_refuses_the_old_format(fitted_head, tmp_path):
+    """Format 1 was a plain regressor: loading its weights into the anchor head would answer nonsense."""
+    head, _ = fitted_head
+    path = save_reloc_head(head, tmp_path / "head.pt")
+    payload = torch.load(path, weights_only=True)
+    payload["format"] = 1
+    torch.save(payload, path)
+    with pytest.raises(WeightsError, match=r"format 1.*retrain"):
+        load_reloc_head(path)
+
+
+def test_anchors_cover_the_map_in_position_and_heading():
+    rng = np.random.default_rng(0)
+    fwd = SmoothMap.pose(np.arange(0, 300, 1.5))
+    back = fwd.copy()
+    back[:, :3, :3] = fwd[:, :3, :3] @ G.so3_exp(np.array([0.0, np.pi, 0.0]))  # the same road, driven back
+    poses = np.concatenate([fwd, back])
+    anchors, spacing = select_anchors(poses, 10.0, 1000)
+    assert spacing == 10.0
+    X = pose_features(poses, 10.0)
+    d = np.linalg.norm(X[:, None] - X[anchors][None], axis=2).min(1)
+    assert d.max() <= 10.0
+    # both directions get anchors of their own: a position-only anchor would average the headings
+    assert (anchors < len(fwd)).sum() >= 15 and (anchors >= len(fwd)).sum() >= 15
+    np.testing.assert_array_equal(select_anchors(poses, 10.0, 1000)[0], anchors)  # deterministic
+    capped, wider = select_anchors(poses, 10.0, 8)
+    assert len(capped) == 8 and wider > 10.0
+    d8 = np.linalg.norm(X[:, None] - X[capped][None], axis=2).min(1)
+    assert np.isclose(d8.max(), wider)
+    with pytest.raises(ConfigError):
+        select_anchors(poses[rng.permutation(len(poses))], 0.0, 8)
+
+
+def test_tight_head_tells_the_two_directions_of_a_road_apart():
+    world = SmoothMap()
+    fwd = SmoothMap.pose(np.arange(0, 300, 3.0))
+    turn = G.so3_exp(np.array([0.0, np.pi, 0.0]))
+    back = fwd.copy()
+    back[:, :3, :3] = fwd[:, :3, :3] @ turn
+    poses = np.concatenate([fwd, back])
+    conf = RelocHeadTrainConfig(steps=600, batch_size=100, hidden=(128, 128))
+    head = train_reloc_head(world.embed(poses), poses, conf)
+    q = SmoothMap.pose(np.arange(1.5, 290, 6.0))
+    q_back = q.copy()
+    q_back[:, :3, :3] = q[:, :3, :3] @ turn
+    for truth in (q, q_back):
+        pred = relocalize_tight(head, world.embed(truth))
+        rot_err = np.degrees(G.rotation_angle(np.swapaxes(pred[:, :3, :3], 1, 2) @ truth[:, :3, :3]))
+        pos_err = np.linalg.norm(pred[:, :3, 3] - truth[:, :3, 3], axis=1)
+        assert np.median(rot_err) < 2.0 and np.percentile(rot_err, 90) < 10.0, rot_err
+        assert np.median(pos_err) < 1.5, pos_err
 
 
 def test_reloc_head_loader_rejects_other_files(tmp_path):

@@ -1,3 +1,4 @@
+import hashlib
 import io
 import json
 import zipfile
@@ -73,12 +74,33 @@ def test_tight_method_regresses_a_pose(client: TestClient, mapped: dict, drive: 
     services = client.app.state.services  # type: ignore[attr-defined]
     stopped = RelocHeads(heads).train(services, mapped["map_id"], version, should_stop=lambda: True)
     assert stopped is None and not list(heads.glob("*")), "a stopped training leaves no file behind"
+    # a head of the old format (a plain regressor), trained on more keyframes than the map has:
+    # it must not be served, and must not stop the worker from training one that can be
+    heads.mkdir(parents=True, exist_ok=True)
+    old = heads / f"map_{mapped['map_id']}_{version}_99999.pt"
+    old.write_bytes(b"format 1")
+    early = client.post(url, files={"image": ("q.png", drive.pngs[12], "image/png")}, data={"method": "tight"})
+    assert early.status_code == 409 and early.json()["code"] == "head_not_ready"
     assert builder.train_one_head() and not builder.train_one_head()  # trained once, then up to date
+    assert not old.exists(), "the old-format head is replaced"
     ans = relocalize(client, mapped["map_id"], drive.pngs[12], method="tight")
     assert ans["method"] == "tight"
     assert len(ans["pose"]) == 12
-    R = np.array(ans["pose"]).reshape(3, 4)[:, :3]
-    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-4)
+    pose = np.array(ans["pose"]).reshape(3, 4)
+    np.testing.assert_allclose(pose[:, :3] @ pose[:, :3].T, np.eye(3), atol=1e-4)
+    # the head was trained on this map's keyframes: a keyframe's own image lands near its pose
+    loose = np.array(relocalize(client, mapped["map_id"], drive.pngs[12])["pose"]).reshape(3, 4)
+    assert np.linalg.norm(pose[:, 3] - loose[:, 3]) < 2.0, (pose[:, 3], loose[:, 3])
+    # an optimisation moves the poses (a new revision): the head trained on the old ones is retrained
+    from app.db import repositories as repo
+    from app.db.engine import begin_write
+
+    with services.sessions() as db:
+        begin_write(db)
+        revision = repo.bump_revision(db, map_id=mapped["map_id"])
+        db.commit()
+    assert builder.train_one_head() and not builder.train_one_head()
+    assert [p.name.split("_r")[1].split("_")[0] for p in heads.glob("*.pt")] == [str(revision)]
 
 
 def test_relocalize_errors(client: TestClient, mapped: dict, drive: Drive) -> None:
@@ -227,6 +249,42 @@ def test_bundle_round_trip_answers_as_the_original(client: TestClient, mapped: d
     server = relocalize(client, map_id, drive.pngs[19])
     assert off.keyframe_id == server["keyframe_id"]
     assert off.distance == pytest.approx(server["distance"], abs=1e-4)
+
+
+def test_the_tight_head_travels_with_the_bundle(client: TestClient, mapped: dict, drive: Drive) -> None:
+    from app.services.relocalize import heads_of
+
+    services = client.app.state.services  # type: ignore[attr-defined]
+    map_id = mapped["map_id"]
+    version = client.get(f"/v1/maps/{map_id}").json()["encoder_version"]
+    heads_of(services).train(services, map_id, version)  # the worker's job, done here (a no-op if done)
+    r = client.get(f"/v1/maps/{map_id}/export", params={"format": "bundle"})
+    z = zipfile.ZipFile(io.BytesIO(r.content))
+    manifest = json.loads(z.read("manifest.json"))
+    assert "reloc_head.pt" in z.namelist() and manifest["reloc_head"]["file"] == "reloc_head.pt"
+    assert manifest["reloc_head"]["keyframes"] == mapped["body"]["keyframes_added"]
+
+    # a head that is not one refuses the whole import, and leaves no map behind
+    members = {n: z.read(n) for n in z.namelist()}
+    members["reloc_head.pt"] = b"not a head"
+    manifest["checksums"]["reloc_head.pt"] = hashlib.sha256(b"not a head").hexdigest()
+    members["manifest.json"] = json.dumps(manifest).encode()
+    before = client.get("/v1/maps").json()["count"]
+    bundle = ("m.zip", _bundle_with(members), "application/zip")
+    bad = client.post("/v1/maps/import", files={"bundle": bundle}, data={"name": "with a bad head"})
+    assert bad.status_code == 422 and "reloc_head.pt is not a usable relocalization head" in bad.json()["detail"]
+    assert client.get("/v1/maps").json()["count"] == before
+
+    copy = client.post(
+        "/v1/maps/import", files={"bundle": ("m.zip", r.content, "application/zip")}, data={"name": "with its head"}
+    ).json()
+    for q in (7, 19):  # no training on the copy: its head came in the bundle
+        a = relocalize(client, map_id, drive.pngs[q], method="tight")
+        b = relocalize(client, copy["id"], drive.pngs[q], method="tight")
+        np.testing.assert_allclose(b["pose"], a["pose"], atol=1e-5)
+    # deleting the map removes its head
+    assert client.delete(f"/v1/maps/{copy['id']}").status_code == 204
+    assert not list((services.settings.data_dir / "heads").glob(f"map_{copy['id']}_*.pt"))
 
 
 def _rgb(png: bytes) -> np.ndarray:
