@@ -42,9 +42,33 @@ def synth(
     vibration: Annotated[
         bool, typer.Option(help="Shake a procedural route's camera like KITTI's (pitch, roll, sway).")
     ] = False,
+    condition: Annotated[
+        str,
+        typer.Option(
+            help="Render the same world under: base, morning, evening, dusk, overcast, fog, rain, autumn, "
+            "winter or traffic; or several joined by +, e.g. dusk+traffic."
+        ),
+    ] = "base",
+    lateral_offset_m: Annotated[
+        float,
+        typer.Option(
+            "--lateral-offset",
+            help="Drive the route this many metres to the right (2.6: the lane beside; negative: left).",
+        ),
+    ] = 0.0,
+    camera_yaw_deg: Annotated[float, typer.Option("--camera-yaw", help="Turn the camera right by DEG.")] = 0.0,
+    camera_pitch_deg: Annotated[float, typer.Option("--camera-pitch", help="Tilt the camera up by DEG.")] = 0.0,
+    mount_height_m: Annotated[
+        float | None,
+        typer.Option("--mount-height", help="Camera height above the road in metres (default: the route's, 1.65)."),
+    ] = None,
+    fov_deg: Annotated[
+        float | None, typer.Option("--fov", help="Horizontal field of view in degrees (default: KITTI's, 81.6).")
+    ] = None,
 ) -> None:
     """Render a synthetic street drive in the KITTI odometry layout."""
     from models.data.synth.generate import generate_sequence
+    from models.data.synth.ground import CAMERA_HEIGHT_M
 
     seq_dir = generate_sequence(
         out,
@@ -58,6 +82,12 @@ def synth(
         photo_seed=photo_seed,
         workers=workers,
         vibration=vibration,
+        condition=condition,
+        lateral_offset_m=lateral_offset_m,
+        camera_yaw_deg=camera_yaw_deg,
+        camera_pitch_deg=camera_pitch_deg,
+        mount_height_m=CAMERA_HEIGHT_M if mount_height_m is None else mount_height_m,
+        fov_deg=fov_deg,
     )
     typer.echo(f"wrote {seq_dir} and {out / 'poses' / (sequence + '.txt')}")
 

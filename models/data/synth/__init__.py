@@ -8,8 +8,12 @@ the tests and demo run on what it renders. Layout, one step per module:
     tiles.py        texture tiles: scikit-image photographs, tinted; baked facades, car panels
     textures.py     the mip-mapped atlas and its anisotropic trilinear sampler
     objects.py      buildings, parked cars, street lights, trees, placed clear of the route
-    world.py        World.build(route_poses, seed): all of the above, plus sun and sky
-    render.py       Renderer(world, intrinsics).render(T_world_camera) -> RenderResult
+    conditions.py   Condition (time of day, weather, season, traffic) and its named presets;
+                    CameraRig (another lane, camera yaw, pitch, height, field of view)
+    traffic.py      a condition's traffic: parked cars moved or gone, moving cars, pedestrians
+    world.py        World.build(route_poses, seed, condition=...): all of the above, plus sun and sky
+    effects.py      a condition's per-pixel effects: snow, wet streets, lights after dark, rain, twigs
+    render.py       Renderer(world, intrinsics).render(T_world_camera, time_s=) -> RenderResult
     routes.py       make_procedural_route(seed, frames): street-grid drives at 10 Hz
     photometric.py  exposure changes, white balance, vignetting and sensor noise
     generate.py     generate_sequence(...): the KITTI layout on disk (``atdn synth``)
@@ -31,6 +35,10 @@ _EXPORTS = {
     "make_procedural_drive": "routes",
     "PhotometricModel": "photometric",
     "generate_sequence": "generate",
+    "Condition": "conditions",
+    "CONDITIONS": "conditions",
+    "CameraRig": "conditions",
+    "get_condition": "conditions",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -3,7 +3,12 @@
     OUT/sequences/<seq>/image_2/000000.png ...   PNG RGB frames
     OUT/sequences/<seq>/calib.txt                 KITTI-00 intrinsics scaled to the image size
     OUT/sequences/<seq>/times.txt                 i * 0.1 s (10 Hz)
-    OUT/poses/<seq>.txt                           the route, one 3x4 T_world_camera per line
+    OUT/poses/<seq>.txt                           the cameras, one 3x4 T_world_camera per line
+
+A condition (``conditions.CONDITIONS``: time of day, weather, season, traffic) renders the same
+world along the same route under other circumstances; a camera rig (``conditions.CameraRig``)
+drives it in another lane or from another vehicle. The pose file and calib.txt then hold the
+pose and intrinsics of the camera that took each image.
 
 The world is built once in the parent process; ``workers`` forked processes render chunks of
 frames from it. Every file is written under a temporary name and renamed, and the pose file
@@ -22,6 +27,7 @@ import cv2
 import numpy as np
 
 from models.data.kitti import KITTI_00_INTRINSICS, read_kitti_poses, write_calib, write_kitti_poses, write_times
+from models.data.synth.conditions import CameraRig, Condition, get_condition
 from models.data.synth.ground import CAMERA_HEIGHT_M, GroundField
 from models.data.synth.photometric import PhotometricModel
 from models.data.synth.render import Renderer
@@ -75,6 +81,12 @@ def generate_sequence(
     workers: int = 2,
     progress: bool = True,
     vibration: bool = False,
+    condition: str | Condition = "base",
+    lateral_offset_m: float = 0.0,
+    camera_yaw_deg: float = 0.0,
+    camera_pitch_deg: float = 0.0,
+    mount_height_m: float = CAMERA_HEIGHT_M,
+    fov_deg: float | None = None,
 ) -> Path:
     """Render a drive into out/sequences/<sequence>/{image_2/000000.png..., calib.txt, times.txt} and
     out/poses/<sequence>.txt; returns the sequence folder.
@@ -86,6 +98,12 @@ def generate_sequence(
     (default: ``seed``) fixes only the exposure and noise of ``photometric``. ``vibration``
     shakes a procedural route's camera the way KITTI's does (``models.data.vibration``); a
     given route is driven as it is.
+
+    ``condition`` (a name of ``CONDITIONS`` or a ``Condition``) renders the same world under
+    another light, weather, season or traffic. ``lateral_offset_m`` (to the right),
+    ``camera_yaw_deg`` (right), ``camera_pitch_deg`` (up), ``mount_height_m`` (above the road)
+    and ``fov_deg`` (horizontal) place the camera as ``CameraRig`` says; the route itself, and
+    so the world, stay as they are.
     """
     if width < 1 or height < 1:
         raise ConfigError(f"image size must be positive, got {width}x{height}")
@@ -93,13 +111,22 @@ def generate_sequence(
         raise ConfigError(f"workers must be at least 1, got {workers}")
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", sequence) or sequence in (".", ".."):
         raise ConfigError(f"sequence name {sequence!r} must be a plain folder name such as 00")
+    cond = get_condition(condition) if isinstance(condition, str) else condition
+    rig = CameraRig(
+        lateral_offset_m=lateral_offset_m,
+        yaw_deg=camera_yaw_deg,
+        pitch_deg=camera_pitch_deg,
+        height_m=mount_height_m,
+        fov_deg=fov_deg,
+    )
     poses, streets = route_poses(route, frames, seed)
     if vibration and route is None:
         poses = add_vibration(poses, seed)
-    intr = KITTI_00_INTRINSICS.scaled(width, height)
-    world = World.build(poses, seed, streets=streets)
+    intr = rig.intrinsics(KITTI_00_INTRINSICS.scaled(width, height))
+    world = World.build(poses, seed, streets=streets, condition=cond, camera_xz=rig.camera_xz(poses))
     if route is not None:
         poses = ride_on_ground(poses, world)
+    poses = rig.apply(poses, world)
     photo = (
         PhotometricModel.for_sequence(seed if photo_seed is None else photo_seed, len(poses)) if photometric else None
     )
@@ -112,7 +139,7 @@ def generate_sequence(
     pose_file.unlink(missing_ok=True)
     _remove_stale_frames(image_dir, len(poses))
 
-    job = RenderJob(renderer=Renderer(world, intr), poses=poses, image_dir=image_dir, photometric=photo)
+    job = RenderJob(renderer=Renderer(world, intr, rig=rig), poses=poses, image_dir=image_dir, photometric=photo)
     render_frames(job, workers=workers, progress=progress, desc=f"synth {sequence}")
 
     write_calib(seq_dir / "calib.txt", intr)
@@ -188,7 +215,7 @@ def _render_range(bounds: tuple[int, int]) -> int:
 
 
 def _write_frame(job: RenderJob, i: int) -> None:
-    result = job.renderer.render(job.poses[i])
+    result = job.renderer.render(job.poses[i], time_s=i * FRAME_DT_S)
     image = job.photometric.apply(result.radiance, i) if job.photometric is not None else result.image
     ok, buf = cv2.imencode(
         ".png", np.ascontiguousarray(image[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION]

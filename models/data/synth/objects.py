@@ -15,7 +15,7 @@ y down, z across), so face 2 (-y) is the roof.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from enum import IntEnum
 
 import cv2
@@ -91,6 +91,16 @@ class Primitives:
         z = -s * local[..., 0] + c * local[..., 2]
         return np.stack([x, local[..., 1], z], -1) + self.centre[:, None, :]
 
+    def take(self, idx: Array) -> Primitives:
+        """The primitives at ``idx`` (an index array or boolean mask), in that order."""
+        return Primitives(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+
+    def concatenate(self, other: Primitives) -> Primitives:
+        """These primitives, then ``other``'s (indices of these stay valid)."""
+        return Primitives(
+            **{f.name: np.concatenate([getattr(self, f.name), getattr(other, f.name)]) for f in fields(self)}
+        )
+
 
 @dataclass
 class _Builder:
@@ -160,6 +170,30 @@ def _circle(centre: Array, radius: float, k: int = 12) -> Array:
     return centre[None] + r * np.stack([np.cos(ang), np.sin(ang)], 1)
 
 
+def shadow_points(prims: Primitives, k: int) -> Array:
+    """Points (M, 3) on or around primitive k whose sun projections hull its shadow."""
+    c, h = prims.centre[k], prims.half[k]
+    if prims.kind[k] == Kind.BOX:
+        return prims.corners()[k] if len(prims) else np.zeros((0, 3))
+    ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    if prims.kind[k] == Kind.CYLINDER:
+        ring = np.stack([h[0] * np.cos(ang), np.zeros_like(ang), h[2] * np.sin(ang)], 1)
+        return np.concatenate([c + ring + [0, -h[1], 0], c + ring + [0, h[1], 0]])
+    pts = []
+    for lat in np.linspace(-1.2, 1.2, 5):
+        pts.append(
+            np.stack(
+                [
+                    h[0] * np.cos(lat) * np.cos(ang),
+                    h[1] * np.sin(lat) * np.ones_like(ang),
+                    h[2] * np.cos(lat) * np.sin(ang),
+                ],
+                1,
+            )
+        )
+    return c + np.concatenate(pts)
+
+
 def _hull(points: Array) -> Array:
     hull = cv2.convexHull(np.asarray(points, np.float32))
     return hull.reshape(-1, 2).astype(np.float64)
@@ -227,7 +261,7 @@ def dense_path(route_poses: Array, step: float = 0.5) -> Array:
     return np.concatenate(out)
 
 
-def _runs(line: Centreline) -> list[tuple[int, int]]:
+def centreline_runs(line: Centreline) -> list[tuple[int, int]]:
     """Index ranges [a, b) of centreline samples that follow each other without a gap."""
     if len(line.arc) == 0:
         return []
@@ -238,7 +272,7 @@ def _runs(line: Centreline) -> list[tuple[int, int]]:
 
 # --------------------------------------------------------------------------- placement
 
-_CAR_COLOURS = np.array(
+CAR_COLOURS = np.array(
     [
         (1.12, 1.12, 1.12),
         (0.85, 0.88, 0.92),
@@ -252,7 +286,7 @@ _CAR_COLOURS = np.array(
     ],
     np.float32,
 )
-_CAR_WEIGHTS = np.array([0.22, 0.2, 0.16, 0.14, 0.08, 0.07, 0.04, 0.04, 0.05])
+CAR_WEIGHTS = np.array([0.22, 0.2, 0.16, 0.14, 0.08, 0.07, 0.04, 0.04, 0.05])
 
 
 @dataclass
@@ -389,7 +423,7 @@ def _place_cars(ctx: _Context, a: int, b: int, side: int) -> None:
 def _add_car(ctx: _Context, poly: Array, centre: Array, heading: Array, length: float, width: float) -> None:
     rng, ids = ctx.rng, ctx.tiles.ids
     y_high, y_low = _ground_span(ctx.ground, poly)
-    colour = _CAR_COLOURS[rng.choice(len(_CAR_COLOURS), p=_CAR_WEIGHTS)] * rng.uniform(0.92, 1.05)
+    colour = CAR_COLOURS[rng.choice(len(CAR_COLOURS), p=CAR_WEIGHTS)] * rng.uniform(0.92, 1.05)
     yaw = _yaw_of(heading)
     oid = len(ctx.out.objects)
     bottom = y_low + 0.05
@@ -573,7 +607,7 @@ def place_objects(
         occupancy=_Occupancy(ground),
         out=_Builder(),
     )
-    runs = _runs(line)
+    runs = centreline_runs(line)
     for place in (_place_buildings, _place_poles, _place_cars, _place_trees):
         for a, b in runs:
             for side in (-1, 1):

@@ -16,6 +16,11 @@ and texture lookup):
    derivatives, anisotropic trilinear texture sampling, box-filtered road paint, Lambert +
    ambient light with precomputed ground shadows, distance haze, and the sky.
 
+A world under a condition (``World.with_condition``) adds to this: moving traffic placed at the
+frame's time (``render(..., time_s=)``) with shadows of its own, bare crowns hit only on their
+twigs, and in the shading the per-pixel effects of ``effects`` (snow, wet streets, headlights,
+street lights, lit windows, rain, fog, lower contrast). The base world runs none of it.
+
 Speed notes, measured on the 2-core target: numpy masked operations (``np.where``, boolean
 indexing, ``np.copyto(where=)``, ``np.mod``) cost 10-20 times an arithmetic pass, and
 broadcasting over a trailing axis of 3 about 4 times three 2-D passes. So masks are applied as
@@ -31,12 +36,15 @@ import cv2
 import numpy as np
 
 from models.data.kitti import Intrinsics
+from models.data.synth import effects
 from models.data.synth import street as st
+from models.data.synth.conditions import CameraRig, condition_rng
 from models.data.synth.ground import ST_AO, ST_ARC, ST_DIST, ST_JUNCTION, ST_SUN, bilinear
 from models.data.synth.objects import Kind, Primitives
 from models.data.synth.street import Material
 from models.data.synth.textures import TILE, remap_grid, screen_derivatives
 from models.data.synth.tiles import ASPHALT_TILE_M, GRASS_TILE_M, PAVING_TILE_M
+from models.data.synth.traffic import ShadowPatch
 from models.data.synth.world import World
 from models.errors import ShapeError
 
@@ -113,6 +121,40 @@ class _PrimTable:
         )
 
 
+@dataclass(frozen=True)
+class _Scene:
+    """The primitives of one frame and what the renderer derives from them once."""
+
+    prims: Primitives
+    corners: Array  # (P, 8, 3)
+    radius: Array  # (P,)
+    cos_yaw: Array
+    sin_yaw: Array
+    table: _PrimTable
+
+    @classmethod
+    def of(cls, p: Primitives) -> _Scene:
+        return cls(
+            prims=p,
+            corners=p.corners() if len(p) else np.zeros((0, 8, 3)),
+            radius=np.linalg.norm(p.half, axis=1) if len(p) else np.zeros(0),
+            cos_yaw=np.cos(p.yaw).astype(_F),
+            sin_yaw=np.sin(p.yaw).astype(_F),
+            table=_PrimTable.of(p),
+        )
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """One view being rendered: the camera, the time, the scene at that time."""
+
+    R: Array  # (3, 3) world from camera
+    o: Array  # (3,) camera centre
+    time_s: float
+    scene: _Scene
+    shadows: ShadowPatch | None  # of the moving objects
+
+
 class Renderer:
     """Renders ``world`` through a pinhole camera with ``intrinsics`` (any pose, any size).
 
@@ -120,6 +162,8 @@ class Renderer:
     before it, so nothing pops in. ``haze_distance`` (m): the 1/e distance of the haze.
     ``taps``: anisotropic texture taps per pixel. ``textures=False`` gives a flat-shaded render
     (every texture replaced by its mean colour), used to check that texture really is there.
+    ``rig``: how the camera sits on its car; the car's headlights (a condition's) follow the car.
+    A world's fog (``condition.fog_distance_m``) replaces ``haze_distance``.
     """
 
     def __init__(
@@ -131,11 +175,14 @@ class Renderer:
         haze_distance: float = 260.0,
         taps: int = 3,
         textures: bool = True,
+        rig: CameraRig | None = None,
     ) -> None:
         self.world = world
         self.intr = intrinsics
+        self.rig = CameraRig() if rig is None else rig
+        cond = world.condition
         self.max_distance = float(max_distance)
-        self.haze_distance = float(haze_distance)
+        self.haze_distance = float(haze_distance if cond.fog_distance_m is None else cond.fog_distance_m)
         self.taps = int(taps)
         self.textures = bool(textures)
         W, H = intrinsics.width, intrinsics.height
@@ -147,12 +194,14 @@ class Renderer:
         v0, v1 = (-0.5 - intrinsics.cy) / intrinsics.fy, (H - 0.5 - intrinsics.cy) / intrinsics.fy
         planes = np.array([[1.0, 0.0, -u0], [-1.0, 0.0, u1], [0.0, 1.0, -v0], [0.0, -1.0, v1]])
         self.planes = planes / np.linalg.norm(planes, axis=1, keepdims=True)
-        p = world.primitives
-        self.corners = p.corners() if len(p) else np.zeros((0, 8, 3))
-        self.radius = np.linalg.norm(p.half, axis=1) if len(p) else np.zeros(0)
-        self.cos_yaw = np.cos(p.yaw).astype(_F)
-        self.sin_yaw = np.sin(p.yaw).astype(_F)
-        self.prim_table = _PrimTable.of(p)
+        self.scene = _Scene.of(world.primitives)
+        # the base world (nothing of a condition) takes exactly the code path it always has
+        self.plain = cond.is_base
+        self.lamp_heads = effects.lamp_heads(world.objects, len(world.primitives)) if cond.street_lights else None
+        # one wind for the whole drive: the rain's slant (x per unit of y)
+        self.rain_slant = (
+            float(condition_rng(world.seed, cond.name, 2).uniform(-0.35, -0.05)) if cond.rain_streaks else 0.0
+        )
         g = world.ground
         # one contiguous plane per channel: cv2.remap of a 3- or 5-channel float grid costs 4-10
         # times one of a single plane (measured), so each channel is looked up on its own
@@ -164,20 +213,33 @@ class Renderer:
 
     # ------------------------------------------------------------------ public
 
-    def render(self, T_world_camera: Array) -> RenderResult:
-        """Render the view of camera pose ``T_world_camera`` (4, 4)."""
+    def render(self, T_world_camera: Array, *, time_s: float = 0.0) -> RenderResult:
+        """Render the view of camera pose ``T_world_camera`` (4, 4) at ``time_s`` seconds into
+        the drive (it places a condition's moving traffic and rain; the base world is static)."""
         T = np.asarray(T_world_camera, dtype=np.float64)
         if T.shape != (4, 4):
             raise ShapeError(f"render: expected a (4, 4) pose, got {T.shape}")
         R, o = T[:3, :3], T[:3, 3]
+        frame = self._frame(R, o, float(time_s))
         D = [_F(R[k, 0]) * self.ru[None, :] + _F(R[k, 1]) * self.rv[:, None] + _F(R[k, 2]) for k in range(3)]
         # objects first: the ground is then solved only where no object is hit, or where the
         # hit lies below the ground (the sunk foot of a building), which is about half the image
         depth = np.full(D[0].shape, _BIG, _F)
         pid = np.full(depth.shape, -1, np.int32)
-        self._objects(R, o, D, depth, pid)
+        self._objects(frame, D, depth, pid)
         hsamp = self._ground(o, D, depth, pid)
-        return self._shade(o, D, depth, pid, hsamp)
+        return self._shade(frame, D, depth, pid, hsamp)
+
+    def _frame(self, R: Array, o: Array, time_s: float) -> _Frame:
+        """The scene at ``time_s``: the world's primitives, then its traffic's there and then."""
+        traffic = self.world.traffic
+        if traffic is None:
+            return _Frame(R=R, o=o, time_s=time_s, scene=self.scene, shadows=None)
+        moving = traffic.primitives_at(time_s, o[[0, 2]], self.max_distance + 10.0)
+        ahead = R[[0, 2], 2] / max(float(np.hypot(R[0, 2], R[2, 2])), 1e-9)
+        shadows = traffic.shadows(moving, self.world.sky.sun, o[[0, 2]] + 40.0 * ahead)
+        scene = _Scene.of(self.world.primitives.concatenate(moving))
+        return _Frame(R=R, o=o, time_s=time_s, scene=scene, shadows=shadows)
 
     # ------------------------------------------------------------------ ground
 
@@ -300,19 +362,19 @@ class Renderer:
 
     # ------------------------------------------------------------------ objects
 
-    def _visible(self, R: Array, o: Array) -> tuple[Array, Array, Array]:
+    def _visible(self, scene: _Scene, R: Array, o: Array) -> tuple[Array, Array, Array]:
         """Indices of primitives in view, their screen rectangles (K, 4) r0 r1 c0 c1, nearest depth."""
-        p = self.world.primitives
+        p = scene.prims
         if len(p) == 0:
             return np.zeros(0, int), np.zeros((0, 4), int), np.zeros(0)
         cc = (p.centre - o) @ R  # camera frame, (P, 3)
-        rho = self.radius
+        rho = scene.radius
         ok = (cc[:, 2] > -rho) & (np.linalg.norm(cc, axis=1) < self.max_distance + rho)
         ok &= np.all(cc @ self.planes.T > -rho[:, None], axis=1)
         idx = np.nonzero(ok)[0]
         if len(idx) == 0:
             return idx, np.zeros((0, 4), int), np.zeros(0)
-        cam = (self.corners[idx] - o) @ R  # (K, 8, 3)
+        cam = (scene.corners[idx] - o) @ R  # (K, 8, 3)
         # clip the box edges against the near plane so that rectangles of boxes beside or
         # behind the camera stay tight and correct
         edges = np.array([(a, b) for a in range(8) for b in range(8) if a < b and bin(a ^ b).count("1") == 1])
@@ -343,9 +405,11 @@ class Renderer:
         rects = np.stack([r0, r1, c0, c1], 1)[keep][order]
         return idx[keep][order], rects, znear[keep][order]
 
-    def _objects(self, R: Array, o: Array, D: list[Array], depth: Array, pid: Array) -> None:
-        p = self.world.primitives
-        idx, rects, znear = self._visible(R, o)
+    def _objects(self, frame: _Frame, D: list[Array], depth: Array, pid: Array) -> None:
+        scene, o = frame.scene, frame.o
+        p = scene.prims
+        idx, rects, znear = self._visible(scene, frame.R, o)
+        twigs = self.world.pattern if self.world.condition.bare_trees else None
         Dx, Dy, Dz = D
         for k, (r0, r1, c0, c1), zn in zip(idx, rects, znear, strict=True):
             zbuf = depth[r0:r1, c0:c1]
@@ -356,9 +420,11 @@ class Renderer:
             h = p.half[k]
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
                 if p.kind[k] == Kind.BOX:
-                    t = _box_hit(rel, h, self.cos_yaw[k], self.sin_yaw[k], dx, dy, dz)
+                    t = _box_hit(rel, h, scene.cos_yaw[k], scene.sin_yaw[k], dx, dy, dz)
                 elif p.kind[k] == Kind.CYLINDER:
                     t = _cylinder_hit(rel, h, dx, dy, dz)
+                elif twigs is not None and p.material[k] == Material.TREE:
+                    t = effects.twig_crown_hit(rel, h, dx, dy, dz, twigs, _NEAR)
                 else:
                     t = _ellipsoid_hit(rel, h, dx, dy, dz)
                 closer = t < zbuf
@@ -369,8 +435,8 @@ class Renderer:
 
     # ------------------------------------------------------------------ shading
 
-    def _shade(self, o: Array, D: list[Array], depth: Array, pid: Array, hsamp: list[Array]) -> RenderResult:
-        world = self.world
+    def _shade(self, frame: _Frame, D: list[Array], depth: Array, pid: Array, hsamp: list[Array]) -> RenderResult:
+        world, o = self.world, frame.o
         sky = depth >= _F(0.5) * _BIG
         sky_idx = np.flatnonzero(sky)
         t = depth * ~sky
@@ -401,11 +467,13 @@ class Renderer:
             Material.SIDEWALK + ri * (Material.ROAD - Material.SIDEWALK) + gi * (Material.GRASS - Material.SIDEWALK)
         ).astype(np.uint8)
         sun_vis, ao = streets[ST_SUN], streets[ST_AO]
+        if frame.shadows is not None:
+            sun_vis, ao = _moving_shadows(frame.shadows, P, sun_vis, ao)
 
         objs = np.flatnonzero(pid >= 0)
         tint = None
         if len(objs):
-            tint = self._object_attributes(objs, pid, P, material, tex, u, v, normal)
+            tint = self._object_attributes(frame.scene.table, objs, pid, P, material, tex, u, v, normal)
             sun_vis.ravel()[objs] = 1.0
             ao.ravel()[objs] = 1.0
         material.ravel()[sky_idx] = Material.SKY
@@ -424,6 +492,7 @@ class Renderer:
 
         on_street = (pid < 0) & ~sky & (dist < st.SIDEWALK_OUTER_M + 1.0)
         self._paint(albedo, material, on_street, dist, arc, streets[ST_JUNCTION])
+        wet = None if self.plain else self._condition_albedo(albedo, pid, material, sky, dist, gf, normal, P)
 
         sky_def = world.sky
         sun = sky_def.sun.astype(_F)
@@ -447,15 +516,127 @@ class Renderer:
             plane = albedo[c] * (ambient * amb[c] + direct * sun_col[c])
             plane += haze * (horizon[c] + grad * (zenith[c] - horizon[c]))
             rad.append(plane)
+        if not self.plain:
+            if wet is not None:
+                effects.sky_reflection(rad, wet, D, self.ray_len, normal, horizon, zenith, clear)
+            self._condition_lights(rad, albedo, frame, P, normal, pid, sky, clear, material, (u, v), (col, row))
         if len(sky_idx):
             sky_rgb = self._sky([d.ravel()[sky_idx] for d in D], self.ray_len.ravel()[sky_idx])
             for c in range(3):
                 rad[c].ravel()[sky_idx] = sky_rgb[c]
+        if not self.plain:
+            self._condition_finish(rad, frame)
         radiance = cv2.merge(rad)
         image = cv2.convertScaleAbs(radiance, alpha=255.0)
         out_depth = depth.copy()
         out_depth.ravel()[sky_idx] = np.inf
         return RenderResult(image=image, depth=out_depth, material=material, radiance=radiance)
+
+    def _condition_albedo(
+        self,
+        albedo: list[Array],
+        pid: Array,
+        material: Array,
+        sky: Array,
+        dist: Array,
+        grassy: Array,
+        normal: list[Array],
+        P: list[Array],
+    ) -> Array | None:
+        """Snow, fallen leaves and autumn grass on the albedo planes, and wet surfaces darkened;
+        returns how wet each pixel is (None when dry)."""
+        cond, pattern = self.world.condition, self.world.pattern
+        ground = ((pid < 0) & ~sky).astype(_F)
+        noise = None if pattern is None else effects.world_noise(pattern, P[0], P[2])
+        if cond.snow or cond.fallen_leaves or cond.grass_tint is not None:
+            # roofs, car roofs and bonnets; not the twigs of bare trees, which hold little snow
+            facing = np.clip((-normal[1] - _F(0.5)) / _F(0.35), _F(0.0), _F(1.0))
+            up = facing * ((pid >= 0) & (material != Material.TREE))
+            effects.cover(
+                albedo,
+                snow=cond.snow,
+                leaves=cond.fallen_leaves,
+                grass_tint=cond.grass_tint,
+                dist=dist,
+                ground=ground,
+                grassy=grassy,
+                up=up,
+                noise=noise,
+            )
+        if not cond.wet:
+            return None
+        wet = effects.wetness(cond.wet, dist, ground, noise)
+        for c in range(3):
+            albedo[c] *= _F(1.0) - _F(0.55) * wet
+        return wet
+
+    def _condition_lights(
+        self,
+        rad: list[Array],
+        albedo: list[Array],
+        frame: _Frame,
+        P: list[Array],
+        normal: list[Array],
+        pid: Array,
+        sky: Array,
+        clear: Array,
+        material: Array,
+        uv: tuple[Array, Array],
+        grid: tuple[Array, Array],
+    ) -> None:
+        """Light after dark, added to the radiance planes: what the headlights and street lights
+        light up, and what glows itself (lamp heads, lit windows, the lamps of moving cars)."""
+        cond, world = self.world.condition, self.world
+        if not (cond.headlights or cond.street_lights or cond.lit_windows):
+            return
+        solid = (~sky).astype(_F)
+        lit = [np.zeros_like(solid) for _ in range(3)]
+        glow = [np.zeros_like(solid) for _ in range(3)]
+        if cond.headlights:
+            R_car = frame.R @ self.rig.rotation().T
+            e = effects.headlight(P, normal, R_car, frame.o, self.rig.height_m) * (_F(cond.headlights) * solid)
+            for c in range(3):
+                lit[c] += e * _F(effects.HEADLIGHT[c])
+            moving = (pid >= len(world.primitives)) & (material == Material.CAR) & (albedo[3] < 0.5)
+            lamp = moving & (np.maximum(np.maximum(albedo[0], albedo[1]), albedo[2]) > 0.6)
+            for c in range(3):
+                glow[c] += lamp * albedo[c] * _F(1.6)
+        if cond.street_lights and world.street_light is not None and self.lamp_heads is not None:
+            facing = _F(0.25) + _F(0.75) * np.clip(-normal[1], _F(0.0), _F(1.0))
+            e = remap_grid(world.street_light, *grid) * facing * (_F(cond.street_lights) * solid)
+            heads = np.zeros(len(frame.scene.prims) + 1, bool)  # the last entry is pid -1 (no object)
+            heads[: len(self.lamp_heads)] = self.lamp_heads
+            head = heads[pid] & (normal[1] > 0.3)  # the bottom face of a lamp head
+            for c in range(3):
+                lit[c] += e * _F(effects.STREET_LIGHT[c])
+                glow[c] += head * _F(3.0 * effects.STREET_LIGHT[c])
+        if cond.lit_windows:
+            windows = effects.window_glow(*uv, pid, cond.lit_windows) * (material == Material.BUILDING)
+            # the panes, not the wall; curtains and blinds (the glass's own brightness) show
+            lum = (albedo[0] + albedo[1] + albedo[2]) * _F(1.0 / 3.0)
+            windows *= (_F(1.0) - albedo[3]) * np.clip(_F(0.15) + _F(1.6) * lum, _F(0.0), _F(1.0))
+            for c in range(3):
+                glow[c] += windows * _F(0.55 * effects.WINDOW_LIGHT[c])
+        # a little bloom, as a camera lens gives bright lights at night
+        sigma = 0.006 * self.intr.width
+        for c in range(3):
+            g = glow[c] * clear
+            rad[c] += albedo[c] * lit[c] * clear + g + _F(0.6) * cv2.GaussianBlur(g, (0, 0), sigma)
+
+    def _condition_finish(self, rad: list[Array], frame: _Frame) -> None:
+        """Rain streaks over the whole image, then the condition's contrast."""
+        cond = self.world.condition
+        if cond.rain_streaks:
+            rng = condition_rng(self.world.seed, cond.name, 1, round(frame.time_s * 1000.0))
+            streaks = effects.rain_streaks(
+                self.intr.height, self.intr.width, rng, cond.rain_streaks, self.rain_slant
+            ) * _F(0.1)
+            for c in range(3):
+                rad[c] += streaks
+        if cond.contrast != 1.0:
+            k, pivot = _F(cond.contrast), _F(0.4)
+            for c in range(3):
+                rad[c] = pivot + k * (rad[c] - pivot)
 
     def _paint(
         self, albedo: list[Array], material: Array, mask: Array, dist: Array, arc: Array, junction: Array
@@ -505,6 +686,7 @@ class Renderer:
 
     def _object_attributes(
         self,
+        pt: _PrimTable,
         objs: Array,
         pid: Array,
         P: list[Array],
@@ -516,7 +698,6 @@ class Renderer:
     ) -> list[Array]:
         """Write texture coordinates, normals and materials of the object pixels ``objs`` (flat
         indices) into the full-image arrays; return their tint planes [R, G, B], each (len(objs),)."""
-        pt = self.prim_table
         k = pid.ravel()[objs]
         rx, ry, rz = (P[j].ravel()[objs] - pt.centre[j][k] for j in range(3))
         hx, hy, hz = (pt.half[j][k] for j in range(3))
@@ -607,10 +788,28 @@ class Renderer:
         cover = (0.8 * cover).astype(_F)
         glow = np.maximum(dx * _F(s.sun[0]) + dy * _F(s.sun[1]) + dz * _F(s.sun[2]), _F(0.0)) ** 64 * _F(0.6)
         out = []
-        for c, cloud in enumerate((0.93, 0.93, 0.95)):
+        for c in range(3):
             col = _F(s.horizon[c]) + grad * _F(s.zenith[c] - s.horizon[c])
-            out.append((col + cover * (_F(cloud) - col) + glow * _F(s.sun_colour[c])).astype(_F))
+            out.append((col + cover * (_F(s.cloud_colour[c]) - col) + glow * _F(s.sun_colour[c])).astype(_F))
+        if s.horizon_glow is not None:
+            # sunrise and sunset: the sky near the horizon warms towards the sun's side
+            sx, sz = float(s.sun[0]), float(s.sun[2])
+            norm = max(float(np.hypot(sx, sz)), 1e-9)
+            towards = (
+                _F(0.5)
+                + _F(0.5) * (dx * _F(sx / norm) + dz * _F(sz / norm)) / np.maximum(np.sqrt(dx * dx + dz * dz), _F(1e-6))
+            ) ** 3
+            low = (_F(1.0) - up) ** 4
+            for c in range(3):
+                out[c] += towards * low * _F(s.horizon_glow[c])
         return out
+
+
+def _moving_shadows(patch: ShadowPatch, P: list[Array], sun_vis: Array, ao: Array) -> tuple[Array, Array]:
+    """``sun_vis`` and ``ao`` darkened by the moving objects' shadows at the hit points ``P``."""
+    inv = _F(1.0 / patch.res)
+    col, row = (P[0] - _F(patch.x0)) * inv, (P[2] - _F(patch.z0)) * inv
+    return sun_vis * remap_grid(patch.sun, col, row), ao * remap_grid(patch.ao, col, row)
 
 
 def _box_hit(rel: Array, h: Array, c: float, s: float, dx: Array, dy: Array, dz: Array) -> Array:

@@ -33,6 +33,7 @@ class Material(IntEnum):
     CAR = 7
     POLE = 8
     TREE = 9
+    PERSON = 10  # pedestrians of the ``traffic`` condition
 
 
 ROAD_HALF_WIDTH_M = 5.5

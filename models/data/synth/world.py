@@ -4,16 +4,25 @@ The world is defined in world coordinates (KITTI convention: the camera frame of
 down), not per frame, so a revisited place looks the same on every pass, and a query rendered
 at any pose (relocalization) sees the same scene. Everything is drawn from ``seed``: the same
 seed and route give a bit-identical world.
+
+A condition (``conditions.Condition``: another time of day, weather, season, traffic) is
+applied to the built world by ``World.with_condition``: it changes the sky, the trees, the
+parked cars and the baked ground shadows, and adds what only it has (moving traffic, the
+street lights' light), drawing from a random stream of its own.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
+from models.data.kitti import KITTI_FRAME_S
+from models.data.synth import effects
+from models.data.synth.conditions import BASE, Condition, condition_rng
 from models.data.synth.ground import (
     ST_AO,
     ST_ARC,
@@ -25,11 +34,12 @@ from models.data.synth.ground import (
     build_ground,
     route_centreline,
 )
-from models.data.synth.objects import Kind, Primitives, SceneObject, place_objects
+from models.data.synth.objects import Kind, Primitives, SceneObject, place_objects, shadow_points
 from models.data.synth.street import ground_material
 from models.data.synth.textures import TextureAtlas
 from models.data.synth.tiles import build_tiles, periodic_noise
-from models.errors import ShapeError
+from models.data.synth.traffic import Traffic, build_traffic, rearrange_parked
+from models.errors import ConfigError, ShapeError
 
 Array = np.ndarray
 
@@ -48,6 +58,8 @@ class Sky:
     horizon: Array  # (3,)
     clouds: Array  # (256, 256) float32 periodic noise, unit variance
     cloud_cover: float
+    cloud_colour: Array = field(default_factory=lambda: np.array([0.93, 0.93, 0.95]))
+    horizon_glow: Array | None = None  # (3,) added near the horizon towards the sun (sunrise, sunset)
 
     @classmethod
     def random(cls, rng: np.random.Generator) -> Sky:
@@ -89,15 +101,28 @@ class World:
     atlas: TextureAtlas
     texture_ids: dict[str, int]
     sky: Sky
+    condition: Condition = BASE
+    traffic: Traffic | None = None  # the condition's moving cars and pedestrians
+    street_light: Array | None = None  # (rows, cols) float32 light of the street lights on the ground grid
+    pattern: Array | None = None  # (256, 256) float32 periodic noise of the condition (snow, puddles, twigs)
 
     @classmethod
-    def build(cls, route_poses: Array, seed: int, *, streets: Sequence[Array] = ()) -> World:
+    def build(
+        cls,
+        route_poses: Array,
+        seed: int,
+        *,
+        streets: Sequence[Array] = (),
+        condition: Condition = BASE,
+        camera_xz: Array | None = None,
+    ) -> World:
         """The world around ``route_poses`` (N, 4, 4): the road follows the (deduplicated) path,
         the ground lies 1.65 m below every camera, objects keep clear of the route.
 
         ``streets``: optional centrelines (M, 2) in world (x, z) of streets the route does not
         drive (side streets of its junctions); they get road, sidewalks and buildings too, and
-        buildings keep clear of them as of the route.
+        buildings keep clear of them as of the route. ``condition``: see :meth:`with_condition`,
+        where ``camera_xz`` is explained.
         """
         route_poses = np.asarray(route_poses, dtype=np.float64)
         if route_poses.ndim != 3 or route_poses.shape[1:] != (4, 4) or len(route_poses) == 0:
@@ -119,6 +144,51 @@ class World:
             atlas=TextureAtlas.from_tiles(tiles.tiles),
             texture_ids=dict(tiles.ids),
             sky=sky,
+        ).with_condition(condition, camera_xz=camera_xz)
+
+    def with_condition(self, condition: Condition, *, camera_xz: Array | None = None) -> World:
+        """This world under ``condition``: itself for the base condition, else a new world.
+
+        Its own draws (parked cars, traffic, tree colours, noise) come from
+        ``condition_rng(seed, condition.name)``, in a fixed order. Moving traffic keeps clear of
+        the camera at ``camera_xz`` (N, 2), one row per frame (default: the route's cameras);
+        pass it when the camera drives another lane.
+        """
+        if condition.is_base:
+            return self
+        if not self.condition.is_base:
+            raise ConfigError(f"with_condition: this world already has condition {self.condition.name!r}")
+        rng = condition_rng(self.seed, condition.name)
+        cams = self.route_poses[:, [0, 2], 3] if camera_xz is None else np.asarray(camera_xz, np.float64)
+        if cams.ndim != 2 or cams.shape[1] != 2:
+            raise ShapeError(f"with_condition: expected camera_xz (N, 2), got {cams.shape}")
+        ground = dataclasses.replace(self.ground, street=self.ground.street.copy())
+        prims, objects = self.primitives, self.objects
+        if condition.traffic:
+            prims, objects = rearrange_parked(rng, prims, objects, ground, cams)
+        prims = _seasonal_trees(rng, prims, objects, condition, self.texture_ids)
+        sky = _condition_sky(self.sky, condition)
+        if condition.moves_sun or condition.traffic or condition.bare_trees:
+            casts = None
+            if condition.bare_trees:  # a bare crown's twigs cast no shadow worth baking
+                casts = np.ones(len(prims), bool)
+                casts[[o.primitives[1] for o in objects if o.kind == "tree"]] = False
+            _shade_ground(ground, prims, objects, sky.sun, casts=casts)
+        traffic = None
+        if condition.traffic:
+            traffic = build_traffic(rng, self.centreline, ground, self.texture_ids, cams, KITTI_FRAME_S)
+        lights = effects.street_light_grid(ground, prims, objects) if condition.street_lights else None
+        needs_noise = condition.snow or condition.fallen_leaves or condition.wet or condition.bare_trees
+        return dataclasses.replace(
+            self,
+            ground=ground,
+            primitives=prims,
+            objects=objects,
+            sky=sky,
+            condition=condition,
+            traffic=traffic,
+            street_light=lights,
+            pattern=periodic_noise(rng, 6.0, 256) if needs_noise else None,
         )
 
     def ground_y(self, x: Array, z: Array) -> Array:
@@ -135,39 +205,67 @@ class World:
         return ground_material(st[..., ST_DIST], st[..., ST_ARC], st[..., ST_JUNCTION])
 
 
-def _shadow_points(prims: Primitives, k: int) -> Array:
-    """Points (M, 3) on or around primitive k whose sun projections hull its shadow."""
-    c, h = prims.centre[k], prims.half[k]
-    if prims.kind[k] == Kind.BOX:
-        return prims.corners()[k] if len(prims) else np.zeros((0, 3))
-    ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
-    if prims.kind[k] == Kind.CYLINDER:
-        ring = np.stack([h[0] * np.cos(ang), np.zeros_like(ang), h[2] * np.sin(ang)], 1)
-        return np.concatenate([c + ring + [0, -h[1], 0], c + ring + [0, h[1], 0]])
-    pts = []
-    for lat in np.linspace(-1.2, 1.2, 5):
-        pts.append(
-            np.stack(
-                [
-                    h[0] * np.cos(lat) * np.cos(ang),
-                    h[1] * np.sin(lat) * np.ones_like(ang),
-                    h[2] * np.cos(lat) * np.sin(ang),
-                ],
-                1,
-            )
+def _condition_sky(sky: Sky, c: Condition) -> Sky:
+    """The world's sky with the condition's sun and colours (its own where the condition has none)."""
+
+    def pick(value: object, own: Array) -> Array:
+        return own if value is None else np.asarray(value, np.float64)
+
+    sun = sky.sun
+    if c.moves_sun:
+        az = np.arctan2(sun[0], sun[2]) + np.radians(c.sun_azimuth_offset_deg)
+        el = np.arcsin(-sun[1]) if c.sun_elevation_deg is None else np.radians(c.sun_elevation_deg)
+        sun = np.array([np.cos(el) * np.sin(az), -np.sin(el), np.cos(el) * np.cos(az)])
+    return dataclasses.replace(
+        sky,
+        sun=sun,
+        sun_colour=pick(c.sun_colour, sky.sun_colour),
+        ambient=pick(c.ambient, sky.ambient),
+        zenith=pick(c.zenith, sky.zenith),
+        horizon=pick(c.horizon, sky.horizon),
+        cloud_cover=sky.cloud_cover if c.cloud_cover is None else float(c.cloud_cover),
+        cloud_colour=pick(c.cloud_colour, sky.cloud_colour),
+        horizon_glow=None if c.horizon_glow is None else np.asarray(c.horizon_glow, np.float64),
+    )
+
+
+def _seasonal_trees(
+    rng: np.random.Generator, prims: Primitives, objects: list[SceneObject], c: Condition, ids: dict[str, int]
+) -> Primitives:
+    """Crowns in autumn colours (one of the condition's tints per tree), or bare (bark-coloured twigs)."""
+    if not c.foliage_tints and not c.bare_trees:
+        return prims
+    crowns = np.array([o.primitives[1] for o in objects if o.kind == "tree"], int)
+    tint, face_tex = prims.tint.copy(), prims.face_tex.copy()
+    if c.foliage_tints:
+        pick = rng.integers(len(c.foliage_tints), size=len(crowns))
+        tint[crowns] *= np.asarray(c.foliage_tints, np.float32)[pick]
+    if c.bare_trees:
+        face_tex[crowns] = ids["bark"]
+        tint[crowns] = np.array([1.25, 1.2, 1.15], np.float32) * rng.uniform(0.85, 1.1, (len(crowns), 1)).astype(
+            np.float32
         )
-    return c + np.concatenate(pts)
+    return dataclasses.replace(prims, tint=tint, face_tex=face_tex)
 
 
-def _shade_ground(ground: GroundField, prims: Primitives, objects: list[SceneObject], sun: Array) -> None:
-    """Rasterise cast shadows (projected along the sun) and contact darkening into the street grid."""
+def _shade_ground(
+    ground: GroundField,
+    prims: Primitives,
+    objects: list[SceneObject],
+    sun: Array,
+    casts: Array | None = None,
+) -> None:
+    """Rasterise cast shadows (projected along the sun) and contact darkening into the street grid;
+    ``casts`` (P,) bool picks the primitives that cast shadows (default: all)."""
     rows, cols = ground.street.shape[:2]
     shadow = np.zeros((rows, cols), np.uint8)
     contact = np.zeros((rows, cols), np.uint8)
     sub = 8  # cv2 fixed-point shift of 3 bits
     corners = prims.corners() if len(prims) else np.zeros((0, 8, 3))
     for k in range(len(prims)):
-        pts = corners[k] if prims.kind[k] == Kind.BOX else _shadow_points(prims, k)
+        if casts is not None and not casts[k]:
+            continue
+        pts = corners[k] if prims.kind[k] == Kind.BOX else shadow_points(prims, k)
         base_y = float(ground.ground_y(prims.centre[k, 0], prims.centre[k, 2]))
         lam = (pts[:, 1] - base_y) / sun[1]
         xz = pts[:, [0, 2]] - lam[:, None] * sun[[0, 2]]
