@@ -5,6 +5,8 @@
   ground truth, as is usual for monocular baselines.
 * :func:`thumbnail_descriptors`: the trivial place-recognition baseline, 32x10 grey
   thumbnails compared by L2 distance.
+* :func:`hog_descriptors`: a classical global descriptor from a real library, scikit-image's
+  HOG over the whole image.
 """
 
 from __future__ import annotations
@@ -88,4 +90,34 @@ def thumbnail_descriptors(images: Sequence[np.ndarray] | np.ndarray, size: tuple
         t = cv2.resize(grey, size, interpolation=cv2.INTER_AREA).astype(np.float32).ravel()
         t -= t.mean()
         out.append(t / max(float(np.linalg.norm(t)), 1e-6))
+    return np.stack(out)
+
+
+HOG_IMAGE_SIZE = (160, 48)  # (width, height): the service images' 416x128, about 2.6x smaller
+
+
+def hog_descriptors(images: Sequence[np.ndarray] | np.ndarray, size: tuple[int, int] = HOG_IMAGE_SIZE) -> np.ndarray:
+    """(N, D) float32: HOG (Dalal and Triggs; scikit-image's, as OpenCV 5 no longer ships it) over
+    the whole image, a classical global place descriptor, unit-norm.
+
+    Each image is made grey and resized to ``size``; 16x16 blocks of 8x8 cells with 9
+    orientation bins, stepped by 8 pixels (19 x 5 blocks at 160x48: D = 3420). Gradients
+    see neither exposure nor a uniform haze, and blocks are contrast-normalised, so it is
+    a stronger baseline than thumbnails where the light changes and a weaker one where the
+    view shifts.
+    """
+    import cv2
+
+    w, h = size
+    if w % 8 or h % 8 or w < 16 or h < 16:
+        raise ShapeError(f"hog_descriptors: size must be multiples of 8, at least 16, got {size}")
+    from skimage.feature import hog
+
+    out = []
+    for im in images:
+        grey = cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im
+        small = cv2.resize(grey, size, interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+        d = hog(small, orientations=9, pixels_per_cell=(8, 8), cells_per_block=(2, 2), block_norm="L2-Hys")
+        d = np.asarray(d, dtype=np.float32)
+        out.append(d / max(float(np.linalg.norm(d)), 1e-6))
     return np.stack(out)

@@ -1,9 +1,11 @@
-"""The classical baselines the benchmarks stand our models beside: ORB VO and thumbnail retrieval."""
+"""The classical baselines the benchmarks stand our models beside: ORB VO, and thumbnail and HOG retrieval."""
 
 import numpy as np
+import pytest
 
-from models.baselines import orb_odometry, thumbnail_descriptors
+from models.baselines import hog_descriptors, orb_odometry, thumbnail_descriptors
 from models.data.kitti import KittiSequence, load_image
+from models.errors import ShapeError
 from models.geometry import relative_from_trajectory, rotation_angle
 from tests.utils.drives import tiny_drive
 
@@ -53,3 +55,25 @@ def test_thumbnails_are_zero_mean_unit_norm_and_exposure_blind():
     np.testing.assert_allclose(d.mean(1), 0, atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1, atol=1e-5)
     assert float(d[0] @ d[1]) > 0.99
+
+
+def test_hog_tells_places_apart_and_ignores_exposure_and_haze():
+    """Two rendered frames of one street a few metres apart, and a frame far away: HOG puts
+    the near pair closer, and neither a brighter exposure nor a uniform grey veil moves it."""
+    from models.data.kitti import KITTI_00_INTRINSICS
+    from models.data.synth import Renderer, World, make_procedural_drive
+
+    poses, streets = make_procedural_drive(3, 300)
+    world = World.build(poses, 3, streets=streets)
+    r = Renderer(world, KITTI_00_INTRINSICS.scaled(208, 64))
+    imgs = np.stack([r.render(poses[i]).image for i in (100, 102, 250)])
+    brighter = np.clip(imgs[0].astype(np.int32) * 1.3 + 10, 0, 255).astype(np.uint8)
+    veiled = (imgs[0] * 0.7 + 0.3 * 160).astype(np.uint8)
+    d = hog_descriptors(np.concatenate([imgs, brighter[None], veiled[None]]))
+    assert d.shape == (5, 3420) and d.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1, atol=1e-5)
+    dist = np.linalg.norm(d[0] - d[1:], axis=1)  # to: 2 frames on, 150 frames on, brighter, veiled
+    assert dist[0] < dist[1]
+    assert dist[2] < 0.25 * dist[1] and dist[3] < 0.5 * dist[1]
+    with pytest.raises(ShapeError, match="multiples of 8"):
+        hog_descriptors(imgs, size=(100, 40))

@@ -1,0 +1,186 @@
+"""The hard relocalization benchmark (issue 11 §2): a map of the base drive, queries from a
+world that changed.
+
+    python -m bench.reloc_conditions [--weights DIR] [--stride N] [--variants a,b,...]
+
+The map is the held-out KITTI-00 route rendered in its base condition (``render_heldout``):
+its keyframes chosen on the ground truth every 1.5 m / 5 degrees, with their true poses, so
+this measures place recognition, not VO drift. Every variant drives the same route through the
+same world (seed 2000), with another exposure and noise seed, under one change: each named
+condition of ``models.data.synth.conditions`` (light, weather, season, traffic), another lane,
+and another vehicle's camera (yaw, pitch, mounting height and field of view). Every ``stride``-th
+frame of a variant is a query.
+
+Reported per variant, for the mapping encoder, the 32x10 grey thumbnails and HOG
+(``models.baselines``): recall@1 and recall@5 within 5 m and 10 m of the query's true camera
+position. For the encoder, the Fig. 6 outlier test as the service runs it (``relocalize_loose``
+without the VO step): the share of wrong answers (the best keyframe farther than 10 m) that it
+flags, and the share of right ones (within 5 m) that it flags wrongly.
+
+The renders are cached beside the held-out ones (``--work``): about a minute each here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench._common import REPO, command_line, heldout_arguments, machine, set_threads, write_json
+from bench.reloc import recall
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One query drive: a label and the ``generate_sequence`` options that make it."""
+
+    label: str
+    options: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def folder_name(self) -> str:
+        return "c_" + "".join(ch if ch.isalnum() else "_" for ch in self.label)
+
+
+CONDITION_VARIANTS = ["morning", "evening", "dusk", "overcast", "fog", "rain", "autumn", "winter", "traffic"]
+VARIANTS = [
+    Variant("revisit (exposure and noise only)"),
+    *(Variant(c, {"condition": c}) for c in CONDITION_VARIANTS),
+    Variant("other lane (2.6 m left)", {"lateral_offset_m": -2.6}),
+    # KITTI's camera: 1.65 m up, 81 degrees wide; another vehicle's differs in every respect
+    Variant(
+        "other vehicle (yaw 4, pitch -3 deg, 1.95 m up, fov 95)",
+        {"camera_yaw_deg": 4.0, "camera_pitch_deg": -3.0, "mount_height_m": 1.95, "fov_deg": 95.0},
+    ),
+]
+QUERY_PHOTO_SEED = 3001  # every variant's exposure and noise: not the map's, not bench.reloc's
+
+
+def render_variant(shared: Path, root: Path, variant: Variant) -> str:
+    """Render (once) the held-out route as ``variant`` into ``root``; returns its sequence name."""
+    from models.data.synth.generate import generate_sequence
+    from models.train.default_weights import HELDOUT_WORLD_SEED
+
+    name = variant.folder_name
+    if not (root / "poses" / f"{name}.txt").exists():
+        generate_sequence(
+            root,
+            name,
+            route=shared / "data" / "kitti00" / "KITTI_00_gt.txt",
+            seed=HELDOUT_WORLD_SEED,
+            photometric=True,
+            photo_seed=QUERY_PHOTO_SEED,
+            **variant.options,
+        )
+    return name
+
+
+def load_frames(seq: Any, frames: np.ndarray) -> np.ndarray:
+    from models.data.kitti import load_image
+    from models.mapper import SERVICE_IMAGE_SIZE
+
+    return np.stack([load_image(seq.image_paths[int(i)], SERVICE_IMAGE_SIZE) for i in frames])
+
+
+def descriptors(images: np.ndarray, encoder: Any) -> dict[str, np.ndarray]:
+    from models.baselines import hog_descriptors, thumbnail_descriptors
+    from models.mapper import embed_images
+
+    return {
+        "encoder": np.concatenate([embed_images(encoder, images[s : s + 256]) for s in range(0, len(images), 256)]),
+        "thumbnails": thumbnail_descriptors(images),
+        "hog": hog_descriptors(images),
+    }
+
+
+def outlier_rates(keyframes: Any, index: Any, q_emb: np.ndarray, q_pos: np.ndarray) -> dict[str, float | int | None]:
+    """The outlier test on each query's best match: flags among wrong answers and among right ones."""
+    from models.reloc import relocalize_loose
+
+    flagged, error = [], []
+    for e, p in zip(q_emb, q_pos, strict=True):
+        r = relocalize_loose(keyframes, query_embedding=e, index=index)
+        flagged.append(r.is_outlier)
+        error.append(float(np.linalg.norm(r.pose[:3, 3] - p)))
+    f, err = np.array(flagged), np.array(error)
+    wrong, right = err > 10.0, err <= 5.0
+    return {
+        "wrong_answers": int(wrong.sum()),
+        "wrong_flagged": None if not wrong.any() else float(f[wrong].mean()),
+        "right_flagged": None if not right.any() else float(f[right].mean()),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    heldout_arguments(parser)
+    parser.add_argument("--stride", type=int, default=3, help="query every N-th frame of each variant")
+    parser.add_argument("--variants", default=None, help="comma-separated labels' first words (default: all)")
+    parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "reloc_conditions.json")
+    args = parser.parse_args(argv)
+    set_threads(2)
+
+    from models.data.kitti import KittiSequence
+    from models.keyframes import select_keyframes
+    from models.mapper import load_mapper
+    from models.reloc import BruteForceIndex, KeyframeSet
+    from models.train.default_weights import render_heldout
+
+    chosen = VARIANTS
+    if args.variants:
+        wanted = {w.strip() for w in args.variants.split(",")}
+        chosen = [v for v in VARIANTS if v.label.split()[0] in wanted]
+    base = KittiSequence.open(args.work, render_heldout(args.shared, args.work))
+    poses = base.require_poses()
+    kf = select_keyframes(poses)
+    kf_pos = poses[kf, :3, 3]
+    encoder = load_mapper(args.weights / "mapper.pt")
+    t0 = time.perf_counter()
+    map_desc = descriptors(load_frames(base, kf), encoder)
+    print(f"map: {len(kf)} keyframes of the base drive ({time.perf_counter() - t0:.0f} s)", flush=True)
+    indexes = {name: BruteForceIndex(d) for name, d in map_desc.items()}
+    keyframes = KeyframeSet(poses=poses[kf], ids=np.arange(len(kf)), embeddings=map_desc["encoder"])
+
+    results: dict[str, Any] = {}
+    for variant in chosen:
+        t0 = time.perf_counter()
+        seq = KittiSequence.open(args.work, render_variant(args.shared, args.work, variant))
+        t_render = time.perf_counter() - t0
+        q = np.arange(0, len(seq), args.stride)
+        q_pos = seq.require_poses()[q, :3, 3]
+        q_desc = descriptors(load_frames(seq, q), encoder)
+        dist = np.linalg.norm(q_pos[:, None] - kf_pos[None], axis=2)
+        row: dict[str, Any] = {"queries": len(q), "render_s": round(t_render, 1)}
+        for name, idx in indexes.items():
+            _, ranked = idx.search(q_desc[name], 5)
+            row[name] = {
+                f"recall@{k}_{r:g}m": round(recall(dist, ranked, k, r), 3) for k in (1, 5) for r in (5.0, 10.0)
+            }
+        row["outlier_test"] = outlier_rates(keyframes, indexes["encoder"], q_desc["encoder"], q_pos)
+        results[variant.label] = row
+        e, t, h = (row[n]["recall@1_5m"] for n in ("encoder", "thumbnails", "hog"))
+        o = row["outlier_test"]
+        print(
+            f"{variant.label:55s} R@1 5m: encoder {e:.3f}  thumbnails {t:.3f}  hog {h:.3f}  "
+            f"flags: wrong {o['wrong_flagged']} of {o['wrong_answers']}, right {o['right_flagged']}",
+            flush=True,
+        )
+    write_json(
+        args.json,
+        {
+            "command": command_line("bench.reloc_conditions", argv),
+            "machine": machine(),
+            "map_keyframes": len(kf),
+            "query_photo_seed": QUERY_PHOTO_SEED,
+            "results": results,
+        },
+    )
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
