@@ -20,11 +20,14 @@ import platform
 import subprocess
 import sys
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from models.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[2]
 HELDOUT_WORLD_SEED = 2000
@@ -44,7 +47,11 @@ class Recipe:
     vo_samples_per_epoch: int = 19_200
     vo_channels: tuple[int, ...] = (32, 64, 128, 192, 256)
     vo_hidden: int = 512
-    mapper_epochs: int = 3
+    # 3 were enough for one condition; across conditions the validation recall still rose at 3
+    mapper_epochs: int = 8
+    # each drive is also rendered under this many of MAPPER_VARIANTS (the next ones in turn,
+    # drive by drive), for the mapper's cross-condition training (issue 11 §3)
+    variants_per_drive: int = 3
     seed: int = 0
 
     @classmethod
@@ -59,6 +66,7 @@ class Recipe:
             vo_channels=(8, 16, 16, 32, 32),
             vo_hidden=32,
             mapper_epochs=1,
+            variants_per_drive=1,
         )
 
 
@@ -75,24 +83,64 @@ def git_revision() -> str:
         return "unknown"
 
 
+# the other renders of a training drive the mapper learns to see as the same places: the
+# named conditions of models.data.synth.conditions, another lane, and another vehicle's camera
+# (drawn per drive, so that no one rig is learned; the held-out benchmark's rig is not among
+# them by construction, bench.reloc_conditions)
+MAPPER_VARIANTS = ("dusk", "fog", "rain", "winter", "traffic", "evening", "autumn", "overcast", "lane", "rig")
+
+
+def variant_options(variant: str, seed: int) -> dict[str, Any]:
+    """The ``generate_sequence`` options of one of :data:`MAPPER_VARIANTS` for the drive of ``seed``."""
+    if variant == "lane":
+        return {"lateral_offset_m": 2.6}
+    if variant == "rig":
+        rng = np.random.default_rng([seed, 7001])
+        return {
+            "camera_yaw_deg": float(rng.uniform(-6, 6)),
+            "camera_pitch_deg": float(rng.uniform(-3, 3)),
+            "mount_height_m": float(rng.uniform(1.3, 2.1)),
+            "fov_deg": float(rng.uniform(70, 100)),
+        }
+    if variant in MAPPER_VARIANTS:
+        return {"condition": variant}
+    raise ConfigError(f"unknown mapper variant {variant!r}; choose one of {', '.join(MAPPER_VARIANTS)}")
+
+
+def drive_variants(recipe: Recipe) -> dict[str, list[str]]:
+    """Each drive's variant sequence names (``<drive>_<variant>``), training drives then validation."""
+    seeds = [*recipe.train_seeds, recipe.val_seed]
+    k, n = recipe.variants_per_drive, len(MAPPER_VARIANTS)
+    return {
+        seq_name(seed): [f"{seq_name(seed)}_{MAPPER_VARIANTS[(i * k + j) % n]}" for j in range(min(k, n))]
+        for i, seed in enumerate(seeds)
+    }
+
+
 def render_training_data(recipe: Recipe, root: Path) -> list[str]:
-    """Render (or reuse) the training and validation drives; returns the training sequence names."""
+    """Render (or reuse) the training and validation drives and their variants; returns the
+    training sequence names."""
     from models.data.synth.generate import generate_sequence
 
+    variants = drive_variants(recipe)
     for seed, frames in [*((s, recipe.train_frames) for s in recipe.train_seeds), (recipe.val_seed, recipe.val_frames)]:
-        name = seq_name(seed)
-        if (root / "poses" / f"{name}.txt").exists():
-            continue  # a complete drive: the pose file is written last
-        generate_sequence(
-            root,
-            name,
-            frames=frames,
-            width=recipe.width,
-            height=recipe.height,
-            seed=seed,
-            photometric=True,
-            vibration=True,
-        )
+        for name in [seq_name(seed), *variants[seq_name(seed)]]:
+            if (root / "poses" / f"{name}.txt").exists():
+                continue  # a complete drive: the pose file is written last
+            options = variant_options(name.split("_", 1)[1], seed) if "_" in name else {}
+            generate_sequence(
+                root,
+                name,
+                frames=frames,
+                width=recipe.width,
+                height=recipe.height,
+                seed=seed,
+                photometric=True,
+                # the photometric seed differs per render: a variant is another day, not this one
+                photo_seed=seed if not options else zlib.crc32(name.encode()) % 100_000,
+                vibration=True,
+                **options,
+            )
     return [seq_name(s) for s in recipe.train_seeds]
 
 
@@ -203,7 +251,9 @@ def build_weights(
     if reuse_mapper:
         mapper_source = "reused: trained earlier by this recipe (see its train_config)"
     else:
-        t.run("train mapper", train_mapper, mapper_conf, data, train, out / "mapper.pt")
+        t.run(
+            "train mapper", train_mapper, mapper_conf, data, train, out / "mapper.pt", variants=drive_variants(recipe)
+        )
         mapper_source = "trained in this run"
     for stage, reused, log in (
         ("train VO", reuse_vo, "vo.log.jsonl"),
@@ -235,6 +285,7 @@ def build_weights(
             "renderer": "atdn synth (models.data.synth), photometric variation and camera vibration on",
             "train": dict.fromkeys(train, recipe.train_frames),
             "val": {val: recipe.val_frames},
+            "variants": drive_variants(recipe),
             "heldout": "KITTI-00 ground-truth route (../shared/data/kitti00/KITTI_00_gt.txt), "
             f"world seed {HELDOUT_WORLD_SEED}, never trained on",
         },

@@ -14,7 +14,14 @@ Beyond the paper: the autoencoder is trained as a *denoising* one. The encoder s
 photometrically augmented image (exposure gain, gamma, per-channel white balance, sensor
 noise, a small blur) while the decoder must reconstruct the clean image, and EDL acts on
 the codes of the augmented images. The code then has to describe the place, not the
-lighting, which is what relocalization under another day's light needs.
+lighting, which is what relocalization under another day's light needs. Where a sequence
+comes with *variants* (the same drive rendered under another condition, in another lane or
+from another vehicle's camera: ``models.data.synth.conditions``), the encoder's input is, with
+probability ``variant_prob``, the same keyframe seen in a random variant, and the decoder must
+still reconstruct the base image; EDL then pulls the code of that view towards its neighbours'
+as seen in other variants. Random occluders (``PhotometricAugment.occlusion_prob``: boxes of
+flat colour, as a parked van or a passing truck) stand for the objects that change, and a veil
+towards a grey (``veil_prob``) for haze and glare.
 
 Validation (the criterion for keeping the best checkpoint) is place recognition, the
 mapper's actual job (Fig. 6): frames that are *not* keyframes, photometrically perturbed
@@ -75,6 +82,14 @@ class PhotometricAugment:
     noise_std: tuple[float, float] = (0.0, 0.03)
     blur_prob: float = 0.3
     blur_sigma: tuple[float, float] = (0.4, 1.0)
+    # a veil towards a grey level (haze, fog, a low sun in the lens): y = c y + (1 - c) g, in a
+    # share ``veil_prob`` of the images, with the contrast c in ``veil_contrast``
+    veil_prob: float = 0.0
+    veil_contrast: tuple[float, float] = (0.4, 0.9)
+    veil_grey: tuple[float, float] = (0.3, 0.8)
+    # up to ``occluders`` boxes per image, each up to a quarter of the width and half the height
+    occlusion_prob: float = 0.0
+    occluders: int = 2
 
     def __call__(self, x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         """Perturb (B, 3, H, W) images in [0, 1]; randomness only from ``generator`` (on CPU)."""
@@ -93,7 +108,32 @@ class PhotometricAugment:
         if bool(blur.any()):
             y = torch.where(blur[:, None, None, None], _gaussian_blur(y, u(*self.blur_sigma)), y)
         noise = torch.randn(y.shape, generator=generator).to(x.device) * u(*self.noise_std, 1, 1, 1)
-        return (y + noise).clamp(0.0, 1.0)
+        y = (y + noise).clamp(0.0, 1.0)
+        if self.veil_prob > 0:
+            veiled = (torch.rand(b, generator=generator) < self.veil_prob).to(x.device)[:, None, None, None]
+            c, g = u(*self.veil_contrast, 1, 1, 1), u(*self.veil_grey, 1, 1, 1)
+            y = torch.where(veiled, c * y + (1 - c) * g, y)
+        if self.occlusion_prob > 0:
+            y = _occlude(y, self.occlusion_prob, self.occluders, generator)
+        return y
+
+
+def _occlude(x: torch.Tensor, prob: float, boxes: int, generator: torch.Generator) -> torch.Tensor:
+    """Paint up to ``boxes`` flat-coloured rectangles into each image chosen with ``prob``."""
+    b, _, h, w = x.shape
+    ys = torch.arange(h, device=x.device)[None, :, None]
+    xs = torch.arange(w, device=x.device)[None, None, :]
+    y = x
+    for _ in range(boxes):
+        r = torch.rand((b, 7), generator=generator).to(x.device)
+        on = r[:, 0] < prob
+        bw, bh = (0.05 + 0.2 * r[:, 1]) * w, (0.15 + 0.35 * r[:, 2]) * h
+        x0, y0 = r[:, 3] * (w - bw), h * 0.3 + r[:, 4] * (h * 0.7 - bh).clamp_min(0)
+        inside = (xs >= x0[:, None, None]) & (xs < (x0 + bw)[:, None, None])
+        inside = inside & (ys >= y0[:, None, None]) & (ys < (y0 + bh)[:, None, None]) & on[:, None, None]
+        colour = torch.rand((b, 3, 1, 1), generator=generator).to(x.device) * 0.8 + 0.1
+        y = torch.where(inside[:, None], colour, y)
+    return y
 
 
 def _gaussian_blur(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
@@ -132,7 +172,9 @@ class MapperTrainConfig:
     triplet_b: int = 12
     edl_min_baseline_m: float = 0.1
     denoise: bool = True
-    augment: PhotometricAugment = field(default_factory=PhotometricAugment)
+    augment: PhotometricAugment = field(default_factory=lambda: PhotometricAugment(veil_prob=0.3, occlusion_prob=0.3))
+    # where a sequence has variants: the share of inputs taken from a random variant
+    variant_prob: float = 0.6
     grad_clip: float = 5.0
     val_sequences: tuple[str, ...] = ()
     val_queries: int = 200
@@ -154,6 +196,8 @@ class MapperTrainConfig:
             raise ConfigError(f"warmup is a share of the steps in [0, 1], got {self.warmup}")
         if self.beta < 0 or self.lambda_edl < 0:
             raise ConfigError(f"loss weights must be >= 0, got beta={self.beta}, lambda_edl={self.lambda_edl}")
+        if not 0.0 <= self.variant_prob <= 1.0:
+            raise ConfigError(f"variant_prob is a probability, got {self.variant_prob}")
 
 
 @dataclass
@@ -168,6 +212,9 @@ class KeyframeData:
     query_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     query_images: np.ndarray | None = None  # (Q, h, w, 3) uint8, non-keyframes for validation
     query_positions: np.ndarray | None = None
+    # the same keyframes in other renders of the drive: (V, K, h, w, 3) uint8 and (V, K, 3)
+    variant_images: np.ndarray | None = None
+    variant_positions: np.ndarray | None = None
 
 
 @dataclass
@@ -195,8 +242,14 @@ def load_keyframes(
     conf: MapperTrainConfig,
     pose_file: str | Path | None = None,
     with_queries: bool = False,
+    variants: Sequence[str] = (),
 ) -> KeyframeData:
-    """Select a sequence's keyframes from its poses and load their images (and validation queries)."""
+    """Select a sequence's keyframes from its poses and load their images (and validation queries).
+
+    ``variants`` are other renders of the same drive (as many frames; their own pose files
+    give their positions). Their images of the keyframes are loaded too, and with
+    ``with_queries`` so are their images of the query frames, which join the queries.
+    """
     seq = KittiSequence.open(root, sequence)
     if pose_file is not None:
         poses = read_kitti_poses(pose_file)
@@ -221,6 +274,20 @@ def load_keyframes(
             data.query_frames = pick
             data.query_images = _load_images(seq, pick, conf.model, f"queries {sequence}", conf.progress)
             data.query_positions = poses[pick, :3, 3].copy()
+    images, positions = [], []
+    for name in variants:
+        other = KittiSequence.open(root, name)
+        other_poses = other.require_poses()
+        if len(other) != len(seq):
+            raise DataFormatError(other.root, f"variant {name} has {len(other)} frames, {sequence} has {len(seq)}")
+        images.append(_load_images(other, frames, conf.model, f"keyframes {name}", conf.progress))
+        positions.append(other_poses[frames, :3, 3])
+        if data.query_images is not None and data.query_positions is not None and len(data.query_frames):
+            q = _load_images(other, data.query_frames, conf.model, f"queries {name}", conf.progress)
+            data.query_images = np.concatenate([data.query_images, q])
+            data.query_positions = np.concatenate([data.query_positions, other_poses[data.query_frames, :3, 3]])
+    if images:
+        data.variant_images, data.variant_positions = np.stack(images), np.stack(positions)
     return data
 
 
@@ -244,6 +311,29 @@ def _triplet_batch(data: Sequence[KeyframeData], rows: np.ndarray, device: str) 
         pos.append(np.stack([data[s].positions[r[col]] for s, r in zip(rows[:, 0], rows, strict=True)]))
     x = to_tensor(np.concatenate(imgs), device)
     return x, torch.from_numpy(np.concatenate(pos)).float().to(device)
+
+
+def _variant_inputs(
+    data: Sequence[KeyframeData], rows: np.ndarray, prob: float, rng: np.random.Generator, device: str
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The encoder's inputs for a triplet batch where some come from variants: images (3B, 3, h, w)
+    and positions (3B, 3) laid out as :func:`_triplet_batch`'s, each element replaced with
+    probability ``prob`` by the same keyframe in a random variant of its sequence; None when
+    no sequence of the batch has variants."""
+    if not any(data[s].variant_images is not None for s in np.unique(rows[:, 0])):
+        return None
+    imgs, pos = [], []
+    for col in (1, 2, 3):
+        for s, r in zip(rows[:, 0], rows, strict=True):
+            d, k = data[s], r[col]
+            if d.variant_images is not None and d.variant_positions is not None and rng.random() < prob:
+                v = int(rng.integers(len(d.variant_images)))
+                imgs.append(d.variant_images[v, k])
+                pos.append(d.variant_positions[v, k])
+            else:
+                imgs.append(d.images[k])
+                pos.append(d.positions[k])
+    return to_tensor(np.stack(imgs), device), torch.from_numpy(np.stack(pos)).float().to(device)
 
 
 def mapper_loss(
@@ -374,8 +464,12 @@ def train_mapper(
     *,
     init: str | Path | None = None,
     pose_files: Mapping[str, str | Path] | None = None,
+    variants: Mapping[str, Sequence[str]] | None = None,
 ) -> Path:
     """Train (or with ``init``, fine-tune) the mapper on the keyframes of KITTI-format sequences.
+
+    ``variants`` maps a training or validation sequence to its other renders (see the module
+    docstring); a validation sequence's variants' frames join its queries.
 
     Writes the best checkpoint (by the validation criterion of the module docstring) to
     ``out``, the last one beside it as ``<out stem>.last.pt`` and one JSON line of losses
@@ -404,8 +498,19 @@ def train_mapper(
     unknown = set(pose_files) - set(sequences)
     if unknown:
         raise ConfigError(f"pose files given for sequences that are not trained on: {sorted(unknown)}")
-    train = [load_keyframes(root, s, conf, pose_files.get(s), with_queries=not conf.val_sequences) for s in sequences]
-    val = [load_keyframes(root, s, conf, with_queries=True) for s in conf.val_sequences] or train
+    variants = dict(variants or {})
+    unknown = set(variants) - set(sequences) - set(conf.val_sequences)
+    if unknown:
+        raise ConfigError(f"variants given for sequences that are neither trained nor validated on: {sorted(unknown)}")
+    train = [
+        load_keyframes(
+            root, s, conf, pose_files.get(s), with_queries=not conf.val_sequences, variants=variants.get(s, ())
+        )
+        for s in sequences
+    ]
+    val = [
+        load_keyframes(root, s, conf, with_queries=True, variants=variants.get(s, ())) for s in conf.val_sequences
+    ] or train
     rows = triplets(train, conf.triplet_a, conf.triplet_b)
     if not len(rows):
         sizes = {d.name: len(d.frames) for d in train}
@@ -425,6 +530,7 @@ def train_mapper(
         "keyframes": {d.name: len(d.frames) for d in train},
         "pose_source": {d.name: d.pose_source for d in train},
         "triplets": len(rows),
+        "variants": {name: list(v) for name, v in variants.items()},
         "val_sequences": list(conf.val_sequences),
         "val_queries": {d.name: len(d.query_frames) for d in val},
     }
@@ -464,7 +570,12 @@ def train_mapper(
         seen = 0
         for batch in it:
             clean, pos = _triplet_batch(train, batch, conf.device)
-            noisy = conf.augment(clean, gen) if conf.denoise else clean
+            inputs = _variant_inputs(train, batch, conf.variant_prob, rng, conf.device)
+            if inputs is not None:  # EDL on where each view was taken: a lane's offset is real
+                seen_from, pos = inputs
+            else:
+                seen_from = clean
+            noisy = conf.augment(seen_from, gen) if conf.denoise else seen_from
             warm = conf.warmup * total_steps
             terms = mapper_loss(model, clean, noisy, pos, conf, warmup=min(1.0, step / warm) if warm else 1.0)
             step += 1

@@ -83,3 +83,32 @@ def test_mapper_recognises_places_floor(clip) -> None:
     hit = np.linalg.norm(poses[kf[ids[:, 0]], :3, 3] - poses[queries, :3, 3], axis=1) <= 5.0
     print(f"mapper recall@1 within 5 m: {hit.mean():.3f}")
     assert hit.mean() > 0.8, hit.mean()
+
+
+def test_mapper_recognises_places_in_winter_floor(clip, tmp_path) -> None:
+    """The same clip rendered in winter (bare trees, snow at the roadside), matched against the
+    base clip's keyframes. Measured on this clip: 0.915 for the cross-condition mapper, 0.362 for
+    the one trained on one condition (on the whole route: 0.774 and 0.145, BENCHMARKS §12)."""
+    seq, images = clip
+    poses = seq.require_poses()
+    route = tmp_path / "route.txt"
+    write_kitti_poses(route, poses)
+    generate_sequence(
+        tmp_path,
+        "winter",
+        route=route,
+        seed=HELDOUT_WORLD_SEED,
+        photometric=True,
+        photo_seed=3001,
+        condition="winter",
+        workers=2,
+        progress=False,
+    )
+    winter = KittiSequence.open(tmp_path, "winter")
+    winter_images = np.stack([load_image(p) for p in winter.image_paths])
+    encoder = load_mapper(Path(weights_dir()) / "mapper.pt")
+    kf = select_keyframes(poses)
+    _, ids = BruteForceIndex(embed_images(encoder, images[kf])).search(embed_images(encoder, winter_images), 1)
+    hit = np.linalg.norm(poses[kf[ids[:, 0]], :3, 3] - winter.require_poses()[:, :3, 3], axis=1) <= 5.0
+    print(f"mapper recall@1 within 5 m in winter: {hit.mean():.3f}")
+    assert hit.mean() > 0.75, hit.mean()

@@ -18,6 +18,10 @@ def test_quick_recipe_builds_loadable_weights_and_a_manifest(tmp_path):
     assert manifest["mapper"]["version"] == mapper.metadata["version"]
     assert manifest["recipe"]["train_seeds"] == [101, 102]
     assert set(manifest["data"]["train"]) == {"101", "102"}
+    # each drive also rendered under one variant, the next in turn, and the mapper saw them
+    assert manifest["data"]["variants"] == {"101": ["101_dusk"], "102": ["102_fog"], "109": ["109_rain"]}
+    assert mapper.metadata["training_data"]["variants"] == manifest["data"]["variants"]
+    assert (tmp_path / "work" / "data" / "poses" / "102_fog.txt").is_file()
     assert meta["training_data"]["train_sequences"] == ["101", "102"]
     assert vo.config.channels == (8, 16, 16, 32, 32)
     assert set(manifest["seconds"]) >= {"render training drives", "train VO", "train mapper"}
@@ -36,3 +40,23 @@ def test_quick_recipe_builds_loadable_weights_and_a_manifest(tmp_path):
     assert reused["seconds"]["train VO"] == manifest["seconds"]["train VO"]  # carried over, not re-run
     assert reused["mapper"]["source"] == "trained in this run"
     assert reused["vo"]["version"] == manifest["vo"]["version"]
+
+
+def test_variant_options_are_the_conditions_a_lane_and_a_rig_of_each_drive():
+    import pytest
+
+    from models.errors import ConfigError
+    from models.train.default_weights import MAPPER_VARIANTS, drive_variants, variant_options
+
+    assert variant_options("fog", 101) == {"condition": "fog"}
+    assert variant_options("lane", 101) == {"lateral_offset_m": 2.6}
+    a, b = variant_options("rig", 101), variant_options("rig", 102)
+    assert a == variant_options("rig", 101) and a != b  # one rig per drive, drawn from its seed
+    for rig in (a, b):
+        assert abs(rig["camera_yaw_deg"]) <= 6 and abs(rig["camera_pitch_deg"]) <= 3
+        assert 1.3 <= rig["mount_height_m"] <= 2.1 and 70 <= rig["fov_deg"] <= 100
+    with pytest.raises(ConfigError, match="unknown mapper variant"):
+        variant_options("sunny", 101)
+    every = drive_variants(Recipe())
+    assert all(len(set(v)) == 3 for v in every.values())
+    assert {name.split("_", 1)[1] for v in every.values() for name in v} == set(MAPPER_VARIANTS)

@@ -205,3 +205,102 @@ def test_typer_commands(trained, tmp_path):
     assert head.metadata["mapper_version"] == mapper.metadata["version"]
     assert head.metadata["training_data"]["keyframe_frames"] == list(range(0, 40, 2))
     assert head.config.embedding_dim == 128
+
+
+def _variant_drive(root: Path, base: str, name: str, n: int = 40, shift_m: float = 0.0) -> None:
+    """Another render of ``base``'s drive: the same frames, darker and bluer (another light), its
+    camera ``shift_m`` to the side (another lane)."""
+    src, d = root / "sequences" / base, root / "sequences" / name
+    (d / "image_2").mkdir(parents=True)
+    for i in range(n):
+        img = cv2.imread(str(src / "image_2" / f"{i:06d}.png")).astype(np.float32)
+        img = img * np.array([0.9, 0.55, 0.45])  # BGR: the blue channel keeps the most
+        cv2.imwrite(str(d / "image_2" / f"{i:06d}.png"), img.astype(np.uint8))
+    write_calib(d / "calib.txt", KITTI_00_INTRINSICS.scaled(416, 128))
+    write_times(d / "times.txt", np.arange(n) * 0.1)
+    poses = make_pose(
+        np.broadcast_to(np.eye(3), (n, 3, 3)), np.stack([np.full(n, shift_m), np.zeros(n), np.arange(n) * STEP_M], 1)
+    )
+    write_kitti_poses(root / "poses" / f"{name}.txt", poses)
+
+
+def test_variants_feed_the_encoder_other_views_of_the_same_keyframes(tmp_path):
+    from models.train.mapper import _triplet_batch, _variant_inputs, load_keyframes
+
+    make_drive(tmp_path)
+    _variant_drive(tmp_path, "00", "00_dusk")
+    _variant_drive(tmp_path, "00", "00_lane", shift_m=2.6)
+    conf = tiny_conf()
+    data = load_keyframes(tmp_path, "00", conf, with_queries=True, variants=["00_dusk", "00_lane"])
+    plain = load_keyframes(tmp_path, "00", conf, with_queries=True)
+    assert data.variant_images is not None and data.variant_positions is not None
+    assert data.variant_images.shape == (2, *data.images.shape)
+    # the lane's keyframes are where its camera was, 2.6 m to the side of the same frames
+    np.testing.assert_allclose(data.variant_positions[1] - data.positions, np.tile([2.6, 0, 0], (len(data.frames), 1)))
+    # the variants' views of the query frames join the validation queries
+    assert len(data.query_images) == 3 * len(plain.query_images) == len(data.query_positions)
+
+    rows = triplets([data], 1, 3)
+    rng = np.random.default_rng(0)
+    x, pos = _variant_inputs([data], rows, 0.6, rng, "cpu")
+    clean, clean_pos = _triplet_batch([data], rows, "cpu")
+    replaced = (x - clean).abs().flatten(1).amax(1) > 0
+    share = float(replaced.float().mean())
+    assert 0.45 < share < 0.75, share  # about 60 % from a variant
+    moved = (pos - clean_pos).norm(dim=1) > 1.0
+    assert bool(moved.any()) and bool((moved <= replaced).all())  # only a variant's view moves
+    x_none, _ = _variant_inputs([data], rows, 0.0, rng, "cpu")
+    torch.testing.assert_close(x_none, clean)
+    assert _variant_inputs([plain], rows, 0.6, rng, "cpu") is None
+
+
+def test_training_with_variants_records_them_and_refuses_strangers(tmp_path):
+    make_drive(tmp_path)
+    _variant_drive(tmp_path, "00", "00_dusk")
+    out = tmp_path / "m.pt"
+    train_mapper(tiny_conf(epochs=1), tmp_path, ["00"], out, variants={"00": ["00_dusk"]})
+    meta = read_mapper_checkpoint(out).metadata
+    assert meta["training_data"]["variants"] == {"00": ["00_dusk"]}
+    with pytest.raises(ConfigError, match="neither trained nor validated"):
+        train_mapper(tiny_conf(epochs=1), tmp_path, ["00"], out, variants={"07": ["00_dusk"]})
+
+
+def test_occluders_paint_flat_boxes_in_the_chosen_images():
+    x = torch.full((64, 3, 32, 64), 0.5)
+    gen = torch.Generator().manual_seed(0)
+    y = PhotometricAugment(
+        gain=(1.0, 1.0),
+        gamma=(1.0, 1.0),
+        channel_gain=0.0,
+        bias=0.0,
+        noise_std=(0.0, 0.0),
+        blur_prob=0.0,
+        occlusion_prob=0.5,
+        occluders=1,
+    )(x, gen)
+    changed = (y != x).any(1)  # (B, H, W)
+    hit = changed.flatten(1).any(1)
+    assert 0.3 < float(hit.float().mean()) < 0.7
+    for img, mask in zip(y[hit], changed[hit], strict=True):
+        rows, cols = mask.any(1).nonzero(), mask.any(0).nonzero()
+        box = mask[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1]
+        assert bool(box.all())  # one solid rectangle
+        assert rows.min() >= 32 * 0.3 - 1  # occluders stand on the street, not in the sky
+        assert len(torch.unique(img[:, mask].T, dim=0)) == 1  # of one flat colour
+
+
+def test_the_veil_pulls_chosen_images_towards_one_grey():
+    rng = np.random.default_rng(0)
+    x = torch.from_numpy(rng.random((64, 3, 16, 32)).astype(np.float32))
+    plain = {"gain": (1.0, 1.0), "gamma": (1.0, 1.0), "channel_gain": 0.0, "bias": 0.0, "noise_std": (0.0, 0.0)}
+    y = PhotometricAugment(**plain, blur_prob=0.0, veil_prob=0.5, veil_contrast=(0.5, 0.5))(
+        x, torch.Generator().manual_seed(0)
+    )
+    veiled = (y - x).flatten(1).abs().amax(1) > 1e-6
+    assert 0.3 < float(veiled.float().mean()) < 0.7
+    # y = c x + (1 - c) g: the spread halves, and every pixel of an image moves towards one grey
+    spread = y[veiled].flatten(1).std(1) / x[veiled].flatten(1).std(1)
+    torch.testing.assert_close(spread, torch.full_like(spread, 0.5), atol=1e-4, rtol=0)
+    grey = (y[veiled] - 0.5 * x[veiled]) / 0.5
+    assert float((grey.flatten(1).amax(1) - grey.flatten(1).amin(1)).max()) < 1e-4
+    torch.testing.assert_close(y[~veiled], x[~veiled])
