@@ -216,6 +216,20 @@ def rain_streaks(height: int, width: int, rng: np.random.Generator, count: int, 
     return canvas
 
 
+def ellipsoid_quadratic(
+    rel: Array, h: Array, dx: Array, dy: Array, dz: Array
+) -> tuple[tuple[Array, Array, Array], tuple[Array, Array, Array], Array, Array, Array]:
+    """A ray against an axis-aligned ellipsoid (radii ``h``; ``rel`` = origin - centre), in the
+    frame where it is the unit sphere: (origin, direction, a, b, disc), the ray's hits being at
+    t = (-b +- sqrt(disc)) / a where disc >= 0."""
+    ox, oy, oz = rel[0] / h[0], rel[1] / h[1], rel[2] / h[2]
+    ex, ey, ez = dx * _F(1.0 / h[0]), dy * _F(1.0 / h[1]), dz * _F(1.0 / h[2])
+    a = ex * ex + ey * ey + ez * ez
+    b = _F(ox) * ex + _F(oy) * ey + _F(oz) * ez
+    c = _F(ox * ox + oy * oy + oz * oz - 1.0)
+    return (ox, oy, oz), (ex, ey, ez), a, b, b * b - a * c
+
+
 def twig_crown_hit(rel: Array, h: Array, dx: Array, dy: Array, dz: Array, pattern: Array, near: float) -> Array:
     """Ray parameter of the first twig of a bare crown (an ellipsoid, radii ``h``; ``rel`` = origin
     - centre), front or back of the shell; 1e30 where the ray passes between the twigs.
@@ -223,12 +237,7 @@ def twig_crown_hit(rel: Array, h: Array, dx: Array, dy: Array, dz: Array, patter
     The twigs are the thin zero-crossings of the noise ``pattern``, mapped around the crown and
     stretched upwards, so they read as branches rising from the trunk.
     """
-    ox, oy, oz = rel[0] / h[0], rel[1] / h[1], rel[2] / h[2]
-    ex, ey, ez = dx * _F(1.0 / h[0]), dy * _F(1.0 / h[1]), dz * _F(1.0 / h[2])
-    a = ex * ex + ey * ey + ez * ez
-    b = _F(ox) * ex + _F(oy) * ey + _F(oz) * ez
-    c = _F(ox * ox + oy * oy + oz * oz - 1.0)
-    disc = b * b - a * c
+    (ox, oy, oz), (ex, ey, ez), a, b, disc = ellipsoid_quadratic(rel, h, dx, dy, dz)
     root = np.sqrt(np.maximum(disc, _F(0.0)))
     # how close the ray passes to the crown's centre: 1 through it, 0 at the silhouette; the
     # twigs thin out towards the silhouette, so that the crown has no hard outline

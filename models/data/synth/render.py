@@ -845,12 +845,7 @@ def _cylinder_hit(rel: Array, h: Array, dx: Array, dy: Array, dz: Array) -> Arra
 
 def _ellipsoid_hit(rel: Array, h: Array, dx: Array, dy: Array, dz: Array) -> Array:
     """First hit of an axis-aligned ellipsoid (``_BIG`` where missed)."""
-    ox, oy, oz = rel[0] / h[0], rel[1] / h[1], rel[2] / h[2]
-    ex, ey, ez = dx * _F(1.0 / h[0]), dy * _F(1.0 / h[1]), dz * _F(1.0 / h[2])
-    a = ex * ex + ey * ey + ez * ez
-    b = _F(ox) * ex + _F(oy) * ey + _F(oz) * ez
-    c = _F(ox * ox + oy * oy + oz * oz - 1.0)
-    disc = b * b - a * c
+    _, _, a, b, disc = effects.ellipsoid_quadratic(rel, h, dx, dy, dz)
     t = (-b - np.sqrt(np.maximum(disc, _F(0.0)))) / a
     miss = ~((disc >= 0) & (t > _NEAR))
     return t + miss * _BIG
