@@ -14,7 +14,9 @@ kept in memory. The same frames then go, once per batch size and row, through:
    client sends, so its database work is the HTTP path's;
 3. **http**: a real uvicorn on a loopback port (a background thread of this process) serving
    ``create_app(settings, pipeline=...)`` on a fresh data dir, fed by
-   ``clients.MapClient.upload_sequence`` (multipart, Idempotency-Key, JSON answers).
+   ``clients.MapClient.upload_sequence`` (multipart, Idempotency-Key, JSON answers), twice:
+   as deployed, with the map-building worker verifying loops beside the uploads, and with the
+   worker off (``ATDN_WORKER=false``), which separates what HTTP costs from what the worker takes.
 
 All three share one loaded ``Pipeline``, so the models and their weights are the same, and all
 three compute off the main thread: the service runs ``process_batch`` in a worker thread of
@@ -217,13 +219,14 @@ def _table(rows: list[dict[str, Any]], frames: int) -> list[str]:
         f"Ingest throughput, {frames} frames per row (frames/s = frames / wall s; one run per row after a warm-up)",
         "",
         "| batch size | in-process pipeline fps | in-process ingest (with DB) fps | HTTP+client fps "
-        "| HTTP+DB overhead % |",
-        "|---:|---:|---:|---:|---:|",
+        "| HTTP+DB overhead % | HTTP, worker off, fps | its overhead % |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r['batch_size']} | {fmt(r['pipeline']['fps'], 2)} | {fmt(r['ingest']['fps'], 2)} "
-            f"| {fmt(r['http']['fps'], 2)} | {fmt(r['http_overhead_pct'], 1)} |"
+            f"| {fmt(r['http']['fps'], 2)} | {fmt(r['http_overhead_pct'], 1)} "
+            f"| {fmt(r['http_no_worker']['fps'], 2)} | {fmt(r['http_no_worker_overhead_pct'], 1)} |"
         )
     lines += [
         "",
@@ -231,7 +234,7 @@ def _table(rows: list[dict[str, Any]], frames: int) -> list[str]:
         "|---:|---|---:|---:|---:|---:|",
     ]
     for r in rows:
-        for mode in ("pipeline", "ingest", "http"):
+        for mode in ("pipeline", "ingest", "http", "http_no_worker"):
             x = r[mode]
             st = x["stages"]
             lines.append(
@@ -293,9 +296,9 @@ def main(argv: list[str] | None = None) -> None:
         )
         print(f"rendered {len(drive)} frames {args.width}x{args.height} in {render_s:.1f} s")
 
-        def settings_for(name: str) -> Any:
+        def settings_for(name: str, **overrides: Any) -> Any:
             return service_settings(
-                tmp / name, weights=args.weights, database_url=args.database_url, vo_mode=args.vo_mode
+                tmp / name, weights=args.weights, database_url=args.database_url, vo_mode=args.vo_mode, **overrides
             )
 
         base = settings_for("pipeline")
@@ -331,19 +334,23 @@ def main(argv: list[str] | None = None) -> None:
             services.close()
             worker.shutdown()
 
-        with (
-            live_server(settings_for("http"), pipeline=pipeline) as server,
-            MapClient(base_url=server.base_url, timeout=600.0, retries=0) as client,
-        ):
-            for r in rows:
-                r["http"] = run_http(client, pipeline, drive, r["batch_size"], tag)
-                print(f"  http      batch {r['batch_size']:>3}: {r['http']['fps']:.2f} frames/s")
-            if args.database_url:
+        # the service as deployed runs the map-building worker beside the uploads; the same
+        # service without it separates what HTTP costs from what the worker takes
+        for mode, overrides in (("http", {}), ("http_no_worker", {"worker": False})):
+            with (
+                live_server(settings_for(mode, **overrides), pipeline=pipeline) as server,
+                MapClient(base_url=server.base_url, timeout=600.0, retries=0) as client,
+            ):
                 for r in rows:
-                    client.delete_map(r["http"]["map_id"])
+                    r[mode] = run_http(client, pipeline, drive, r["batch_size"], f"{tag}-{mode}")
+                    print(f"  {mode:<15} batch {r['batch_size']:>3}: {r[mode]['fps']:.2f} frames/s")
+                if args.database_url:
+                    for r in rows:
+                        client.delete_map(r[mode]["map_id"])
 
         for r in rows:
             r["http_overhead_pct"] = 100.0 * (1.0 - r["http"]["fps"] / r["pipeline"]["fps"])
+            r["http_no_worker_overhead_pct"] = 100.0 * (1.0 - r["http_no_worker"]["fps"] / r["pipeline"]["fps"])
             r["ingest_overhead_pct"] = 100.0 * (1.0 - r["ingest"]["fps"] / r["pipeline"]["fps"])
 
         after = machine()

@@ -101,6 +101,17 @@ class Settings(BaseSettings):
         default=60.0, gt=0, description="A worker's claim on a map; a dead worker's map is taken over after it."
     )
     worker_batch_keyframes: int = Field(default=200, ge=1, description="New keyframes one worker job takes on.")
+    worker_busy_share: float = Field(
+        default=0.1,
+        gt=0,
+        le=1,
+        description="While uploads run, the in-process worker spends at most this share of the time verifying loops.",
+    )
+    worker_head_quiet_s: float = Field(
+        default=5.0,
+        ge=0,
+        description="The in-process worker trains tight heads only once uploads have paused this long (seconds).",
+    )
     pose_graph: Literal["pose3", "sim3"] = Field(
         default="pose3", description="Pose-graph nodes: rigid Pose3, or Sim3 with a scale per keyframe."
     )

@@ -17,6 +17,7 @@ from app.core.config import Settings
 from app.db import migrate
 from app.db.engine import engine_from_settings, session_factory
 from app.index.manager import IndexManager
+from app.services.activity import UploadActivity
 from app.services.pipeline import DEFAULT_WEIGHTS_DIR, Pipeline
 from models.keyframes import KeyframeConfig
 
@@ -53,6 +54,8 @@ class Services:
     # set after an ingest commits keyframes: wakes the in-process map-building worker
     worker_wake: threading.Event = field(default_factory=threading.Event)
     counters: Counters = field(default_factory=Counters)
+    # this process's uploads in flight: the in-process worker gives way to them
+    activity: UploadActivity = field(default_factory=UploadActivity)
     # maps whose index is due a save, for the saver thread (started on the first one)
     _save_due: set[int] = field(default_factory=set, repr=False)
     _save_wake: threading.Event = field(default_factory=threading.Event, repr=False)

@@ -116,7 +116,7 @@ def ingest_frames(
             if record.status == IDEMPOTENCY_COMPLETED:
                 return int(record.status_code or 200), json.loads(record.response_json or "{}")
     try:
-        with _heartbeat(services, record):
+        with services.activity.upload(), _heartbeat(services, record):
             return _ingest(services, session_id=session_id, uploads=uploads, meta=parsed, record=record)
     except BaseException:
         if record is not None:

@@ -31,6 +31,8 @@ import threading
 import time
 import uuid
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
@@ -134,9 +136,16 @@ class MapBuilder:
         self.graph = graph or PoseGraphConfig(similarity=sim3, robust_kernel="cauchy" if sim3 else "gnc")
         self.lease = timedelta(seconds=settings.worker_lease_s)
         self.batch = settings.worker_batch_keyframes
+        self.busy_share = settings.worker_busy_share
+        self.head_quiet_s = settings.worker_head_quiet_s
         self.wake = services.worker_wake
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        # the background thread of `atdn serve`, in which the worker gives way to this process's
+        # uploads (a merge request runs jobs on the same builder, in its own thread, at full pace)
+        self._background: threading.Thread | None = None
+        # per thread (a merge request runs jobs beside the background thread): the job's lease heartbeat
+        self._local = threading.local()
         self.jobs = 0
         self.last_report: JobReport | None = None
 
@@ -154,6 +163,7 @@ class MapBuilder:
             self._thread.join(timeout)
 
     def run_forever(self) -> None:
+        self._background = threading.current_thread()
         poll = self.services.settings.worker_poll_s
         next_purge = 0.0
         while not self._stop.is_set():
@@ -173,8 +183,23 @@ class MapBuilder:
                 self.wake.clear()
 
     def train_one_head(self) -> bool:
-        """Train the tight-coupling head of one map that lacks one or outgrew it; True if one was."""
+        """Train the tight-coupling head of one map that lacks one or outgrew it; True if one was.
+
+        In the background thread, only once this process's uploads have paused for
+        ``ATDN_WORKER_HEAD_QUIET_S``, and an upload that starts meanwhile stops the training
+        (nothing is written; it is tried again at the next pause): a head takes seconds of both
+        cores, a growing map would retrain it after every few batches, and measured through HTTP
+        that cost the uploads a quarter of their rate (BENCHMARKS §11).
+        """
         from app.services.relocalize import heads_of
+
+        activity = self.services.activity
+        if self._gives_way() and activity.quiet_for() < self.head_quiet_s:
+            return False
+        uploads_before = activity.started
+
+        def should_stop() -> bool:
+            return self._stop.is_set() or (self._gives_way() and activity.started != uploads_before)
 
         heads = heads_of(self.services)
         with self.services.sessions() as db:
@@ -185,7 +210,7 @@ class MapBuilder:
             try:
                 if self._stop.is_set():
                     return False
-                if heads.train(self.services, map_id, version, should_stop=self._stop.is_set) is not None:
+                if heads.train(self.services, map_id, version, should_stop=should_stop) is not None:
                     log.info("map %d: trained its tight-coupling head on %d keyframes", map_id, count)
                     return True
             except Exception:
@@ -226,7 +251,8 @@ class MapBuilder:
         if claim is None:
             return None
         try:
-            report = self._job(claim)
+            with self._lease_heartbeat(claim):
+                report = self._job(claim)
         except BaseException:
             with self.services.sessions() as db:
                 begin_write(db)
@@ -389,6 +415,7 @@ class MapBuilder:
             new_outliers = {ref for kind, ref in flagged if kind == "new"}
             revived = [e.id for e in edges if e.status == EDGE_OUTLIER and e.id not in set(outliers)]
         t_done = time.perf_counter()
+        self._end_heartbeat()  # no renewal may land after the write below releases the claim
         self._renew(claim)
 
         # the write: one transaction, fenced by the claim
@@ -438,6 +465,47 @@ class MapBuilder:
         return report
 
     # ------------------------------------------------------------------ steps
+
+    def _gives_way(self) -> bool:
+        """Whether this call runs in the background thread, which gives way to uploads."""
+        return self._background is not None and self._background is threading.current_thread()
+
+    @contextmanager
+    def _lease_heartbeat(self, claim: repo.Claim) -> Iterator[None]:
+        """Renew the job's lease every third of it, from a thread, until the job's write.
+
+        A job's steps (an index rebuilt, a verification on a loaded machine, and more so the
+        waits of giving way to uploads) can outlast a lease, and another worker would then take
+        the map over and void the job. :meth:`_end_heartbeat` stops it before the job's final
+        write, which releases the claim.
+        """
+        stop = threading.Event()
+
+        def beat() -> None:
+            while not stop.wait(self.lease.total_seconds() / 3):
+                try:
+                    self._renew(claim)
+                except repo.LeaseLost:
+                    return  # the job finds out at its own renewal before the write
+                except Exception:  # a missed beat only shortens the lease; the job goes on
+                    log.warning("renewing map %d's lease failed", claim.map_id, exc_info=True)
+
+        thread = threading.Thread(target=beat, name="atdn-lease-heartbeat", daemon=True)
+        self._local.heartbeat = (stop, thread)
+        thread.start()
+        try:
+            yield
+        finally:
+            self._end_heartbeat()
+
+    def _end_heartbeat(self) -> None:
+        beat = getattr(self._local, "heartbeat", None)
+        if beat is None:
+            return
+        stop, thread = beat
+        stop.set()
+        thread.join()
+        self._local.heartbeat = None
 
     def _renew(self, claim: repo.Claim) -> None:
         """Push the lease out; raises LeaseLost (the job is void) if another worker took the map."""
@@ -493,10 +561,13 @@ class MapBuilder:
             # the road plane is fitted in the matched camera's frame: its intrinsics and height
             camera, height = self._camera(cameras[int(table.sessions[m])])
             match_image = decoded_keyframe_image(self.services, c.keyframe_id)
+            started = time.perf_counter()
             with pipeline.inference():
                 v = verify_relative_pose(
                     pipeline.vo.flow, match_image, query_image, camera, height, self.loops, intrinsics_b=query_camera
                 )
+            if self._gives_way():
+                self.services.activity.give_way(time.perf_counter() - started, self.busy_share, self._stop)
             if not v.accepted or v.T_a_b is None:
                 continue
             out.append(

@@ -103,6 +103,35 @@ def test_tight_method_regresses_a_pose(client: TestClient, mapped: dict, drive: 
     assert [p.name.split("_r")[1].split("_")[0] for p in heads.glob("*.pt")] == [str(revision)]
 
 
+def test_the_background_worker_trains_heads_only_while_uploads_pause(client: TestClient, mapped: dict) -> None:
+    import threading
+
+    from app.services.mapbuilder import MapBuilder
+
+    services = client.app.state.services  # type: ignore[attr-defined]
+    heads = services.settings.data_dir / "heads"
+    builder = MapBuilder(services)
+    builder._background = threading.current_thread()  # this thread plays `atdn serve`'s
+    builder.head_quiet_s = 30.0
+    with services.activity.upload():
+        assert not builder.train_one_head(), "no training while an upload is in flight"
+    assert not builder.train_one_head(), "nor until uploads have paused for head_quiet_s"
+    assert not list(heads.glob("*.pt"))
+    # an upload that starts during a training stops it, and nothing is written
+    builder.head_quiet_s = 0.0
+    result: list[bool] = []
+    training = threading.Thread(target=lambda: result.append(builder.train_one_head()))
+    builder._background = training
+    training.start()
+    threading.Event().wait(0.3)
+    with services.activity.upload():
+        training.join(60)
+    assert result == [False] and not list(heads.glob("*")), "an interrupted training leaves no file"
+    # once the uploads pause, the head is trained
+    builder._background = threading.current_thread()
+    assert builder.train_one_head() and len(list(heads.glob("*.pt"))) == 1
+
+
 def test_relocalize_errors(client: TestClient, mapped: dict, drive: Drive) -> None:
     url = f"/v1/maps/{mapped['map_id']}/relocalize"
     png = {"image": ("q.png", drive.pngs[3], "image/png")}

@@ -137,6 +137,43 @@ def _map_ate_sessions(services, map_id: int, truth: dict[int, tuple[Drive, int]]
     return float(np.sqrt(np.mean(np.sum((est @ R.T + t - gt) ** 2, axis=1))))
 
 
+def test_a_worker_giving_way_to_uploads_keeps_its_claim(make_client, street) -> None:  # type: ignore[no-untyped-def]
+    """Giving way to an upload stretches a job past its lease: the worker renews it as it goes,
+    so a second worker cannot take the map over and void the job."""
+    import threading
+
+    client = make_client(worker_lease_s=2.0)  # one verification stays well inside it, even on a loaded machine
+    services = client.app.state.services
+    a_drive, b_drive = street
+    m = client.post("/v1/maps", json={"name": "slow"}).json()
+    _upload(client, m["id"], a_drive, A_FRAMES, "A")
+    b = _upload(client, m["id"], b_drive, B_FRAMES, "B")
+    slow, other = MapBuilder(services), MapBuilder(services)
+    slow.busy_share = 0.25  # waits 3x each verification
+    done: list[list[mapbuilder.JobReport]] = []
+    taken = []
+    with services.activity.upload():  # an upload in flight all along
+        job = threading.Thread(target=lambda: done.append(slow.run_until_idle()))
+        slow._background = job  # the job's thread plays `atdn serve`'s
+        t0 = time.perf_counter()
+        job.start()
+        while job.is_alive():  # the slow worker claims the map first
+            with services.sessions() as db:
+                if repo.builder_lag(db, map_id=m["id"]).lease_owner == slow.owner:
+                    break
+            time.sleep(0.01)
+        while job.is_alive():
+            if (r := other.run_once()) is not None:
+                taken.append(r)
+            time.sleep(0.05)
+        job.join()
+        took = time.perf_counter() - t0
+    assert not taken, "another worker took the map over while its job was giving way"
+    assert took > 3 * 2.0, f"the job ({took:.1f} s) did not outlast its lease: nothing was tested"
+    assert done and sum(r.loops_accepted for r in done[0]) >= 3
+    assert client.get(f"/v1/sessions/{b}").json()["aligned"] is True
+
+
 def test_merge_joins_two_maps_and_refuses_maps_that_never_meet(make_client, street, island) -> None:  # type: ignore[no-untyped-def]
     client = make_client()
     a_drive, b_drive = street

@@ -1,0 +1,105 @@
+"""Geometric VO on the held-out route under other conditions (issue 11 §5's goal).
+
+    python -m bench.vo_conditions [--conditions overcast,dusk,traffic] [--frames N]
+
+The service's default VO (the bundled weights, ``geometric`` mode, ``dis-fine`` flow, the
+speed smoother) runs over the held-out KITTI-00 route as ``bench.vo_accuracy`` renders it (the
+base condition), then over the same route rendered under each condition. Those renders are
+``bench.reloc_conditions``' (``render_variant``), cached in the same folders. Each row gives
+t_err, r_err and ATE against the rendered truth, and the share of pairs whose length came from
+the road plane. Issue 11 asks for t_err ≤ 1.5 % and r_err ≤ 0.006 deg/m under the base
+condition and at least overcast and dusk. ``traffic`` is the test of moving objects: the VO
+has nothing against them beyond its robust fits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench._common import REPO, command_line, heldout_arguments, machine, set_threads, write_json
+
+GOAL = {"t_err_percent": 1.5, "r_err_deg_per_m": 0.006}
+DEFAULT_CONDITIONS = "overcast,dusk,traffic"
+
+
+def run_vo(weights: Path, root: Path, name: str, frames: int | None) -> dict[str, Any]:
+    """The service's geometric VO over one rendered sequence, against its truth."""
+    from models.data.kitti import KittiSequence
+    from models.metrics import evaluate_odometry
+    from models.train.vo import load_grey_images
+    from models.vo import VisualOdometry
+
+    seq = KittiSequence.open(root, name)
+    n = min(frames or len(seq), len(seq))
+    gt = seq.require_poses()[:n]
+    vo = VisualOdometry.from_checkpoint(weights / "vo.pt", mode="geometric")
+    images = load_grey_images(seq, vo.image_size)[:n]
+    intr = seq.intrinsics.scaled(*vo.image_size)
+    t0 = time.perf_counter()
+    traj = vo.run(images, intr, times=np.asarray(seq.times, dtype=np.float64)[:n])
+    seconds = time.perf_counter() - t0
+    r = evaluate_odometry(gt, traj)
+    return {
+        **r.as_dict(),
+        "frames": n,
+        "geometric_share": vo.stats.geometric / max(vo.stats.pairs, 1),
+        "ms_per_frame": 1000 * seconds / max(n - 1, 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    heldout_arguments(parser)
+    parser.add_argument(
+        "--conditions", default=DEFAULT_CONDITIONS, help=f"comma-separated (default {DEFAULT_CONDITIONS})"
+    )
+    parser.add_argument("--frames", type=int, default=None, help="first N frames only (default: all 4541)")
+    parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "vo_conditions.json")
+    args = parser.parse_args(argv)
+    set_threads(2)
+
+    from bench.reloc_conditions import Variant, render_variant
+    from models.data.synth.conditions import CONDITIONS
+    from models.train.default_weights import render_heldout
+
+    names = [c.strip() for c in args.conditions.split(",") if c.strip()]
+    unknown = [c for c in names if c not in CONDITIONS]
+    if unknown:
+        parser.error(f"unknown condition(s) {', '.join(unknown)}; choose from {', '.join(sorted(CONDITIONS))}")
+    rows: dict[str, dict[str, Any]] = {}
+    sequences = [("base", render_heldout(args.shared, args.work))]
+    sequences += [(c, render_variant(args.shared, args.work, Variant(c, {"condition": c}))) for c in names]
+    for label, name in sequences:
+        rows[label] = run_vo(args.weights, args.work, name, args.frames)
+        r = rows[label]
+        print(
+            f"{label:10s} t_err {r['t_err_percent']:.2f} %  r_err {r['r_err_deg_per_m']:.4f} deg/m  "
+            f"ATE {r['ate_rmse_m']:.1f} m  road plane {100 * r['geometric_share']:.0f} %  "
+            f"{r['ms_per_frame']:.1f} ms/frame",
+            flush=True,
+        )
+    payload = {
+        "command": command_line("bench.vo_conditions", argv),
+        "machine": machine(),
+        "goal": GOAL,
+        "rows": rows,
+    }
+    write_json(args.json, payload)
+    print("\n| condition | t_err % | r_err deg/m | ATE m | goal met |")
+    print("|---|---:|---:|---:|---|")
+    for label, r in rows.items():
+        met = r["t_err_percent"] <= GOAL["t_err_percent"] and r["r_err_deg_per_m"] <= GOAL["r_err_deg_per_m"]
+        print(
+            f"| {label} | {r['t_err_percent']:.2f} | {r['r_err_deg_per_m']:.4f} | {r['ate_rmse_m']:.1f} "
+            f"| {'yes' if met else 'no'} |"
+        )
+    print(f"\njson: {args.json}")
+
+
+if __name__ == "__main__":
+    main()
