@@ -1,11 +1,14 @@
 """The map-building worker: loop closure, pose-graph optimisation and multi-session alignment.
 
 It runs off the request path (a thread of ``atdn serve``, or ``atdn worker`` on its own over
-the same database) and never makes an upload slower or fail. One job takes one map:
+the same database) and never makes an upload fail. Inside ``atdn serve`` it gives way to the
+process's uploads (``app.services.activity``): heads are trained only when uploads pause, and
+loop verification keeps to a share of the time while they run. One job takes one map:
 
 1. **Claim** (a short write transaction): a map with keyframes past its high-water mark,
    ``FOR UPDATE SKIP LOCKED`` on Postgres, under the write lock on SQLite. The claim is a lease
-   with a fencing token; a worker that died is taken over when its lease runs out.
+   with a fencing token, renewed by a heartbeat thread until the write; a worker that died is
+   taken over when its lease runs out.
 2. **Read** (no lock): every keyframe of the map (raw VO and current map poses, embeddings),
    its sessions and its edges.
 3. **Compute** (no transaction): for each new keyframe, an odometry edge to its predecessor,
@@ -144,7 +147,7 @@ class MapBuilder:
         # the background thread of `atdn serve`, in which the worker gives way to this process's
         # uploads (a merge request runs jobs on the same builder, in its own thread, at full pace)
         self._background: threading.Thread | None = None
-        # per thread (a merge request runs jobs beside the background thread): the job's lease heartbeat
+        # per thread, as a merge's job may run beside the background thread's: the lease heartbeat
         self._local = threading.local()
         self.jobs = 0
         self.last_report: JobReport | None = None
