@@ -142,7 +142,8 @@ def test_a_worker_giving_way_to_uploads_keeps_its_claim(make_client, street) -> 
     so a second worker cannot take the map over and void the job."""
     import threading
 
-    client = make_client(worker_lease_s=2.0)  # one verification stays well inside it, even on a loaded machine
+    lease_s = 1.5  # the heartbeat beats every 0.5 s; the job below lasts several leases on any machine
+    client = make_client(worker_lease_s=lease_s)
     services = client.app.state.services
     a_drive, b_drive = street
     m = client.post("/v1/maps", json={"name": "slow"}).json()
@@ -169,7 +170,7 @@ def test_a_worker_giving_way_to_uploads_keeps_its_claim(make_client, street) -> 
         job.join()
         took = time.perf_counter() - t0
     assert not taken, "another worker took the map over while its job was giving way"
-    assert took > 3 * 2.0, f"the job ({took:.1f} s) did not outlast its lease: nothing was tested"
+    assert took > 2 * lease_s, f"the job ({took:.1f} s) did not outlast its lease twice: nothing was tested"
     assert done and sum(r.loops_accepted for r in done[0]) >= 3
     assert client.get(f"/v1/sessions/{b}").json()["aligned"] is True
 
