@@ -1,14 +1,17 @@
 """VO accuracy on the held-out KITTI-00-route drive: every mode of the bundled weights and baselines.
 
-    python -m bench.vo_accuracy [--frames N] [--weights DIR]
+    python -m bench.vo_accuracy [--frames N] [--weights DIR] [--geometric-only]
 
 Rows, all on the same frames:
 
 * the bundled VO in its three modes (net / hybrid / geometric, see models/vo.py), each fed
   the drive in batches of 32 with its timestamps, as the service is;
+* the geometric mode's scale, one part taken away at a time: without measuring each step
+  again on the road under the car (models.road); without admitting the road-plane lengths the
+  net's gate refused where the drive's own speed agrees (models.speed); without both (the
+  road plane ahead only, smoothed: the default before 21 December); and each pair's own
+  scale, not smoothed (``--geometric-only`` stops here);
 * "geometric on <flow> flow": the geometric mode on the flow the net was trained on;
-* "geometric, scale per pair": the geometric mode without the smoothing of its scale along
-  the drive (models.speed), its baseline;
 * "hybrid, MAGSAC from scratch": the rotation of OpenCV's essential matrix fitted to the dense
   DIS flow by USAC_MAGSAC with no initial guess, the translation from the net;
 * the classical baseline: ORB features + essential matrix (RANSAC) + recoverPose, frame to
@@ -37,6 +40,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     heldout_arguments(parser)
     parser.add_argument("--frames", type=int, default=None, help="first N frames only (default: all 4541)")
+    parser.add_argument(
+        "--geometric-only", action="store_true", help="only the geometric rows: the default and its scale's baselines"
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "vo_accuracy.json")
     parser.add_argument("--plot", type=Path, default=REPO / "runs" / "bench" / "vo_heldout.png")
     args = parser.parse_args(argv)
@@ -49,6 +55,7 @@ def main(argv: list[str] | None = None) -> None:
     from models.geometry import trajectory_from_relative
     from models.metrics import evaluate_odometry
     from models.plots import plot_trajectory
+    from models.speed import SpeedSmoother
     from models.train.vo import load_grey_images
     from models.vo import EssentialGate, VisualOdometry, fuse_with_essential
 
@@ -68,7 +75,7 @@ def main(argv: list[str] | None = None) -> None:
 
     images: np.ndarray | None = None
     intr = None
-    for mode in ("net", "hybrid", "geometric"):
+    for mode in ("geometric",) if args.geometric_only else ("net", "hybrid", "geometric"):
         vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode=mode)  # type: ignore[arg-type]
         if images is None:
             images = load_grey_images(seq, vo.image_size)[:n]
@@ -80,28 +87,36 @@ def main(argv: list[str] | None = None) -> None:
         )
     assert images is not None and intr is not None
 
+    # the scale's baselines: without the road under the car (models.road), without admitting the
+    # road-plane lengths the net refused (models.speed.SpeedSmoother.admit), without both (the
+    # default before 21 December), and each pair's own scale (neither, nor the smoothing)
+    for label, kwargs in (
+        ("geometric, without the road under the car", {"under_car": None}),
+        ("geometric, without admitting refused road planes", {"smoother": SpeedSmoother(admit_refused=False)}),
+        (
+            "geometric, road plane ahead only (smoothed; before)",
+            {"under_car": None, "smoother": SpeedSmoother(admit_refused=False)},
+        ),
+        ("geometric, scale per pair (not smoothed)", {"smoother": None}),
+    ):
+        vo = VisualOdometry(vo.model, mode="geometric", **kwargs)  # type: ignore[arg-type]
+        t0 = time.perf_counter()
+        traj = vo.run(images, intr, times=times)
+        record(label, traj, time.perf_counter() - t0, {"geometric_share": vo.stats.geometric / vo.stats.pairs})
+    if args.geometric_only:
+        write_rows(args, n, rows)
+        return
+
     # the geometric mode on the flow the net was trained on (half-resolution DIS): the flow
     # the geometry used before it moved to full-resolution DIS (models.vo.GEOMETRIC_FLOW)
     from models.flow import flow_from_key
 
-    trained_on = vo.config.flow  # vo: the geometric one of the loop above
+    trained_on = vo.config.flow
     vo = VisualOdometry(vo.model, flow=flow_from_key(trained_on), mode="geometric")
     t0 = time.perf_counter()
     traj = vo.run(images, intr, times=times)
     record(
         f"geometric on {trained_on} flow",
-        traj,
-        time.perf_counter() - t0,
-        {"geometric_share": vo.stats.geometric / vo.stats.pairs},
-    )
-
-    # the geometric mode with each pair's road-plane scale as it is: the baseline of the
-    # smoothing along the drive (models.speed)
-    vo = VisualOdometry(vo.model, mode="geometric", smoother=None)
-    t0 = time.perf_counter()
-    traj = vo.run(images, intr, times=times)
-    record(
-        "geometric, scale per pair (not smoothed)",
         traj,
         time.perf_counter() - t0,
         {"geometric_share": vo.stats.geometric / vo.stats.pairs},
@@ -137,9 +152,13 @@ def main(argv: list[str] | None = None) -> None:
 
     best = min((k for k in rows if k.startswith("ours")), key=lambda k: rows[k]["t_err_percent"])
     plot_trajectory(gt, trajectories[best], args.plot, title=f"held-out KITTI-00 route: {best}")
+    write_rows(args, n, rows)
+    print(f"plot: {args.plot}")
+
+
+def write_rows(args: argparse.Namespace, n: int, rows: dict[str, dict[str, float]]) -> None:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"frames": n, "rows": rows, "paper": PAPER}, indent=2))
-
     print(f"\n{n} frames of the held-out KITTI-00-route drive (416x128), 2 CPU threads\n")
     print("| method | t_err % | r_err deg/m | ATE m | ms/frame |")
     print("|---|---|---|---|---|")
@@ -151,7 +170,7 @@ def main(argv: list[str] | None = None) -> None:
     print(
         f"| paper (Table 1, on its training sequence) | {PAPER['t_err_percent']} | {PAPER['r_err_deg_per_m']} | – | – |"
     )
-    print(f"\nplot: {args.plot}; json: {args.json}")
+    print(f"json: {args.json}")
 
 
 if __name__ == "__main__":

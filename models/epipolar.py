@@ -7,6 +7,7 @@ What geometric VO, loop verification and relocalization's refinement share:
   direction, started from a prior motion (the net's, or a MAGSAC++ solution);
 * :func:`essential_from_flow`: OpenCV's MAGSAC++ from scratch, the reference it is measured
   against;
+* :func:`road_points`: the correspondences on the road, triangulated;
 * :func:`ground_scale`: the metric length of the translation from the road plane and the
   camera's mounting height.
 
@@ -158,7 +159,7 @@ def refine_essential(
     return so3_exp(p[:3]), t / np.linalg.norm(t), float(np.mean(np.abs(r) < 1.0))
 
 
-def ground_scale(
+def road_points(
     p1: np.ndarray,
     p2: np.ndarray,
     intrinsics: Intrinsics,
@@ -166,21 +167,17 @@ def ground_scale(
     t_unit: np.ndarray,
     prior_speed_m: float,
     camera_height_m: float,
-    min_points: int = 15,
-    max_tilt: float = 0.25,
-) -> float | None:
-    """The metric length of the translation from the road plane and the camera's mounting height.
+    height_tolerance: float = 0.3,
+) -> np.ndarray:
+    """The correspondences that land on the road, triangulated in camera 1, in baseline units.
 
-    Correspondences are triangulated with the unit-length motion (R, t_unit); those that, at
-    the net's ``prior_speed_m``, land on the road 3-25 m ahead and about ``camera_height_m``
-    below the camera are fitted with a plane by iteratively reweighted least squares. The
-    plane's distance from the camera, in baseline units, against the known height gives the
-    scale. This is the classic monocular scale of driving datasets; it does not depend on what
-    the net learned of the scene, which (measured) is where the net's own scale goes wrong on a
-    world it has not seen. Returns None when too few road points are found, or when the fitted
-    plane tilts more than ``max_tilt`` (about 14 degrees) from the camera's horizontal.
+    Each correspondence is triangulated (midpoint) with the unit-length motion (R, t_unit); one
+    that, at the net's ``prior_speed_m``, lands 3-25 m ahead, within 6 m sideways and
+    ``camera_height_m`` below the camera, give or take ``height_tolerance`` of it, is taken for
+    the road. Multiplied by the step's metric
+    length, the points are in metres.
 
-    Shape: p1, p2 (2, N) pixels; R (3, 3), t_unit (3,) of T_1_2.
+    Shape: p1, p2 (2, N) pixels; R (3, 3), t_unit (3,) of T_1_2; returns (3, M).
     """
     Ki = np.linalg.inv(intrinsics.K)
     d1 = Ki @ np.vstack([p1, np.ones(p1.shape[1])])
@@ -199,12 +196,40 @@ def ground_scale(
             & (lam > 0)
             & (Xm[2] > 3.0)
             & (Xm[2] < 25.0)
-            & (np.abs(Xm[1] - camera_height_m) < 0.3 * camera_height_m)
+            & (np.abs(Xm[1] - camera_height_m) < height_tolerance * camera_height_m)
             & (np.abs(Xm[0]) < 6.0)
         )
-    if int(road.sum()) < min_points:
+    return X[:, road]
+
+
+def ground_scale(
+    p1: np.ndarray,
+    p2: np.ndarray,
+    intrinsics: Intrinsics,
+    R: np.ndarray,
+    t_unit: np.ndarray,
+    prior_speed_m: float,
+    camera_height_m: float,
+    min_points: int = 15,
+    max_tilt: float = 0.25,
+    road: np.ndarray | None = None,
+) -> float | None:
+    """The metric length of the translation from the road plane and the camera's mounting height.
+
+    The pair's :func:`road_points` (or ``road``, when the caller has them already) are fitted
+    with a plane by iteratively reweighted least squares. The plane's distance from the camera,
+    in baseline units, against the known height gives the scale. This is the classic monocular
+    scale of driving datasets; it does not depend on what the net learned of the scene, which
+    (measured) is where the net's own scale goes wrong on a world it has not seen. Returns None
+    when too few road points are found, or when the fitted plane tilts more than ``max_tilt``
+    (about 14 degrees) from the camera's horizontal. ``models.road`` measures the same height
+    where it holds exactly, under the car, once the car has driven there.
+
+    Shape: p1, p2 (2, N) pixels; R (3, 3), t_unit (3,) of T_1_2; road (3, M).
+    """
+    P = road_points(p1, p2, intrinsics, R, t_unit, prior_speed_m, camera_height_m) if road is None else road
+    if P.shape[1] < min_points:
         return None
-    P = X[:, road]
     A = np.stack([P[0], P[2], np.ones(P.shape[1])], 1)
     y = P[1]
     w = np.ones(len(y))
@@ -223,4 +248,11 @@ def ground_scale(
     return float(camera_height_m / height_units)
 
 
-__all__ = ["FIT_SCALE_PX", "consistent_points", "essential_from_flow", "ground_scale", "refine_essential"]
+__all__ = [
+    "FIT_SCALE_PX",
+    "consistent_points",
+    "essential_from_flow",
+    "ground_scale",
+    "refine_essential",
+    "road_points",
+]

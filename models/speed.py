@@ -21,11 +21,15 @@ not in (0, ``max_step_s``] is left as measured and kept out of the fit.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from models.errors import ConfigError, ShapeError
+from models.road import RoadMemory
+
+_TRACK_MAGIC = b"ATDNTRK2"  # a track that carries a road memory; an older track is bare floats
 
 
 @dataclass(frozen=True)
@@ -34,13 +38,15 @@ class SpeedTrack:
 
     ``last_time`` is the timestamp of the drive's last frame (None before the first); ``times``
     (K,) the mid-times of its recent steps, ``speeds`` (K,) their measured speeds in m/s and
-    ``weights`` (K,) their weights in the fit.
+    ``weights`` (K,) their weights in the fit; ``road`` the drive's recent steps for the road
+    under the car (``models.road``).
     """
 
     last_time: float | None
     times: np.ndarray
     speeds: np.ndarray
     weights: np.ndarray
+    road: RoadMemory = field(default_factory=RoadMemory.empty)
 
     @classmethod
     def empty(cls, last_time: float | None = None) -> SpeedTrack:
@@ -53,16 +59,30 @@ class SpeedTrack:
         return len(self.times)
 
     def to_bytes(self) -> bytes:
-        """little-endian float64: last_time (NaN for none), then (time, speed, weight) per entry."""
+        """little-endian float64: last_time (NaN for none), then (time, speed, weight) per entry.
+
+        With a road memory: ``_TRACK_MAGIC``, the length of those floats' bytes (int64), the
+        floats, then the memory's own bytes.
+        """
         head = np.array([np.nan if self.last_time is None else self.last_time])
         body = np.stack([self.times, self.speeds, self.weights], 1).ravel()
-        return np.concatenate([head, body]).astype("<f8").tobytes()
+        floats = np.concatenate([head, body]).astype("<f8").tobytes()
+        if not len(self.road):
+            return floats
+        return _TRACK_MAGIC + np.array([len(floats)], dtype="<i8").tobytes() + floats + self.road.to_bytes()
 
     @classmethod
     def from_bytes(cls, data: bytes | None) -> SpeedTrack:
         """The track :meth:`to_bytes` wrote; an empty track for None (a session before any)."""
         if not data:
             return cls.empty()
+        if data.startswith(_TRACK_MAGIC):
+            cut = len(_TRACK_MAGIC) + 8
+            n = int(np.frombuffer(data[len(_TRACK_MAGIC) : cut], dtype="<i8")[0]) if len(data) >= cut else -1
+            if n < 8 or cut + n > len(data):
+                raise ShapeError(f"a speed track with a road memory is cut short ({len(data)} bytes)")
+            bare = cls.from_bytes(data[cut : cut + n])
+            return dataclasses.replace(bare, road=RoadMemory.from_bytes(data[cut + n :]))
         if len(data) % 8 or (len(data) // 8 - 1) % 3:
             raise ShapeError(f"a speed track is 1 + 3k float64 values, got {len(data)} bytes")
         v = np.frombuffer(data, dtype="<f8").astype(np.float64)
@@ -81,6 +101,8 @@ class SpeedSmoother:
     fallback_weight: float = 0.05
     max_step_s: float = 1.0  # a longer time difference is a gap in the drive, not a step
     iterations: int = 5
+    # a road-plane length the net's gate refused is taken where the drive's own speed agrees (:meth:`admit`)
+    admit_refused: bool = True
 
     def __post_init__(self) -> None:
         if not self.half_window_s > 0 or not self.max_step_s > 0:
@@ -132,6 +154,41 @@ class SpeedSmoother:
             keep &= t_all >= last - self.half_window_s
         new = SpeedTrack(last, t_all[keep], v_all[keep], w_all[keep])
         return out, new
+
+    def admit(
+        self,
+        track: SpeedTrack,
+        times: np.ndarray,
+        lengths: np.ndarray,
+        measured: np.ndarray,
+        refused: np.ndarray,
+        max_ratio: float,
+        recent: int = 5,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Road-plane lengths the net's gate refused, admitted where the drive's own speed agrees.
+
+        Geometric VO believes a road-plane length only within ``max_ratio`` of the net's
+        (``models.vo.EssentialGate``), which guards against a wall taken for the road. But the
+        net runs long, twice the true length when the car slows into a turn, and there it
+        refuses the right length for its own. A vehicle's speed does not jump, so a refused
+        length (``refused`` (B,), NaN where none) within ``max_ratio`` of the median of the
+        drive's last ``recent`` measured speeds is taken as measured. Returns the lengths and
+        ``measured`` flags; ``times`` (B + 1,) as for :meth:`smooth`.
+        """
+        lengths, measured = lengths.copy(), measured.copy()
+        if not self.admit_refused:
+            return lengths, measured
+        dt = np.diff(np.asarray(times, dtype=np.float64))
+        speeds = list(track.speeds[track.weights >= 1.0][-recent:])
+        for i in range(len(lengths)):
+            ok_dt = bool(np.isfinite(dt[i]) and 0 < dt[i] <= self.max_step_s)
+            if not measured[i] and ok_dt and np.isfinite(refused[i]) and refused[i] > 0 and speeds:
+                expected = float(np.median(speeds[-recent:])) * dt[i]
+                if expected > 0 and 1 / max_ratio < refused[i] / expected < max_ratio:
+                    lengths[i], measured[i] = refused[i], True
+            if measured[i] and ok_dt:
+                speeds.append(lengths[i] / dt[i])
+        return lengths, measured
 
     def _fit(self, x: np.ndarray, y: np.ndarray, prior: np.ndarray) -> float:
         """The intercept at x = 0 of a Cauchy-reweighted weighted straight-line fit of y on x."""

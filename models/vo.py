@@ -20,6 +20,8 @@ Inference modes of :class:`VisualOdometry`:
   (:func:`ground_scale`); where no road is seen, from the net. Along a drive
   (:meth:`VisualOdometry.estimate_drive`) those lengths are smoothed over about a second
   (``models.speed``): one pair's road-plane length is noisy, a vehicle's speed is not.
+  Before that, each step is measured again on the road under the car once the car has
+  driven over the road it saw (``models.road``): the mounting height holds exactly there.
 
 The essential matrix is fitted to the forward-backward consistent flow vectors by robust
 Gauss-Newton started from the net's motion (``models.epipolar``, where the two-view geometry
@@ -35,6 +37,7 @@ import dataclasses
 import hashlib
 import io
 import itertools
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,10 +49,11 @@ from torch import nn
 
 from models.checkpoint import read_checkpoint
 from models.data.kitti import KITTI_FRAME_S, Intrinsics
-from models.epipolar import consistent_points, ground_scale, refine_essential
+from models.epipolar import consistent_points, ground_scale, refine_essential, road_points
 from models.errors import ConfigError, ShapeError, WeightsError
 from models.flow import FlowEstimator, downsample_flow, flow_from_key, forward_backward
 from models.geometry import make_pose, so3_exp, so3_log, vec_to_pose
+from models.road import RoadMemory, UnderCar
 from models.speed import SpeedSmoother, SpeedTrack
 
 VOMode = Literal["net", "hybrid", "geometric"]
@@ -442,7 +446,7 @@ def fuse_with_essential(
 class VOStats:
     pairs: int = 0
     geometric: int = 0
-    seconds: dict[str, float] = field(default_factory=lambda: {"flow": 0.0, "net": 0.0, "essential": 0.0})
+    seconds: dict[str, float] = field(default_factory=lambda: {"flow": 0.0, "net": 0.0, "essential": 0.0, "road": 0.0})
 
 
 MAX_CACHED_CAMERAS = 64  # ray channels of this many intrinsics are kept (about 200 KB each)
@@ -469,6 +473,7 @@ class VisualOdometry:
         device: str = "cpu",
         camera_height_m: float | None = 1.65,
         smoother: SpeedSmoother | None = SpeedSmoother(),
+        under_car: UnderCar | None = UnderCar(),
     ) -> None:
         if mode not in VO_MODES:
             raise ConfigError(f"unknown VO mode {mode!r}; choose one of {', '.join(VO_MODES)}")
@@ -486,6 +491,8 @@ class VisualOdometry:
         self.camera_height_m = camera_height_m
         # geometric mode smooths a drive's step lengths over time (models.speed); None: per pair
         self.smoother = smoother
+        # ... after measuring each step's length again on the road under the car (models.road)
+        self.under_car = under_car
         self.stats = VOStats()
         self._rays: dict[tuple[float, ...], tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -552,23 +559,74 @@ class VisualOdometry:
         last = float(times[-1]) if len(times) and np.isfinite(times[-1]) else None
         if len(images1) == 0:  # one frame: no step, but the track learns its time
             return np.zeros((0, 4, 4)), dataclasses.replace(track or SpeedTrack.empty(), last_time=last)
-        rel, from_road = self._estimate(images1, images2, intrinsics, camera_height_m)
+        rel, from_road, roads, refused = self._estimate(images1, images2, intrinsics, camera_height_m)
         if self.mode != "geometric" or self.smoother is None:
             return rel, SpeedTrack.empty(last)
-        lengths = np.linalg.norm(rel[:, :3, 3], axis=1)
         start = SpeedTrack.empty() if track is None else track
+        lengths, from_road = self.smoother.admit(
+            start, times, np.linalg.norm(rel[:, :3, 3], axis=1), from_road, refused, self.gate.max_scale_ratio
+        )
+        height = camera_height_m if camera_height_m is not None else self.camera_height_m
+        memory = start.road
+        if self.under_car is not None and height:
+            t0 = time.perf_counter()
+            lengths, from_road, start, memory = self._under_car(rel, lengths, from_road, roads, times, start, height)
+            self.stats.seconds["road"] += time.perf_counter() - t0
         smoothed, track = self.smoother.smooth(start, times, lengths, from_road)
-        scale = np.divide(smoothed, lengths, out=np.ones_like(lengths), where=lengths > 1e-9)
+        if self.under_car is not None:
+            track = dataclasses.replace(track, road=self.under_car.prune(memory, track.last_time))
+        norm = np.linalg.norm(rel[:, :3, 3], axis=1)
+        scale = np.divide(smoothed, norm, out=np.ones_like(norm), where=norm > 1e-9)
         rel[:, :3, 3] *= scale[:, None]
         return rel, track
 
+    def _under_car(
+        self,
+        rel: np.ndarray,
+        lengths: np.ndarray,
+        from_road: np.ndarray,
+        roads: list[np.ndarray | None],
+        times: np.ndarray,
+        track: SpeedTrack,
+        height: float,
+    ) -> tuple[np.ndarray, np.ndarray, SpeedTrack, RoadMemory]:
+        """The batch's steps measured again on the road under the car, with the drive's recent ones.
+
+        Returns the batch's lengths and whether each was measured on the road, the track with
+        its recent speeds replaced where they were measured again, and the memory.
+        """
+        assert self.under_car is not None and self.smoother is not None
+        uc = self.under_car
+        dt = np.diff(times)
+        with np.errstate(invalid="ignore"):
+            gaps = np.isfinite(dt) & ~((dt > 0) & (dt <= self.smoother.max_step_s))
+        b = len(rel)
+        directions = rel[:, :3, 3] / np.maximum(np.linalg.norm(rel[:, :3, 3], axis=1), 1e-12)[:, None]
+        kept = [uc.keep_points(r, float(L)) for r, L in zip(roads, lengths, strict=True)]
+        memory = track.road.extend(rel[:, :3, :3], directions, lengths, times[:-1] + 0.5 * dt, dt, kept, gaps)
+        memory = uc.refine(memory, height)
+        m = min(b, len(memory))  # the batch's steps still in it (a gap drops those before)
+        out, measured = lengths.copy(), from_road.copy()
+        if m:
+            again = memory.refined[-m:]
+            out[b - m :] = np.where(again, memory.lengths[-m:], lengths[b - m :])
+            measured[b - m :] |= again
+        # the steps before the batch: the smoother looks back on their speeds
+        speeds, weights = track.speeds.copy(), track.weights.copy()
+        for j in np.flatnonzero(memory.refined[: len(memory) - m]):
+            hit = np.flatnonzero(np.isclose(track.times, memory.times[j], rtol=0, atol=1e-6))
+            if len(hit) and memory.dts[j] > 0:
+                speeds[hit] = memory.lengths[j] / memory.dts[j]
+                weights[hit] = 1.0
+        return out, measured, dataclasses.replace(track, speeds=speeds, weights=weights), memory
+
     def _estimate(
         self, images1: np.ndarray, images2: np.ndarray, intrinsics: Intrinsics, camera_height_m: float | None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Relative poses (B, 4, 4) and, per pair, whether its length came from the road plane."""
+    ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray | None], np.ndarray]:
+        """Relative poses (B, 4, 4); per pair, whether its length came from the road plane, its
+        road points (3, M) in baseline units where its motion is the essential matrix's (else
+        None), and the road plane's length where the gate refused it for the net's (else NaN)."""
         height = camera_height_m if camera_height_m is not None else self.camera_height_m
-        import time
-
         if images1.shape[1:3] != (self.config.image_height, self.config.image_width):
             raise ShapeError(
                 f"VisualOdometry: images must be {self.config.image_width}x{self.config.image_height}, "
@@ -585,23 +643,29 @@ class VisualOdometry:
         t2 = time.perf_counter()
         out = np.empty((len(vecs), 4, 4))
         from_road = np.zeros(len(vecs), dtype=bool)
+        refused = np.full(len(vecs), np.nan)
+        roads: list[np.ndarray | None] = [None] * len(vecs)
         for b, v in enumerate(vecs):
-            geo, scale = None, None
+            geo, scale, road = None, None, None
             speed = float(np.linalg.norm(v[:3]))
             if back is not None:
                 p1, p2 = consistent_points(flow[b], back[b], step=4)
                 geo = refine_essential(p1, p2, intrinsics, v)
                 if geo is not None and self.mode == "geometric" and height and speed > 0:
-                    scale = ground_scale(p1, p2, intrinsics, geo[0], geo[1], speed, height)
+                    road = road_points(p1, p2, intrinsics, geo[0], geo[1], speed, height)
+                    scale = ground_scale(p1, p2, intrinsics, geo[0], geo[1], speed, height, road=road)
             out[b], used = fuse_with_essential(v, geo, self.mode, self.gate, scale)
             from_road[b] = used and scale is not None and self.gate.scale_plausible(scale, speed)
+            if used and scale is not None and not from_road[b]:
+                refused[b] = scale  # the net disagreed: the drive's own speed may yet admit it
+            roads[b] = road if used else None
             self.stats.geometric += int(used)
         t3 = time.perf_counter()
         self.stats.pairs += len(vecs)
         self.stats.seconds["flow"] += t1 - t0
         self.stats.seconds["net"] += t2 - t1
         self.stats.seconds["essential"] += t3 - t2
-        return out, from_road
+        return out, from_road, roads, refused
 
     def run(
         self,

@@ -13,11 +13,13 @@ import pytest
 
 from models.data.kitti import KittiSequence, load_image, read_kitti_poses, write_kitti_poses
 from models.data.synth.generate import generate_sequence
+from models.geometry import trajectory_from_relative
 from models.keyframes import select_keyframes
 from models.mapper import embed_images, load_mapper
 from models.metrics import segment_errors
 from models.reloc import BruteForceIndex
-from models.speed import SpeedSmoother
+from models.road import UnderCar
+from models.speed import SpeedSmoother, SpeedTrack
 from models.train.default_weights import HELDOUT_WORLD_SEED
 from models.vo import VisualOdometry
 from tests.utils.paths import require_kitti00
@@ -42,7 +44,7 @@ def _errors(gt: np.ndarray, est: np.ndarray) -> tuple[float, float]:
     return float(np.mean(seg.t_err) * 100), float(np.degrees(np.mean(seg.r_err_rad)))
 
 
-# measured on this clip (50 and 100 m segments): net 18.7 %, 0.065 deg/m; geometric 2.6 %, 0.012 deg/m
+# measured on this clip (50 and 100 m segments): net 18.7 %, 0.065 deg/m; geometric 1.8 %, 0.006 deg/m
 @pytest.mark.parametrize(("mode", "t_max", "r_max"), [("net", 25.0, 0.1), ("geometric", 10.0, 0.05)])
 def test_vo_accuracy_floor(clip, mode: str, t_max: float, r_max: float) -> None:
     seq, images = clip
@@ -69,6 +71,41 @@ def test_smoothed_scale_beats_each_pairs_own_on_the_clip(clip) -> None:
         errors[label] = float(np.median(np.abs(np.log(steps / true))))
     print(f"median step-length error: {errors}")
     assert errors["smoothed"] < 0.8 * errors["per pair"], errors
+
+
+def test_the_road_under_the_car_measures_steps_better_than_the_plane_ahead(clip) -> None:
+    """Geometric VO with each step measured again on the road under the car (models.road)
+    against the same VO with the road plane ahead only, both smoothed, judged by the true step
+    lengths; batches of 32 with timestamps, as the service sends them."""
+    seq, images = clip
+    gt = seq.require_poses()
+    true = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
+    errors = {}
+    for label, under_car in (("under the car", UnderCar()), ("plane ahead", None)):
+        vo = VisualOdometry.from_checkpoint(Path(weights_dir()) / "vo.pt", mode="geometric", under_car=under_car)
+        traj = vo.run(images, seq.intrinsics, times=seq.times)
+        steps = np.linalg.norm(np.diff(traj[:, :3, 3], axis=0), axis=1)
+        errors[label] = float(np.median(np.abs(np.log(steps / true))))
+    print(f"median step-length error: {errors}")
+    assert errors["under the car"] < 0.8 * errors["plane ahead"], errors
+
+
+def test_a_drive_resumed_from_its_stored_track_continues_exactly(clip) -> None:
+    """The service keeps a drive's track (speeds and road memory) as bytes between batches and
+    across restarts: resuming from the bytes must give the poses of one uninterrupted run."""
+    seq, images = clip
+    n = 100
+    times = np.asarray(seq.times, dtype=np.float64)[:n]
+    vo = VisualOdometry.from_checkpoint(Path(weights_dir()) / "vo.pt", mode="geometric")
+    whole = vo.run(images[:n], seq.intrinsics, batch=16, times=times)
+    rel, track = [], None
+    for s in range(0, n - 1, 16):
+        e = min(n - 1, s + 16)
+        r, track = vo.estimate_drive(images[s:e], images[s + 1 : e + 1], seq.intrinsics, times[s : e + 1], track)
+        assert len(track.road) > 0
+        track = SpeedTrack.from_bytes(track.to_bytes())
+        rel.append(r)
+    np.testing.assert_allclose(trajectory_from_relative(np.concatenate(rel)), whole, atol=1e-6)
 
 
 def test_mapper_recognises_places_floor(clip) -> None:

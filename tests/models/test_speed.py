@@ -102,3 +102,27 @@ def test_shapes_and_config_are_checked():
         SpeedSmoother(fallback_weight=0.0)
     with pytest.raises(ConfigError, match="positive"):
         SpeedSmoother(half_window_s=0.0)
+
+
+def test_refused_road_planes_are_admitted_where_the_drive_s_own_speed_agrees():
+    """Slowing into a turn, the net runs twice long and its gate refuses the road plane's right
+    length; the drive's recent measured speeds admit it. A length that jumps is still refused."""
+    t, true = _drive()
+    slow = slice(150, 170)  # braking to 3 m/s
+    net = true * 2.0
+    lengths, measured = true.copy(), np.ones(len(true), bool)
+    lengths[slow], measured[slow] = net[slow], False
+    refused = np.full(len(true), np.nan)
+    refused[slow] = true[slow] * 1.02
+    refused[160] = true[160] * 3.0  # a wall at road height, three times the speed
+    sm = SpeedSmoother()
+    track = SpeedTrack(float(t[150]), t[140:150] + 0.05, true[140:150] * HZ, np.ones(10))
+    out, ok = sm.admit(track, t[150:171], lengths[slow], measured[slow], refused[slow], max_ratio=1.6)
+    keep = np.arange(20) != 10
+    np.testing.assert_allclose(out[keep], true[slow][keep] * 1.02)
+    assert ok[keep].all() and not ok[10] and out[10] == net[160]
+    # without a measured speed to agree with, nothing is admitted; nor when switched off
+    out, ok = sm.admit(SpeedTrack.empty(), t[150:171], lengths[slow], measured[slow], refused[slow], 1.6)
+    assert not ok.any() and np.array_equal(out, lengths[slow])
+    off = SpeedSmoother(admit_refused=False).admit(track, t[150:171], lengths[slow], measured[slow], refused[slow], 1.6)
+    assert not off[1].any()

@@ -40,7 +40,7 @@ def test_metrics_count_uploads_relocalizations_and_requests(client: TestClient, 
     assert m[("atdn_index_vectors", (("map_id", str(map_id)),))] == body["keyframes_added"]
     # the worker is off in tests: every keyframe is still ahead of it
     assert m[("atdn_worker_lag_keyframes", (("map_id", str(map_id)),))] == body["keyframes_added"]
-    for stage in ("decode", "vo", "encoder", "database", "index", "vo_flow", "vo_essential"):
+    for stage in ("decode", "vo", "encoder", "database", "index", "vo_flow", "vo_essential", "vo_road"):
         key = ("atdn_stage_seconds_total", (("stage", stage),))
         assert m[key] > before.get(key, 0.0), stage
     key = ("atdn_stage_frames_total", (("stage", "decode"),))
