@@ -23,11 +23,13 @@ from the essential matrix, which measures them well; its lengths are the best kn
 and two passes settle them. ``dy`` is not small: the camera's axis is pitched against the
 road, so over 10 m it moves it by about 0.16 m, and leaving it out makes every step 10 % long.
 
-Measured on frames 0-1499 of the held-out route, in batches of 32 as the service gets them
-(BENCHMARKS §3): the step length's robust spread 3.9 -> 2.7 %, t_err 0.97 -> 0.59 %,
-keyframe-free ATE 1.86 -> 1.20 m. A step is refined only once the car has driven over its road,
-so the last steps of a batch keep the road plane's length; the speed smoother (``models.speed``)
-then fits its line through the refined steps before them, which is where the batch's tail gains.
+Measured on the held-out route in batches of 32 as the service gets them (BENCHMARKS §3), with
+refused road planes admitted (``models.speed.SpeedSmoother.admit``): on frames 0-1499 the step
+length's robust spread 3.9 -> 2.6 % and ATE 1.86 -> 1.00 m; over the whole route t_err
+0.99 -> 0.74 %, and one drive's map after loop closure 1.89 -> 1.15 m (§8). A step is refined
+only once the car has driven over its road, so the last steps of a batch keep the road plane's
+length; the speed smoother then fits its line through the refined steps before them, which is
+where the batch's tail gains. It costs about 5 % of VO's time.
 """
 
 from __future__ import annotations
