@@ -563,19 +563,19 @@ class VisualOdometry:
         if self.mode != "geometric" or self.smoother is None:
             return rel, SpeedTrack.empty(last)
         start = SpeedTrack.empty() if track is None else track
-        lengths, from_road = self.smoother.admit(
-            start, times, np.linalg.norm(rel[:, :3, 3], axis=1), from_road, refused, self.gate.max_scale_ratio
-        )
+        norm = np.linalg.norm(rel[:, :3, 3], axis=1)  # each pair's own length (the plane's or the net's)
+        lengths, from_road = self.smoother.admit(start, times, norm, from_road, refused, self.gate.max_scale_ratio)
         height = camera_height_m if camera_height_m is not None else self.camera_height_m
         memory = start.road
         if self.under_car is not None and height:
             t0 = time.perf_counter()
-            lengths, from_road, start, memory = self._under_car(rel, lengths, from_road, roads, times, start, height)
+            lengths, from_road, start, memory = self._under_car(
+                rel, norm, lengths, from_road, roads, times, start, height
+            )
             self.stats.seconds["road"] += time.perf_counter() - t0
         smoothed, track = self.smoother.smooth(start, times, lengths, from_road)
         if self.under_car is not None:
             track = dataclasses.replace(track, road=self.under_car.prune(memory, track.last_time))
-        norm = np.linalg.norm(rel[:, :3, 3], axis=1)
         scale = np.divide(smoothed, norm, out=np.ones_like(norm), where=norm > 1e-9)
         rel[:, :3, 3] *= scale[:, None]
         return rel, track
@@ -583,6 +583,7 @@ class VisualOdometry:
     def _under_car(
         self,
         rel: np.ndarray,
+        norm: np.ndarray,
         lengths: np.ndarray,
         from_road: np.ndarray,
         roads: list[np.ndarray | None],
@@ -592,6 +593,7 @@ class VisualOdometry:
     ) -> tuple[np.ndarray, np.ndarray, SpeedTrack, RoadMemory]:
         """The batch's steps measured again on the road under the car, with the drive's recent ones.
 
+        ``norm`` (B,) are the lengths of ``rel``'s translations, ``lengths`` the best known so far.
         Returns the batch's lengths and whether each was measured on the road, the track with
         its recent speeds replaced where they were measured again, and the memory.
         """
@@ -601,7 +603,7 @@ class VisualOdometry:
         with np.errstate(invalid="ignore"):
             gaps = np.isfinite(dt) & ~((dt > 0) & (dt <= self.smoother.max_step_s))
         b = len(rel)
-        directions = rel[:, :3, 3] / np.maximum(np.linalg.norm(rel[:, :3, 3], axis=1), 1e-12)[:, None]
+        directions = rel[:, :3, 3] / np.maximum(norm, 1e-12)[:, None]
         kept = [uc.keep_points(r, float(L)) for r, L in zip(roads, lengths, strict=True)]
         memory = track.road.extend(rel[:, :3, :3], directions, lengths, times[:-1] + 0.5 * dt, dt, kept, gaps)
         memory = uc.refine(memory, height)
