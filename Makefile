@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(PY) -m bench.vo_accuracy --shared $(SHARED)
 	$(PY) -m bench.vo_scale --shared $(SHARED)
 	$(PY) -m bench.vo_conditions --shared $(SHARED)
+	$(PY) -m bench.vo_drift --shared $(SHARED)
 	$(PY) -m bench.reloc --shared $(SHARED)
 	$(PY) -m bench.reloc_conditions --shared $(SHARED)
 	$(PY) -m bench.speed

@@ -1,6 +1,6 @@
 """The shared map on the held-out KITTI-00 route: loop closure, two vehicles, their cost.
 
-    python -m bench.shared_map [--shared ../shared] [--database-url URL]
+    python -m bench.shared_map [--shared ../shared] [--database-url URL] [--parts one,choices,two,cost]
 
 Everything runs the service's own code in-process (``build_services``, ``ingest_frames``,
 ``MapBuilder``, ``relocalize``) on a fresh SQLite file (or ``--database-url``), with the
@@ -460,6 +460,11 @@ def main(argv: list[str] | None = None) -> None:
     heldout_arguments(parser)
     parser.add_argument("--database-url", default=None, help="default: a fresh SQLite file")
     parser.add_argument("--query-stride", type=int, default=10, help="relocalize every N-th frame of a pass")
+    parser.add_argument(
+        "--parts",
+        default="one,choices,two,cost",
+        help="which experiments, comma-separated, of one (drive), choices (needs one), two (vehicles), cost",
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "shared_map.json")
     parser.add_argument("--plot", type=Path, default=REPO / "runs" / "bench" / "shared_map.png")
     args = parser.parse_args(argv)
@@ -476,19 +481,28 @@ def main(argv: list[str] | None = None) -> None:
     tmp = Path(tempfile.mkdtemp(prefix="atdn-bench-shared-"))
     try:
         h = Harness(tmp, args.database_url, args.weights)
-        print("1. one drive of the whole route", flush=True)
-        drive, drive_map = one_drive(h, base, second, args.query_stride)
-        print(json.dumps(drive, indent=1), flush=True)
-        print("4. pose-graph choices on that graph", flush=True)
-        choices = graph_choices(h, drive_map, base.require_poses())
-        print(json.dumps(choices, indent=1), flush=True)
-        print("2. two vehicles", flush=True)
-        pair = two_vehicles(h, base, second, third, args.query_stride // 2 or 1)
-        print(json.dumps(pair, indent=1), flush=True)
-        print("3. ingest with the worker on and off", flush=True)
-        cost = ingest_cost(h, base)
-        print(json.dumps(cost, indent=1), flush=True)
-        plot_maps(h, args.plot, drive_map, base)
+        parts = set(args.parts.split(","))
+        if "choices" in parts and "one" not in parts:
+            parser.error("--parts: choices needs one (it re-solves the one drive's graph)")
+        drive = choices = pair = cost = None
+        if "one" in parts:
+            print("1. one drive of the whole route", flush=True)
+            drive, drive_map = one_drive(h, base, second, args.query_stride)
+            print(json.dumps(drive, indent=1), flush=True)
+        if "choices" in parts:
+            print("4. pose-graph choices on that graph", flush=True)
+            choices = graph_choices(h, drive_map, base.require_poses())
+            print(json.dumps(choices, indent=1), flush=True)
+        if "two" in parts:
+            print("2. two vehicles", flush=True)
+            pair = two_vehicles(h, base, second, third, args.query_stride // 2 or 1)
+            print(json.dumps(pair, indent=1), flush=True)
+        if "cost" in parts:
+            print("3. ingest with the worker on and off", flush=True)
+            cost = ingest_cost(h, base)
+            print(json.dumps(cost, indent=1), flush=True)
+        if "one" in parts:
+            plot_maps(h, args.plot, drive_map, base)
         h.services.close()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
