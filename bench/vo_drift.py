@@ -1,9 +1,10 @@
 """Where geometric VO's drift comes from, on the held-out KITTI-00 route.
 
-    python -m bench.vo_drift [--frames 1500] [--json runs/bench/vo_drift.json]
+    python -m bench.vo_drift [--frames 1500] [--photo-seed N] [--json runs/bench/vo_drift.json]
 
 The service's default VO (bundled weights, ``geometric`` mode, fed in batches of 32 with its
-timestamps) runs over the first ``--frames`` frames of the held-out route. Each step's
+timestamps) runs over the first ``--frames`` frames of the held-out route (or of another pass
+of it, ``--photo-seed``: the same world and route with other exposure and noise). Each step's
 relative pose is compared with the rendered truth:
 
 * **rotation error per step**, per camera axis (x pitch, y yaw, z roll): its mean (the bias,
@@ -95,6 +96,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     heldout_arguments(parser)
     parser.add_argument("--frames", type=int, default=1500, help="the first N frames of the route (default 1500)")
+    parser.add_argument(
+        "--photo-seed", type=int, default=None, help="another pass: the exposure and noise of this seed"
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "vo_drift.json")
     args = parser.parse_args(argv)
     set_threads(2)
@@ -105,7 +109,7 @@ def main(argv: list[str] | None = None) -> None:
     from models.train.vo import load_grey_images
     from models.vo import VisualOdometry
 
-    seq = KittiSequence.open(args.work, render_heldout(args.shared, args.work))
+    seq = KittiSequence.open(args.work, render_heldout(args.shared, args.work, photo_seed=args.photo_seed))
     n = min(args.frames, len(seq))
     gt = seq.require_poses()[:n]
     times = np.asarray(seq.times, dtype=np.float64)[:n]
@@ -130,10 +134,14 @@ def main(argv: list[str] | None = None) -> None:
     }
     yaw_vs_lateral = float(np.polyfit(err["lateral"][m], err["rotation"][m, 1], 1)[0])
     result: dict[str, Any] = {
+        "sequence": seq.name,
         "frames": n,
         "rotation_error_mdeg_per_step": {
             a: {
                 "mean": round(float(rot_mdeg[:, k].mean()), 3),
+                # the mean's standard error were the steps independent: a mean within about two
+                # of these of zero is the spread's wandering, not a bias
+                "standard_error": round(float(rot_mdeg[:, k].std() / np.sqrt(n - 1)), 3),
                 "std": round(float(rot_mdeg[:, k].std()), 2),
                 "median_abs": round(float(np.median(np.abs(rot_mdeg[:, k]))), 2),
                 "bias_over_the_drive_deg": round(float(rot_mdeg[:, k].sum() / 1000), 2),
