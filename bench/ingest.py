@@ -260,6 +260,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     ap.add_argument("--database-url", default=None, help="SQLAlchemy URL; default: SQLite in a temp data dir")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    ap.add_argument(
+        "--plain-flow",
+        action="store_true",
+        help="VO's rotation on the plain flow, without the warp pass (ATDN_VO_WARP_REFINE=false; before 21 December)",
+    )
     ap.add_argument("--json", type=Path, default=DEFAULT_JSON, help=f"where the numbers go (default {DEFAULT_JSON})")
     ap.add_argument("--quick", action="store_true", help="a seconds-long smoke run: --frames defaults to 32")
     args = ap.parse_args(argv)
@@ -298,7 +303,12 @@ def main(argv: list[str] | None = None) -> None:
 
         def settings_for(name: str, **overrides: Any) -> Any:
             return service_settings(
-                tmp / name, weights=args.weights, database_url=args.database_url, vo_mode=args.vo_mode, **overrides
+                tmp / name,
+                weights=args.weights,
+                database_url=args.database_url,
+                vo_mode=args.vo_mode,
+                vo_warp_refine=not args.plain_flow,
+                **overrides,
             )
 
         base = settings_for("pipeline")

@@ -1,6 +1,6 @@
 """The shared map on the held-out KITTI-00 route: loop closure, two vehicles, their cost.
 
-    python -m bench.shared_map [--shared ../shared] [--database-url URL] [--parts one,choices,two,cost]
+    python -m bench.shared_map [--shared ../shared] [--database-url URL] [--parts one,choices,two,cost] [--plain-flow]
 
 Everything runs the service's own code in-process (``build_services``, ``ingest_frames``,
 ``MapBuilder``, ``relocalize``) on a fresh SQLite file (or ``--database-url``), with the
@@ -52,7 +52,7 @@ def _rigid(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray, flo
 class Harness:
     """One service (database, index, pipeline) and the drives, for the experiments below."""
 
-    def __init__(self, work: Path, database_url: str | None, weights: Path) -> None:
+    def __init__(self, work: Path, database_url: str | None, weights: Path, warp_refine: bool = True) -> None:
         from app.core.config import Settings
         from app.services.container import build_services
 
@@ -63,6 +63,7 @@ class Harness:
             vo_weights=weights / "vo.pt",
             mapper_weights=weights / "mapper.pt",
             worker=False,
+            vo_warp_refine=warp_refine,
         )
         self.services = build_services(settings)
 
@@ -461,6 +462,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--database-url", default=None, help="default: a fresh SQLite file")
     parser.add_argument("--query-stride", type=int, default=10, help="relocalize every N-th frame of a pass")
     parser.add_argument(
+        "--plain-flow",
+        action="store_true",
+        help="VO's rotation on the plain flow, without the warp pass (ATDN_VO_WARP_REFINE=false)",
+    )
+    parser.add_argument(
         "--parts",
         default="one,choices,two,cost",
         help="which experiments, comma-separated, of one (drive), choices (needs one), two (vehicles), cost",
@@ -480,7 +486,7 @@ def main(argv: list[str] | None = None) -> None:
     base, second, third = (KittiSequence.open(args.work, n) for n in names)
     tmp = Path(tempfile.mkdtemp(prefix="atdn-bench-shared-"))
     try:
-        h = Harness(tmp, args.database_url, args.weights)
+        h = Harness(tmp, args.database_url, args.weights, warp_refine=not args.plain_flow)
         parts = set(args.parts.split(","))
         if "choices" in parts and "one" not in parts:
             parser.error("--parts: choices needs one (it re-solves the one drive's graph)")

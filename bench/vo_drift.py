@@ -1,6 +1,6 @@
 """Where geometric VO's drift comes from, on the held-out KITTI-00 route.
 
-    python -m bench.vo_drift [--frames 1500] [--photo-seed N] [--json runs/bench/vo_drift.json]
+    python -m bench.vo_drift [--frames 1500] [--photo-seed N] [--plain-flow] [--json runs/bench/vo_drift.json]
 
 The service's default VO (bundled weights, ``geometric`` mode, fed in batches of 32 with its
 timestamps) runs over the first ``--frames`` frames of the held-out route (or of another pass
@@ -99,12 +99,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--photo-seed", type=int, default=None, help="another pass: the exposure and noise of this seed"
     )
+    parser.add_argument(
+        "--plain-flow",
+        action="store_true",
+        help="fit the rotation to the plain flow, without the warp pass (models.flow.warp_refine; before 21 December)",
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "vo_drift.json")
     args = parser.parse_args(argv)
     set_threads(2)
 
     from models.data.kitti import KittiSequence
     from models.geometry import so3_log, trajectory_from_relative
+    from models.metrics import evaluate_odometry
     from models.train.default_weights import render_heldout
     from models.train.vo import load_grey_images
     from models.vo import VisualOdometry
@@ -113,7 +119,7 @@ def main(argv: list[str] | None = None) -> None:
     n = min(args.frames, len(seq))
     gt = seq.require_poses()[:n]
     times = np.asarray(seq.times, dtype=np.float64)[:n]
-    vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric")
+    vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric", warp_refine=not args.plain_flow)
     images = load_grey_images(seq, vo.image_size)[:n]
     intr = seq.intrinsics.scaled(*vo.image_size)
     t0 = time.perf_counter()
@@ -133,9 +139,13 @@ def main(argv: list[str] | None = None) -> None:
         for i in range(0, n, max(n // 10, 1))
     }
     yaw_vs_lateral = float(np.polyfit(err["lateral"][m], err["rotation"][m, 1], 1)[0])
+    odometry = evaluate_odometry(gt, traj)
     result: dict[str, Any] = {
         "sequence": seq.name,
         "frames": n,
+        "warp_refine": not args.plain_flow,
+        "t_err_percent": round(odometry.t_err_percent, 3),
+        "r_err_deg_per_m": round(odometry.r_err_deg_per_m, 5),
         "rotation_error_mdeg_per_step": {
             a: {
                 "mean": round(float(rot_mdeg[:, k].mean()), 3),

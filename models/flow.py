@@ -277,6 +277,37 @@ def forward_backward(flow: FlowEstimator, images1: np.ndarray, images2: np.ndarr
     return flow(images1, images2), flow(images2, images1)
 
 
+def warp_refine(
+    flow: FlowEstimator, images1: np.ndarray, images2: np.ndarray, fwd: np.ndarray, bwd: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The flows both ways (B, 2, H, W) after one warp-and-residual pass.
+
+    DIS is biased by up to about 0.01 px, by an amount that depends on the fractional part of the
+    displacement. Measured on renders of the held-out route shifted by a known amount, the bias
+    was +0.011/+0.013 px at a shift of (0.25, 0.25) px. At a displacement of zero it is
+    unbiased (0.0005 px). So each image 2 is warped onto image 1 by the flow, and the small
+    flow left between them is added back. That cut the same bias to 0.0012 px, at the cost of
+    a second flow both ways. At a focal length of 241 px, 0.004 px of uniform flow is a
+    millidegree of rotation, which is what geometric VO's rotation drifts by per step
+    (BENCHMARKS §3, "Where the drift comes from").
+    """
+    import cv2
+
+    g1, g2 = to_grey(_as_batch(images1, "warp_refine images1")), to_grey(_as_batch(images2, "warp_refine images2"))
+    _, H, W = g1.shape
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+
+    def warp(img: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """``img`` sampled at x + f(x): image 2 seen from image 1's pixels."""
+        return cv2.remap(img, xs + f[0], ys + f[1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+    w2 = np.stack([warp(b, f) for b, f in zip(g2, fwd, strict=True)])
+    w1 = np.stack([warp(a, f) for a, f in zip(g1, bwd, strict=True)])
+    residual = flow(np.concatenate([g1, g2]), np.concatenate([w2, w1]))
+    b = len(g1)
+    return fwd + residual[:b], bwd + residual[b:]
+
+
 def make_flow(
     name: str = "dis",
     *,

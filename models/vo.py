@@ -51,7 +51,7 @@ from models.checkpoint import read_checkpoint
 from models.data.kitti import KITTI_FRAME_S, Intrinsics
 from models.epipolar import consistent_points, ground_scale, refine_essential, road_points
 from models.errors import ConfigError, ShapeError, WeightsError
-from models.flow import FlowEstimator, downsample_flow, flow_from_key, forward_backward
+from models.flow import FlowEstimator, downsample_flow, flow_from_key, forward_backward, warp_refine
 from models.geometry import make_pose, so3_exp, so3_log, vec_to_pose
 from models.road import RoadMemory, UnderCar
 from models.speed import SpeedSmoother, SpeedTrack
@@ -461,6 +461,14 @@ class VisualOdometry:
     in every mode: ``geometric`` uses the net only to start the fit and where no road is seen,
     but without the mirror its ATE on the held-out route was 6.2 m against 5.2 m, for about 3 %
     of a frame's time (BENCHMARKS §11), so it stays.
+
+    ``warp_refine`` fits the rotation and direction to the flow after one warp-and-residual
+    pass, which takes most of DIS's sub-pixel bias out (:func:`models.flow.warp_refine`). The
+    road's scale stays on the plain flow: on the refined flow the steps came out 1.6 % long. On
+    frames 0-1499 of two passes of the held-out route it took the rotation's per-step biases
+    down on every axis, and r_err from 0.00210 to 0.00183 and from 0.00274 to 0.00157 deg/m;
+    the two-vehicle map's ATE went from 1.51 to 0.97 m (BENCHMARKS §3 and §8.0). It doubles the
+    cost of the flow, and is on by default.
     """
 
     def __init__(
@@ -474,6 +482,7 @@ class VisualOdometry:
         camera_height_m: float | None = 1.65,
         smoother: SpeedSmoother | None = SpeedSmoother(),
         under_car: UnderCar | None = UnderCar(),
+        warp_refine: bool = True,
     ) -> None:
         if mode not in VO_MODES:
             raise ConfigError(f"unknown VO mode {mode!r}; choose one of {', '.join(VO_MODES)}")
@@ -493,6 +502,9 @@ class VisualOdometry:
         self.smoother = smoother
         # ... after measuring each step's length again on the road under the car (models.road)
         self.under_car = under_car
+        # the epipolar fit on the flow after one warp-and-residual pass (models.flow.warp_refine),
+        # the road's scale on the plain flow (see the class docstring)
+        self.warp_refine = warp_refine
         self.stats = VOStats()
         self._rays: dict[tuple[float, ...], tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -640,6 +652,9 @@ class VisualOdometry:
             flow, back = self.flow(images1, images2), None
         else:
             flow, back = forward_backward(self.flow, images1, images2)
+        fit_flow, fit_back = flow, back
+        if self.warp_refine and back is not None:
+            fit_flow, fit_back = warp_refine(self.flow, images1, images2, flow, back)
         t1 = time.perf_counter()
         vecs = self.predict_vec(downsample_flow(flow, self.config.downsample), intrinsics)
         t2 = time.perf_counter()
@@ -650,10 +665,12 @@ class VisualOdometry:
         for b, v in enumerate(vecs):
             geo, scale, road = None, None, None
             speed = float(np.linalg.norm(v[:3]))
-            if back is not None:
-                p1, p2 = consistent_points(flow[b], back[b], step=4)
+            if back is not None and fit_back is not None:
+                p1, p2 = consistent_points(fit_flow[b], fit_back[b], step=4)
                 geo = refine_essential(p1, p2, intrinsics, v)
                 if geo is not None and self.mode == "geometric" and height and speed > 0:
+                    if fit_flow is not flow:  # the road on the plain flow
+                        p1, p2 = consistent_points(flow[b], back[b], step=4)
                     road = road_points(p1, p2, intrinsics, geo[0], geo[1], speed, height)
                     scale = ground_scale(p1, p2, intrinsics, geo[0], geo[1], speed, height, road=road)
             out[b], used = fuse_with_essential(v, geo, self.mode, self.gate, scale)

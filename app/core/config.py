@@ -62,6 +62,12 @@ class Settings(BaseSettings):
         description="Flow estimator of VO, e.g. dis-fine, dis-medium, farneback; None: dis-fine in hybrid and "
         "geometric mode (full-resolution DIS, the accurate one), the checkpoint's own flow in net mode.",
     )
+    vo_warp_refine: bool = Field(
+        default=True,
+        description="geometric/hybrid: fit the rotation to the flow after one warp-and-residual pass, which "
+        "takes out most of DIS's sub-pixel bias (r_err 13-43 % lower on two passes of the held-out route, the "
+        "two-vehicle map 1.51 -> 0.97 m) for twice the flow's cost; the road's scale stays on the plain flow.",
+    )
     camera_height_m: float = Field(
         default=1.65,
         gt=0,

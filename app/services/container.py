@@ -112,6 +112,7 @@ def build_pipeline(settings: Settings) -> Pipeline:
         mapper_weights=settings.mapper_weights or DEFAULT_WEIGHTS_DIR / "mapper.pt",
         vo_mode=settings.vo_mode,
         vo_flow=settings.vo_flow,
+        vo_warp_refine=settings.vo_warp_refine,
         camera_height_m=settings.camera_height_m,
         keyframes=KeyframeConfig(
             min_translation_m=settings.keyframe_min_translation_m,

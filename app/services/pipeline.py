@@ -106,6 +106,7 @@ class Pipeline:
         mapper_weights: Path = DEFAULT_WEIGHTS_DIR / "mapper.pt",
         vo_mode: VOMode = "net",
         vo_flow: str | None = None,
+        vo_warp_refine: bool = False,
         camera_height_m: float | None = 1.65,
         keyframes: KeyframeConfig | None = None,
         device: str = "cpu",
@@ -114,6 +115,7 @@ class Pipeline:
         self.mapper_weights = mapper_weights
         self.vo_mode: VOMode = vo_mode
         self.vo_flow = vo_flow
+        self.vo_warp_refine = vo_warp_refine
         self.camera_height_m = camera_height_m
         self.keyframe_config = keyframes or KeyframeConfig()
         self.device = device
@@ -137,6 +139,7 @@ class Pipeline:
                     mode=self.vo_mode,
                     flow=flow,
                     camera_height_m=self.camera_height_m,
+                    warp_refine=self.vo_warp_refine,
                 )
             return self._vo
 
@@ -156,7 +159,8 @@ class Pipeline:
         """The model versions (hashing the VO weights once: /health asks for them often)."""
         if self._versions is None:
             self._versions = {
-                "vo": f"{weights_version(self.vo.model)}:{self.vo_mode}",
+                "vo": f"{weights_version(self.vo.model)}:{self.vo_mode}"
+                + (":warp-refine" if self.vo_warp_refine else ""),
                 "mapper": self.default_encoder_version,
                 "flow": self.vo.flow.key,
             }

@@ -12,6 +12,7 @@ from models.flow import (
     downsample_flow,
     forward_backward,
     make_flow,
+    warp_refine,
 )
 
 
@@ -190,3 +191,35 @@ def test_check_flow_key_names_what_is_wrong():
         check_flow_key("dis-slow")
     with pytest.raises(ConfigError, match="unknown flow estimator 'gma'"):
         check_flow_key("gma")
+
+
+@pytest.mark.parametrize(("dx", "dy"), [(0.25, 0.25), (0.3, -0.2), (1.25, 0.75)])
+def test_a_warp_pass_takes_out_most_of_dis_sub_pixel_bias(dx, dy):
+    """A fine texture moved by a known sub-pixel shift: DIS alone is off by about 0.04 px on
+    average, in the direction of the fractional part; after one warp pass, under a third of it,
+    both ways."""
+    rng = np.random.default_rng(0)
+    base = cv2.normalize(
+        cv2.GaussianBlur(rng.integers(0, 255, (160, 448), np.uint8), (0, 0), 1.5), None, 0, 255, cv2.NORM_MINMAX
+    )
+    moved = cv2.warpAffine(
+        base.astype(np.float32),
+        np.float32([[1, 0, dx], [0, 1, dy]]),
+        (448, 160),
+        flags=cv2.INTER_CUBIC,
+        borderMode=cv2.BORDER_REFLECT,
+    )  # the content moves by (+dx, +dy)
+    a = base[16:144, 16:432][None]
+    b = np.clip(np.rint(moved), 0, 255).astype(np.uint8)[16:144, 16:432][None]
+    flow = make_flow("dis", preset="fine")
+    fwd, bwd = forward_backward(flow, a, b)
+    rf, rb = warp_refine(flow, a, b, fwd, bwd)
+    truth = np.array([dx, dy])
+
+    def bias(f, sign):
+        return np.abs(f[0, :, 8:-8, 8:-8].mean(axis=(1, 2)) - sign * truth)
+
+    assert bias(fwd, 1).max() > 0.01  # the test has a bias to take out
+    assert np.all(bias(rf, 1) < 0.3 * bias(fwd, 1)), (bias(fwd, 1), bias(rf, 1))
+    assert np.all(bias(rb, -1) < 0.3 * bias(bwd, -1)), (bias(bwd, -1), bias(rb, -1))
+    assert rf.shape == fwd.shape and rf.dtype == np.float32

@@ -96,3 +96,18 @@ def test_vo_flow_is_checked_when_read_and_reaches_the_pipeline(monkeypatch: pyte
     assert pipeline.vo.flow.key == "dis-medium"
     assert build_pipeline(Settings.explicit(data_dir=tmp_path, vo_mode="geometric")).vo.flow.key == "dis-fine"
     assert build_pipeline(Settings.explicit(data_dir=tmp_path, vo_mode="net")).vo.flow.key == "dis-medium"
+
+
+def test_the_warp_pass_is_on_by_default_and_can_be_turned_off(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from app.services.container import build_pipeline
+
+    default = build_pipeline(Settings.explicit(data_dir=tmp_path, vo_mode="geometric"))
+    assert default.vo.warp_refine is True
+    assert default.versions()["vo"].endswith(":geometric:warp-refine")
+    monkeypatch.setenv("ATDN_VO_WARP_REFINE", "false")
+    plain = build_pipeline(Settings(data_dir=tmp_path, vo_mode="geometric"))
+    assert plain.vo.warp_refine is False
+    assert plain.versions()["vo"].endswith(":geometric")
+    monkeypatch.setenv("ATDN_VO_WARP_REFINE", "sometimes")
+    with pytest.raises(ValidationError, match="vo_warp_refine"):
+        Settings()
