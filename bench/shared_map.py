@@ -507,7 +507,8 @@ def main(argv: list[str] | None = None) -> None:
             print("3. ingest with the worker on and off", flush=True)
             cost = ingest_cost(h, base)
             print(json.dumps(cost, indent=1), flush=True)
-        if "one" in parts:
+        plotted = {"one", "two"} <= parts  # the plot shows both maps
+        if plotted:
             plot_maps(h, args.plot, drive_map, base)
         h.services.close()
     finally:
@@ -524,7 +525,7 @@ def main(argv: list[str] | None = None) -> None:
             "graph_choices": choices,
         },
     )
-    print(f"wrote {args.json} and {args.plot}")
+    print(f"wrote {args.json}" + (f" and {args.plot}" if plotted else ""))
 
 
 def plot_maps(h: Harness, path: Path, drive_map: int, base: Any) -> None:

@@ -106,7 +106,7 @@ class Pipeline:
         mapper_weights: Path = DEFAULT_WEIGHTS_DIR / "mapper.pt",
         vo_mode: VOMode = "net",
         vo_flow: str | None = None,
-        vo_warp_refine: bool = False,
+        vo_warp_refine: bool = True,
         camera_height_m: float | None = 1.65,
         keyframes: KeyframeConfig | None = None,
         device: str = "cpu",
