@@ -54,6 +54,9 @@ CHECKPOINT_KIND = "atdn.mapper"
 CHECKPOINT_FORMAT = 1
 
 
+INPUT_NORMS = ("none", "local_contrast")
+
+
 @dataclass(frozen=True)
 class MapperConfig:
     """Build arguments of :class:`MappingEncoder`; stored inside every checkpoint."""
@@ -70,8 +73,25 @@ class MapperConfig:
     # mean is given to the decoder."
     variational: bool = True
     normalize_embedding: bool = True
+    # what the encoder sees of its input (:func:`local_contrast`): "none", the image itself
+    # (scaled to [-1, 1]); "local_contrast", each channel less its local mean, over its local
+    # spread, which a change of light, haze or colour cast barely moves (what makes HOG immune
+    # to them in BENCHMARKS §12). The decoder still rebuilds the image itself. Trained by `make
+    # weights`' recipe, it was far ahead under evening light and fog and far behind in another
+    # lane, on another vehicle and at dusk (BENCHMARKS §12a), so the bundled mapper sees "none".
+    input_norm: str = "none"
+    # the Gaussian's sigma in pixels at the network's size, and the spread below which a patch
+    # counts as flat (its noise is not blown up to full contrast), on the [0, 1] scale
+    contrast_sigma: float = 4.0
+    contrast_floor: float = 0.04
 
     def __post_init__(self) -> None:
+        if self.input_norm not in INPUT_NORMS:
+            raise ConfigError(f"unknown input_norm {self.input_norm!r}; choose one of {', '.join(INPUT_NORMS)}")
+        if self.contrast_sigma <= 0 or self.contrast_floor <= 0:
+            raise ConfigError(
+                f"contrast_sigma and contrast_floor must be positive, got {self.contrast_sigma}, {self.contrast_floor}"
+            )
         if self.image_width < 8 or self.image_height < 8:
             raise ConfigError(f"mapper image size must be at least 8x8, got {self.image_width}x{self.image_height}")
         if self.latent_dim < 1:
@@ -102,6 +122,34 @@ def _conv_out(n: int) -> int:
     return (n + 2 - 3) // 2 + 1
 
 
+def _gaussian_taps(sigma: float) -> torch.Tensor:
+    """A normalised 1-D Gaussian over +-3 sigma."""
+    radius = max(1, math.ceil(3 * sigma))
+    x = torch.arange(-radius, radius + 1, dtype=torch.float32)
+    taps = torch.exp(-0.5 * (x / sigma) ** 2)
+    return taps / taps.sum()
+
+
+def local_contrast(x: torch.Tensor, taps: torch.Tensor, floor: float) -> torch.Tensor:
+    """Each channel of (B, C, H, W) images less its local mean, over its local spread.
+
+    The local mean and spread are Gaussian-weighted (separable ``taps``, reflected at the
+    border). Where the spread is under ``floor`` it divides by ``floor`` instead, so a flat
+    patch stays flat rather than its noise being raised to full contrast.
+    """
+    c, r = x.shape[1], (len(taps) - 1) // 2
+    kx = taps.view(1, 1, 1, -1).expand(c, 1, 1, -1)
+    ky = taps.view(1, 1, -1, 1).expand(c, 1, -1, 1)
+
+    def blur(t: torch.Tensor) -> torch.Tensor:
+        t = F.conv2d(F.pad(t, (r, r, 0, 0), mode="reflect"), kx, groups=c)
+        return F.conv2d(F.pad(t, (0, 0, r, r), mode="reflect"), ky, groups=c)
+
+    detail = x - blur(x)
+    spread = blur(detail * detail).clamp_min(0.0).sqrt()
+    return detail / spread.clamp_min(floor)
+
+
 def _conv_block(c_in: int, c_out: int, stride: int, groups: int | None) -> list[nn.Module]:
     """3x3 conv, GroupNorm (when ``groups``), ReLU.
 
@@ -126,6 +174,8 @@ class MappingEncoder(nn.Module):
     descriptor (§2.2.2).
     """
 
+    _contrast_taps: torch.Tensor  # a buffer (see __init__)
+
     def __init__(self, config: MapperConfig | None = None) -> None:
         super().__init__()
         self.config = config = config or MapperConfig()
@@ -141,6 +191,8 @@ class MappingEncoder(nn.Module):
             sizes.append((_conv_out(sizes[-1][0]), _conv_out(sizes[-1][1])))
             c_in = c_out
         self.features = nn.Sequential(*layers)
+        # not persistent: a fixed function of the config, not a weight (nor part of the version)
+        self.register_buffer("_contrast_taps", _gaussian_taps(config.contrast_sigma), persistent=False)
         self._sizes = sizes
         self._bottleneck_shape = (config.channels[-1], *sizes[-1])
         flat = math.prod(self._bottleneck_shape)
@@ -179,7 +231,10 @@ class MappingEncoder(nn.Module):
             - mu, logvar: (B, latent_dim)
         """
         self._check_input(x)
-        h = self.features((x - 0.5) * 2.0)
+        if self.config.input_norm == "local_contrast":
+            h = self.features(local_contrast(x, self._contrast_taps, self.config.contrast_floor))
+        else:
+            h = self.features((x - 0.5) * 2.0)
         stats = self.to_stats(h.flatten(1))
         mu, logvar = stats.chunk(2, dim=1)
         # a bounded log-variance keeps exp() finite early in training when KL is still large

@@ -52,6 +52,10 @@ class Recipe:
     # each drive is also rendered under this many of MAPPER_VARIANTS (the next ones in turn,
     # drive by drive), for the mapper's cross-condition training (issue 11 §3)
     variants_per_drive: int = 3
+    # what the mapper's encoder sees (MapperConfig.input_norm). "local_contrast" was trained by
+    # this recipe and measured: far ahead under evening light and fog, behind at dusk, in
+    # another lane and on the easy revisit, so the image itself stays (BENCHMARKS §12)
+    mapper_input_norm: str = "none"
     seed: int = 0
 
     @classmethod
@@ -223,7 +227,7 @@ def build_weights(
     earlier: dict[str, Any] = {}
     if (out / "manifest.json").is_file():
         earlier = json.loads((out / "manifest.json").read_text()).get("seconds", {})
-    from models.mapper import read_mapper_checkpoint
+    from models.mapper import MapperConfig, read_mapper_checkpoint
     from models.train.mapper import MapperTrainConfig, train_mapper
     from models.train.vo import Stage, VOTrainConfig, train_vo
     from models.vo import VOConfig, load_vo_checkpoint, weights_version
@@ -247,7 +251,12 @@ def build_weights(
             "train VO", train_vo, data, train, val, out / "vo.pt", vo_conf, net_conf, cache_dir=work / "flow_cache"
         )
         vo_best, vo_source = vo_result.best, "trained in this run"
-    mapper_conf = MapperTrainConfig(epochs=recipe.mapper_epochs, val_sequences=(val,), seed=recipe.seed)
+    mapper_conf = MapperTrainConfig(
+        model=MapperConfig(input_norm=recipe.mapper_input_norm),
+        epochs=recipe.mapper_epochs,
+        val_sequences=(val,),
+        seed=recipe.seed,
+    )
     if reuse_mapper:
         mapper_source = "reused: trained earlier by this recipe (see its train_config)"
     else:

@@ -635,6 +635,9 @@ def train_mapper_command(
     epochs: Annotated[int, typer.Option(help="Epochs (the paper: 10).")] = 10,
     batch_size: Annotated[int, typer.Option(help="Keyframe triplets per step (the paper: 8).")] = 8,
     variational: Annotated[bool, typer.Option(help="Sample the code in training (VAE) or pass mu only.")] = True,
+    input_norm: Annotated[
+        str, typer.Option(help="What the encoder sees: none (the image) or local_contrast (BENCHMARKS §12).")
+    ] = "none",
     beta: Annotated[float, typer.Option(help="KL weight.")] = 1e-4,
     lambda_edl: Annotated[float, typer.Option(help="EDL weight.")] = 0.1,
     triplet_a: Annotated[int, typer.Option(help="EDL triplet offset a (paper: 2).")] = 2,
@@ -650,7 +653,7 @@ def train_mapper_command(
     if poses is not None and len(seqs) != 1:
         raise ConfigError("--poses replaces the ground truth of one sequence; give exactly one in --sequences")
     conf = MapperTrainConfig(
-        model=dataclasses.replace(MapperConfig(), variational=variational),
+        model=dataclasses.replace(MapperConfig(), variational=variational, input_norm=input_norm),
         keyframes=KeyframeConfig(min_translation_m=kf_translation_m, min_rotation_deg=kf_rotation_deg),
         epochs=epochs,
         batch_size=batch_size,

@@ -10,6 +10,7 @@ from models.mapper import (
     MappingEncoder,
     embed_images,
     load_mapper,
+    local_contrast,
     prepare_images,
     read_mapper_checkpoint,
     save_mapper,
@@ -65,6 +66,62 @@ def test_bad_config_is_a_config_error():
         MapperConfig(channels=(12, 16))
     with pytest.raises(ConfigError, match="extra_convs"):
         MapperConfig(channels=(8, 16), extra_convs=(5,))
+    with pytest.raises(ConfigError, match="unknown input_norm 'hog'"):
+        MapperConfig(input_norm="hog")
+    with pytest.raises(ConfigError, match="contrast_sigma and contrast_floor must be positive"):
+        MapperConfig(input_norm="local_contrast", contrast_floor=0.0)
+
+
+LCN = MapperConfig(
+    image_width=104, image_height=32, latent_dim=16, channels=(8, 16, 16, 32), input_norm="local_contrast"
+)
+
+
+@torch.no_grad()
+def test_the_local_contrast_input_does_not_see_a_change_of_light():
+    """Per channel, another gain and offset (a change of exposure and a colour cast) leave the
+    local-contrast encoder's code where it was; the plain encoder's moves."""
+    x = prepare_images(images(2), LCN)
+    lit = (x * torch.tensor([0.5, 0.7, 0.9]).view(1, 3, 1, 1) + torch.tensor([0.3, 0.1, 0.05]).view(1, 3, 1, 1)).clamp(
+        0, 1
+    )
+    for config, moves in ((LCN, False), (SMALL, True)):
+        torch.manual_seed(0)
+        m = MappingEncoder(config).eval()
+        a, b = m.embed(x), m.embed(lit)
+        assert (float((a - b).norm(dim=1).max()) > 0.05) == moves, (config.input_norm, (a - b).norm(dim=1))
+
+
+@torch.no_grad()
+def test_local_contrast_keeps_a_flat_patch_flat_and_scales_detail_to_unit_spread():
+    """Noise of 0.005 on a flat grey stays under a fifth of the unit scale (the floor), while a
+    textured image comes out with a spread of about one whatever its contrast."""
+    from models.mapper import _gaussian_taps
+
+    taps = _gaussian_taps(4.0)
+    assert abs(float(taps.sum()) - 1.0) < 1e-6 and len(taps) == 25
+    flat = 0.5 + 0.005 * torch.randn(1, 3, 64, 208, generator=torch.Generator().manual_seed(0))
+    assert float(local_contrast(flat, taps, 0.04).abs().mean()) < 0.2
+    texture = prepare_images(images(1, 208, 64), LCN)
+    for contrast in (1.0, 0.3):
+        out = local_contrast(0.5 + contrast * (texture - 0.5), taps, 0.04)
+        assert out.shape == texture.shape
+        assert 0.6 < float(out.std()) < 1.2, (contrast, float(out.std()))
+
+
+def test_an_older_checkpoint_without_input_norm_loads_as_the_plain_input(model, tmp_path):
+    """Checkpoints written before the option have no ``input_norm`` in their config."""
+    config = SMALL.to_dict()
+    for key in ("input_norm", "contrast_sigma", "contrast_floor"):
+        config.pop(key)
+    assert MapperConfig.from_dict(config).input_norm == "none"
+    torch.manual_seed(0)
+    lcn = MappingEncoder(LCN)
+    back = load_mapper(save_mapper(lcn, tmp_path / "lcn.pt"))
+    assert back.config.input_norm == "local_contrast"
+    x = torch.rand(2, 3, 32, 104)
+    with torch.no_grad():
+        torch.testing.assert_close(back.embed(x), lcn.eval().embed(x), rtol=0, atol=0)
 
 
 def _encoder_grad(m: MappingEncoder) -> float:
