@@ -5,6 +5,7 @@ from that code alone. The paper's "general map" is this network: the code of a k
 is its place descriptor, and the weights trained on a map's keyframes are the map (§2.2.2).
 
     image (B, 3, 64, 208) in [0, 1]
+      -> [with input_norm "both", the bundled mapper's: the image and its local contrast, 6 channels]
       -> 5 stride-2 conv stages (+ 2 stride-1 convs), GroupNorm, ReLU   -> (B, 128, 2, 7)
       -> flatten, linear                                                 -> mu, logvar (B, 128)
       -> [reparameterised sample z = mu + sigma * eps when variational and training]
@@ -54,7 +55,7 @@ CHECKPOINT_KIND = "atdn.mapper"
 CHECKPOINT_FORMAT = 1
 
 
-INPUT_NORMS = ("none", "local_contrast")
+INPUT_NORMS = ("none", "local_contrast", "both")
 
 
 @dataclass(frozen=True)
@@ -76,9 +77,10 @@ class MapperConfig:
     # what the encoder sees of its input (:func:`local_contrast`): "none", the image itself
     # (scaled to [-1, 1]); "local_contrast", each channel less its local mean, over its local
     # spread, which a change of light, haze or colour cast barely moves (what makes HOG immune
-    # to them in BENCHMARKS §12). The decoder still rebuilds the image itself. Trained by `make
-    # weights`' recipe, it was far ahead under evening light and fog and far behind in another
-    # lane, on another vehicle and at dusk (BENCHMARKS §12a), so the bundled mapper sees "none".
+    # to them in BENCHMARKS §12); "both", the two as six channels, for training to weigh. The
+    # decoder still rebuilds the image itself. Trained by `make weights`' recipe, "local_contrast"
+    # alone was far ahead under evening light and fog and far behind in another lane, on
+    # another vehicle and at dusk (BENCHMARKS §12a).
     input_norm: str = "none"
     # the Gaussian's sigma in pixels at the network's size, and the spread below which a patch
     # counts as flat (its noise is not blown up to full contrast), on the [0, 1] scale
@@ -183,7 +185,7 @@ class MappingEncoder(nn.Module):
         # spatial sizes (H, W) after each stage, so the decoder can upsample to exactly them
         sizes = [(config.image_height, config.image_width)]
         layers: list[nn.Module] = []
-        c_in = 3
+        c_in = 6 if config.input_norm == "both" else 3
         for stage, c_out in enumerate(config.channels):
             layers += _conv_block(c_in, c_out, 2, config.groups)
             if stage in config.extra_convs:
@@ -233,6 +235,9 @@ class MappingEncoder(nn.Module):
         self._check_input(x)
         if self.config.input_norm == "local_contrast":
             h = self.features(local_contrast(x, self._contrast_taps, self.config.contrast_floor))
+        elif self.config.input_norm == "both":
+            contrast = local_contrast(x, self._contrast_taps, self.config.contrast_floor)
+            h = self.features(torch.cat([(x - 0.5) * 2.0, contrast], dim=1))
         else:
             h = self.features((x - 0.5) * 2.0)
         stats = self.to_stats(h.flatten(1))

@@ -52,10 +52,11 @@ class Recipe:
     # each drive is also rendered under this many of MAPPER_VARIANTS (the next ones in turn,
     # drive by drive), for the mapper's cross-condition training (issue 11 §3)
     variants_per_drive: int = 3
-    # what the mapper's encoder sees (MapperConfig.input_norm). "local_contrast" was trained by
-    # this recipe and measured: far ahead under evening light and fog, behind at dusk, in
-    # another lane and on the easy revisit, so the image itself stays (BENCHMARKS §12)
-    mapper_input_norm: str = "none"
+    # what the mapper's encoder sees (MapperConfig.input_norm): the image and its local
+    # contrast. Against the image alone: evening 0.36 -> 0.79, fog 0.72 -> 0.95, winter 0.77 ->
+    # 0.90, the revisit held, dusk 0.44 -> 0.21. The local contrast alone lost the geometry
+    # (another vehicle 0.20) and the revisit (BENCHMARKS §12a)
+    mapper_input_norm: str = "both"
     seed: int = 0
 
     @classmethod

@@ -636,8 +636,8 @@ def train_mapper_command(
     batch_size: Annotated[int, typer.Option(help="Keyframe triplets per step (the paper: 8).")] = 8,
     variational: Annotated[bool, typer.Option(help="Sample the code in training (VAE) or pass mu only.")] = True,
     input_norm: Annotated[
-        str, typer.Option(help="What the encoder sees: none (the image) or local_contrast (BENCHMARKS §12).")
-    ] = "none",
+        str, typer.Option(help="What the encoder sees: none (the image), local_contrast or both (BENCHMARKS §12a).")
+    ] = "both",
     beta: Annotated[float, typer.Option(help="KL weight.")] = 1e-4,
     lambda_edl: Annotated[float, typer.Option(help="EDL weight.")] = 0.1,
     triplet_a: Annotated[int, typer.Option(help="EDL triplet offset a (paper: 2).")] = 2,

@@ -109,6 +109,22 @@ def test_local_contrast_keeps_a_flat_patch_flat_and_scales_detail_to_unit_spread
         assert 0.6 < float(out.std()) < 1.2, (contrast, float(out.std()))
 
 
+@torch.no_grad()
+def test_both_inputs_give_the_encoder_six_channels_and_see_the_light_through_one_of_them():
+    """``both``: the image and its local contrast, six channels into the first conv. With the
+    image's half of that conv zeroed, a change of gain and offset leaves the code where it was:
+    the contrast half sees none of it."""
+    both = MapperConfig(**{**LCN.to_dict(), "input_norm": "both"})
+    torch.manual_seed(0)
+    m = MappingEncoder(both).eval()
+    assert m.features[0].weight.shape[1] == 6
+    x = prepare_images(images(2), both)
+    assert m.embed(x).shape == (2, 16)
+    m.features[0].weight[:, :3] = 0
+    lit = x * 0.6 + 0.2
+    torch.testing.assert_close(m.embed(lit), m.embed(x), atol=1e-4, rtol=0)
+
+
 def test_an_older_checkpoint_without_input_norm_loads_as_the_plain_input(model, tmp_path):
     """Checkpoints written before the option have no ``input_norm`` in their config."""
     config = SMALL.to_dict()
