@@ -96,6 +96,12 @@ class MapperConfig:
             )
         if self.image_width < 8 or self.image_height < 8:
             raise ConfigError(f"mapper image size must be at least 8x8, got {self.image_width}x{self.image_height}")
+        reach = max(1, math.ceil(3 * self.contrast_sigma))  # the local contrast's reflected border
+        if self.input_norm != "none" and reach >= min(self.image_width, self.image_height):
+            raise ConfigError(
+                f"input_norm {self.input_norm!r} reaches {reach} px (3 x contrast_sigma), more than the "
+                f"{self.image_width}x{self.image_height} image allows; lower contrast_sigma"
+            )
         if self.latent_dim < 1:
             raise ConfigError(f"latent_dim must be positive, got {self.latent_dim}")
         if not self.channels:

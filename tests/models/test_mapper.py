@@ -70,6 +70,9 @@ def test_bad_config_is_a_config_error():
         MapperConfig(input_norm="hog")
     with pytest.raises(ConfigError, match="contrast_sigma and contrast_floor must be positive"):
         MapperConfig(input_norm="local_contrast", contrast_floor=0.0)
+    with pytest.raises(ConfigError, match=r"reaches 12 px \(3 x contrast_sigma\), more than the 16x12 image"):
+        MapperConfig(image_width=16, image_height=12, channels=(8,), extra_convs=(), input_norm="both")
+    assert MapperConfig(image_width=16, image_height=12, channels=(8,), extra_convs=()).input_norm == "none"
 
 
 LCN = MapperConfig(
