@@ -154,7 +154,12 @@ class RelocResponse(BaseModel):
     confidence: float
     is_outlier: bool
     method: Literal["loose", "tight"]
-    refined: bool = Field(description="loose: the keyframe pose was refined by VO to the query")
+    refined: bool = Field(description="loose: the keyframe's position (and rotation) was refined to the query's")
+    refinement: Literal["pair", "two-keyframes", "rotation", "none"] = Field(
+        description="what refined it: the keyframe and the query with the road's scale (pair); the query's "
+        "centre where two keyframes' directions meet (two-keyframes); the rotation alone, the keyframe's "
+        "position kept (rotation); nothing (none: tight, or the pair told nothing)"
+    )
     session_id: int | None = Field(description="the session of the matched keyframe")
     aligned: bool = Field(description="false: the pose is in that session's own frame, not the map's")
     candidates: list[RelocCandidate]

@@ -9,7 +9,8 @@ same route with other exposure and noise (a revisit: nothing of it is in the map
 
 Reported: recall@1 and recall@5 within 5 m and 10 m (a query is a hit when one of its k
 nearest keyframes in embedding space lies within that distance of its true position); the
-median position and rotation error of the loose answer refined by VO and of the tight head;
+median position and rotation error of the loose answer as the service refines it
+(``models.reloc``, "Refinement") and of the tight head;
 the same recall for the trivial baseline (nearest neighbour on 32x10 grey thumbnails); and the
 outlier flag on true matches and on queries from a world the map has never seen.
 """
@@ -47,7 +48,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     heldout_arguments(parser)
     parser.add_argument("--stride", type=int, default=1, help="query every N-th non-keyframe (default: all)")
-    parser.add_argument("--vo-queries", type=int, default=600, help="queries refined by VO (evenly spread)")
+    parser.add_argument("--vo-queries", type=int, default=600, help="queries refined (evenly spread)")
     parser.add_argument("--revisit-photo-seed", type=int, default=2001)
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "reloc.json")
     parser.add_argument("--plots", type=Path, default=REPO / "runs" / "bench")
@@ -57,9 +58,17 @@ def main(argv: list[str] | None = None) -> None:
     from models.baselines import thumbnail_descriptors
     from models.data.kitti import KittiSequence, load_image
     from models.keyframes import select_keyframes
+    from models.loops import pair_motion
     from models.mapper import embed_images, load_mapper
     from models.plots import plot_embedding_distances
-    from models.reloc import BruteForceIndex, KeyframeSet, LooseRelocConfig, relocalize_loose, relocalize_tight
+    from models.reloc import (
+        BruteForceIndex,
+        KeyframeSet,
+        LooseRelocConfig,
+        PairMotion,
+        relocalize_loose,
+        relocalize_tight,
+    )
     from models.train.reloc_head import train_reloc_head
     from models.vo import VisualOdometry
 
@@ -108,13 +117,13 @@ def main(argv: list[str] | None = None) -> None:
     score("ours: revisit (other exposure, noise)", all_frames, emb_revisit, index)
     score("thumbnails 32x10: revisit", all_frames, thumbs_revisit, thumb_index)
 
-    # loose coupling with VO refinement, and the tight head, on an even spread of queries
-    vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric")
+    # loose coupling with the service's refinement, and the tight head, on an even spread of queries
+    flow = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric").flow
     intr = seq.intrinsics.scaled(*size)
     keyframes = KeyframeSet(poses=poses[kf], ids=np.arange(len(kf)), embeddings=emb[kf], images=images[kf])
 
-    def rel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return vo.estimate(a[None], b[None], intr)[0]
+    def motion(kf_id: int, a: np.ndarray, b: np.ndarray) -> PairMotion:
+        return pair_motion(flow, a, b, intr, 1.65)
 
     t0 = time.perf_counter()
     head = train_reloc_head(emb[kf], poses[kf])
@@ -131,7 +140,7 @@ def main(argv: list[str] | None = None) -> None:
                 keyframes,
                 query_embedding=q_emb[i],
                 query_image=q_images[i],
-                relative_pose_fn=rel,
+                pair_motion_fn=motion,
                 conf=LooseRelocConfig(k=5),
             )
             loose_pos.append(np.linalg.norm(r.pose[:3, 3] - poses[i, :3, 3]))

@@ -282,11 +282,13 @@ def one_drive(h: Harness, base: Any, revisit: Any, query_stride: int) -> tuple[d
     return out, map_id
 
 
-def two_vehicles(h: Harness, base: Any, second: Any, third: Any, query_stride: int) -> dict[str, Any]:
+def two_vehicles(
+    h: Harness, base: Any, second: Any, third: Any, query_stride: int, name: str = "two-vehicles"
+) -> dict[str, Any]:
     from app.db import repositories as repo
     from app.services.mapbuilder import MapBuilder
 
-    map_id = h.map("two-vehicles")
+    map_id = h.map(name)
     builder = MapBuilder(h.services)
     builder.start()  # as `atdn serve` runs it: during the uploads
     try:
@@ -469,7 +471,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--parts",
         default="one,choices,two,cost",
-        help="which experiments, comma-separated, of one (drive), choices (needs one), two (vehicles), cost",
+        help="which experiments, comma-separated, of one (drive), choices (needs one), two (vehicles), cost, "
+        "lane (two vehicles, B 2.6 m to the left: bench.reloc_conditions' other-lane render; not in the default)",
     )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "shared_map.json")
     parser.add_argument("--plot", type=Path, default=REPO / "runs" / "bench" / "shared_map.png")
@@ -490,7 +493,7 @@ def main(argv: list[str] | None = None) -> None:
         parts = set(args.parts.split(","))
         if "choices" in parts and "one" not in parts:
             parser.error("--parts: choices needs one (it re-solves the one drive's graph)")
-        drive = choices = pair = cost = None
+        drive = choices = pair = cost = lane = None
         if "one" in parts:
             print("1. one drive of the whole route", flush=True)
             drive, drive_map = one_drive(h, base, second, args.query_stride)
@@ -503,6 +506,14 @@ def main(argv: list[str] | None = None) -> None:
             print("2. two vehicles", flush=True)
             pair = two_vehicles(h, base, second, third, args.query_stride // 2 or 1)
             print(json.dumps(pair, indent=1), flush=True)
+        if "lane" in parts:
+            from bench.reloc_conditions import VARIANTS, render_variant
+
+            other = next(v for v in VARIANTS if v.label.startswith("other lane"))
+            lane_seq = KittiSequence.open(args.work, render_variant(args.shared, args.work, other))
+            print("2b. two vehicles, B in the lane to the left", flush=True)
+            lane = two_vehicles(h, base, lane_seq, third, args.query_stride // 2 or 1, name="two-lanes")
+            print(json.dumps(lane, indent=1), flush=True)
         if "cost" in parts:
             print("3. ingest with the worker on and off", flush=True)
             cost = ingest_cost(h, base)
@@ -521,6 +532,7 @@ def main(argv: list[str] | None = None) -> None:
             "database": "sqlite" if args.database_url is None else args.database_url.split("://")[0],
             "one_drive": drive,
             "two_vehicles": pair,
+            "two_lanes": lane,
             "ingest_cost": cost,
             "graph_choices": choices,
         },

@@ -451,8 +451,10 @@ class RelocResult:
     is_outlier: bool
     method: str
     candidates: tuple[RelocCandidate, ...]
-    # Sent by the service, not in the contract table: whether VO refined the keyframe pose.
+    # Sent by the service, not in the contract table: whether the keyframe's position was
+    # refined to the query's, and by what ("pair", "two-keyframes", "rotation", "none").
     refined: bool | None = None
+    refinement: str | None = None
     session_id: int | None = None
     aligned: bool | None = None
 
@@ -468,6 +470,7 @@ class RelocResult:
             method=f.text("method"),
             candidates=f.items("candidates", RelocCandidate.from_json),
             refined=f.flag("refined", None),
+            refinement=f.text("refinement", None),
             session_id=f.opt_integer("session_id"),
             aligned=f.flag("aligned", None),
         )

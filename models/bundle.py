@@ -23,8 +23,9 @@ import numpy as np
 from models.data.kitti import Intrinsics
 from models.errors import DataFormatError
 from models.geometry import to_homogeneous
+from models.loops import pair_motion
 from models.mapper import MappingEncoder, embed_images, load_mapper
-from models.reloc import KeyframeSet, LooseRelocConfig, RelocResult, relocalize_loose
+from models.reloc import KeyframeSet, LooseRelocConfig, PairMotion, RelocResult, relocalize_loose
 from models.vo import VisualOdometry
 
 BUNDLE_FORMAT = "atdn-map-bundle"
@@ -107,26 +108,39 @@ class OfflineMap:
         )
 
     def camera(self, keyframe_id: int) -> Intrinsics:
+        return self._session_camera(keyframe_id)[0]
+
+    def _session_camera(self, keyframe_id: int) -> tuple[Intrinsics, float | None]:
+        """The camera of the session a keyframe is of, and its mount height (None: not known)."""
         sid = int(self.session_of[int(self.keyframes.rows(np.array([keyframe_id]))[0])])
         cam = next(s["camera"] for s in self.sessions if int(s["id"]) == sid)
-        return Intrinsics(cam["fx"], cam["fy"], cam["cx"], cam["cy"], int(cam["width"]), int(cam["height"]))
+        height = cam.get("mount_height_m")
+        intr = Intrinsics(cam["fx"], cam["fy"], cam["cx"], cam["cy"], int(cam["width"]), int(cam["height"]))
+        return intr, None if height is None else float(height)
 
-    def relocalize(self, image: np.ndarray, k: int = 5) -> RelocResult:
-        """Loosely coupled relocalization of one RGB image (H, W, 3) uint8 against the bundle."""
+    def relocalize(self, image: np.ndarray, k: int = 5, camera_height_m: float = 1.65) -> RelocResult:
+        """Loosely coupled relocalization of one RGB image (H, W, 3) uint8 against the bundle.
+
+        With VO weights loaded, the pose is refined as the service refines it
+        (``models.reloc``'s "Refinement", on VO's flow); the query is taken to be of the nearest
+        keyframe's camera, and ``camera_height_m`` stands in for a session's unknown mount height.
+        """
         embedding = embed_images(self.encoder, np.asarray(image)[None])[0]
-        relative = None
+        motion = None
         if self.vo is not None:
-            vo = self.vo
+            flow, size = self.vo.flow, self.vo.image_size
             best = int(self.keyframes.index().search(embedding[None], 1)[1][0, 0])
-            intr = self.camera(best).scaled(*vo.image_size)
+            query_camera = self.camera(best).scaled(*size)
 
-            def relative(kf_image: np.ndarray, query_image: np.ndarray) -> np.ndarray:
-                return vo.estimate(kf_image[None], query_image[None], intr)[0]
+            def motion(keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
+                cam, height = self._session_camera(keyframe_id)
+                h = camera_height_m if height is None else height
+                return pair_motion(flow, kf_image, query_image, cam.scaled(*size), h, query_camera)
 
         return relocalize_loose(
             self.keyframes,
             query_embedding=embedding,
             query_image=np.asarray(image),
-            relative_pose_fn=relative,
+            pair_motion_fn=motion,
             conf=LooseRelocConfig(k=k),
         )

@@ -179,6 +179,17 @@ def road_points(
 
     Shape: p1, p2 (2, N) pixels; R (3, 3), t_unit (3,) of T_1_2; returns (3, M).
     """
+    return select_road(triangulate(p1, p2, intrinsics, R, t_unit), prior_speed_m, camera_height_m, height_tolerance)
+
+
+def triangulate(
+    p1: np.ndarray, p2: np.ndarray, intrinsics: Intrinsics, R: np.ndarray, t_unit: np.ndarray
+) -> np.ndarray:
+    """Each correspondence triangulated (midpoint) in camera 1 with the unit-length motion
+    (R, t_unit) of T_1_2, in baseline units; NaN where the rays are parallel or meet behind.
+
+    Shape: p1, p2 (2, N) pixels; returns (3, N).
+    """
     Ki = np.linalg.inv(intrinsics.K)
     d1 = Ki @ np.vstack([p1, np.ones(p1.shape[1])])
     d2 = R @ (Ki @ np.vstack([p2, np.ones(p2.shape[1])]))
@@ -188,12 +199,19 @@ def road_points(
     det = a11 * a22 - a12 * a12
     ok = np.abs(det) > 1e-9
     lam = np.where(ok, (a22 * b1 - a12 * b2) / np.where(ok, det, 1.0), np.nan)
-    X = d1 * lam
+    with np.errstate(invalid="ignore"):
+        lam = np.where(lam > 0, lam, np.nan)
+    return d1 * lam
+
+
+def select_road(
+    X: np.ndarray, prior_speed_m: float, camera_height_m: float, height_tolerance: float = 0.3
+) -> np.ndarray:
+    """Of the points :func:`triangulate` gave (3, N), those :func:`road_points` takes for the road."""
     Xm = X * prior_speed_m
     with np.errstate(invalid="ignore"):
         road = (
-            ok
-            & (lam > 0)
+            np.isfinite(X[2])
             & (Xm[2] > 3.0)
             & (Xm[2] < 25.0)
             & (np.abs(Xm[1] - camera_height_m) < height_tolerance * camera_height_m)
@@ -255,4 +273,6 @@ __all__ = [
     "ground_scale",
     "refine_essential",
     "road_points",
+    "select_road",
+    "triangulate",
 ]

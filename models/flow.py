@@ -22,7 +22,7 @@ import contextlib
 import hashlib
 import threading
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -267,7 +267,9 @@ class RAFTFlow:
         return flows[-1].float().cpu().numpy()
 
 
-def forward_backward(flow: FlowEstimator, images1: np.ndarray, images2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def forward_backward(
+    flow: Callable[[np.ndarray, np.ndarray], np.ndarray], images1: np.ndarray, images2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(flow 1 -> 2, flow 2 -> 1) of each pair: concurrently where the estimator can
     (:meth:`_OpenCVFlow.forward_backward`), else one direction after the other."""
     both = getattr(flow, "forward_backward", None)

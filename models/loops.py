@@ -31,10 +31,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models.data.kitti import Intrinsics
-from models.epipolar import consistent_points, ground_scale, refine_essential
+from models.epipolar import consistent_points, ground_scale, refine_essential, select_road, triangulate
 from models.errors import ConfigError, ShapeError
+from models.flow import forward_backward
 from models.geometry import make_pose, rotation_angle, se3_inverse, so3_log
-from models.reloc import LooseRelocConfig, match_statistics
+from models.reloc import LooseRelocConfig, PairMotion, match_statistics, two_view_pose
 from models.unionfind import UnionFind
 
 FlowFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -50,11 +51,20 @@ class LoopConfig:
     outlier: LooseRelocConfig = field(default_factory=LooseRelocConfig)
     # verification
     min_points: int = 250  # forward-backward consistent correspondences (grid step 4 at 416x128)
+    max_fb_px: float = 0.15  # the forward-backward round trip a correspondence must close within
+    # ... and where fewer than min_points close within it (a pair a lane apart, whose flow is
+    # large), those within this: at 0.5 px 92 % of the held-out route's other-lane pairs keep
+    # 250 points, against 58 % (BENCHMARKS §12b); pairs with enough points are unchanged
+    fallback_fb_px: float = 0.5
     min_inlier_share: float = 0.6
     max_baseline_m: float = 8.0
     max_rotation_deg: float = 30.0
     min_parallax_px: float = 0.4  # median flow below this: the same viewpoint, T = I
     essential_threshold_px: float = 0.5
+    # MAGSAC's hypotheses from at most this many of the points (an even stride; None: all). On the
+    # held-out route's revisit pairs the refined rotation was the same as from all of them, in
+    # half the time (BENCHMARKS §12b); relocalization uses 500, the loop closer all of them
+    essential_sample: int | None = None
     # temporal consistency
     consistency: int = 3  # agreeing hypotheses of distinct query keyframes
     window: int = 4  # keyframes of the query drive within which hypotheses are compared
@@ -65,14 +75,31 @@ class LoopConfig:
     sigma_rotation_rad: float = 0.005
     sigma_translation_m: float = 0.1
     sigma_translation_frac: float = 0.03  # plus this share of the baseline
+    # an edge placed by two keyframes' directions (two_view_verification), not by the road:
+    # its translation is this many times less certain (other lane: 0.2 m median, the road 0.06)
+    two_view_sigma_factor: float = 2.0
+    # the second keyframe of a two-view verification: of the match's own session, this far
+    # from it, looking the same way within this
+    two_view_min_separation_m: float = 1.0
+    two_view_max_separation_m: float = 10.0
+    two_view_max_axis_deg: float = 30.0
+    two_view_min_angle_deg: float = 10.0
 
     def __post_init__(self) -> None:
-        if self.candidates < 1 or self.max_verify < 1 or self.consistency < 1 or self.window < 1:
+        if (
+            self.candidates < 1
+            or self.max_verify < 1
+            or self.consistency < 1
+            or self.window < 1
+            or (self.essential_sample is not None and self.essential_sample < 8)
+        ):
             raise ConfigError(f"invalid LoopConfig {self}")
 
-    def edge_sigmas(self, baseline_m: float) -> np.ndarray:
+    def edge_sigmas(self, baseline_m: float, two_view: bool = False) -> np.ndarray:
         """(6,) standard deviations of an accepted edge: rotation (rad) x3, translation (m) x3."""
         t = self.sigma_translation_m + self.sigma_translation_frac * baseline_m
+        if two_view:
+            t *= self.two_view_sigma_factor
         return np.array([self.sigma_rotation_rad] * 3 + [t] * 3)
 
 
@@ -174,6 +201,9 @@ class Verification:
     reason: str
     T_a_b: np.ndarray | None
     stats: dict[str, float]
+    # the motion up to scale, (R (3, 3), t_unit (3,)) of T_a_b, wherever the essential
+    # matrix was fitted, accepted or not (t_unit None: the same viewpoint)
+    motion: tuple[np.ndarray, np.ndarray | None] | None = None
 
 
 def verify_relative_pose(
@@ -198,9 +228,10 @@ def verify_relative_pose(
 
     if image_a.shape != image_b.shape or image_a.ndim != 3:
         raise ShapeError(f"verify_relative_pose: images {image_a.shape} and {image_b.shape} must be one (H, W, 3)")
-    fwd = flow(image_a[None], image_b[None])[0]
-    bwd = flow(image_b[None], image_a[None])[0]
-    p1, p2 = consistent_points(fwd, bwd, step=4)
+    fwd, bwd = (f[0] for f in forward_backward(flow, image_a[None], image_b[None]))
+    p1, p2 = consistent_points(fwd, bwd, step=4, max_fb_px=conf.max_fb_px)
+    if p1.shape[1] < conf.min_points and conf.fallback_fb_px > conf.max_fb_px:
+        p1, p2 = consistent_points(fwd, bwd, step=4, max_fb_px=conf.fallback_fb_px)
     if intrinsics_b is not None and intrinsics_b != intrinsics:
         H = intrinsics.K @ np.linalg.inv(intrinsics_b.K)
         q = H @ np.vstack([p2, np.ones(p2.shape[1])])
@@ -213,15 +244,16 @@ def verify_relative_pose(
     stats["parallax_px"] = parallax
     if parallax < conf.min_parallax_px:
         stats.update(inlier_share=1.0, baseline_m=0.0, rotation_deg=0.0)
-        return Verification(True, "same viewpoint", np.eye(4), stats)
+        return Verification(True, "same viewpoint", np.eye(4), stats, (np.eye(3), None))
     K = intrinsics.K
+    # MAGSAC on an even sample finds the basin; the robust fit below takes every point
+    step = 1 if conf.essential_sample is None else max(1, -(-n // conf.essential_sample))
+    s1, s2 = np.ascontiguousarray(p1[:, ::step].T), np.ascontiguousarray(p2[:, ::step].T)
     cv2.setRNGSeed(0)
-    E, mask = cv2.findEssentialMat(
-        p1.T, p2.T, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=conf.essential_threshold_px
-    )
+    E, mask = cv2.findEssentialMat(s1, s2, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=conf.essential_threshold_px)
     if E is None or E.shape != (3, 3):
         return Verification(False, "no essential matrix", None, stats)
-    _, R21, t21, mask2 = cv2.recoverPose(E, p1.T, p2.T, K, mask=mask.copy())
+    _, R21, t21, mask2 = cv2.recoverPose(E, s1, s2, K, mask=mask.copy())
     R12, t12 = R21.T, -R21.T @ t21.ravel()
     refined = refine_essential(p1, p2, intrinsics, np.concatenate([t12, so3_log(R12)]))
     if refined is None:
@@ -231,17 +263,100 @@ def verify_relative_pose(
     stats["magsac_inlier_share"] = float((mask2 > 0).mean())
     if share < conf.min_inlier_share:
         return Verification(False, "too few inliers", None, stats)
-    scale = _metric_scale(p1, p2, intrinsics, R, t_unit, camera_height_m)
-    if scale is None:
-        return Verification(False, "no road plane for the metric scale", None, stats)
-    T = make_pose(R, t_unit * scale)
     rot = float(np.degrees(rotation_angle(R)))
-    stats.update(baseline_m=scale, rotation_deg=rot)
-    if scale > conf.max_baseline_m:
-        return Verification(False, "implausible baseline", None, stats)
+    stats["rotation_deg"] = rot
     if rot > conf.max_rotation_deg:
         return Verification(False, "implausible rotation", None, stats)
-    return Verification(True, "ok", T, stats)
+    motion = (R, t_unit)
+    scale = _metric_scale(p1, p2, intrinsics, R, t_unit, camera_height_m)
+    if scale is None:
+        return Verification(False, NO_ROAD, None, stats, motion)
+    stats["baseline_m"] = scale
+    if scale > conf.max_baseline_m:
+        return Verification(False, "implausible baseline", None, stats, motion)
+    return Verification(True, "ok", make_pose(R, t_unit * scale), stats, motion)
+
+
+NO_ROAD = "no road plane for the metric scale"
+
+# relocalization's pairs: a keyframe and a query from anywhere near it, often another lane, so
+# the round trip may be looser than a loop's (0.15 px): at 0.5 px, 92 % of the held-out route's
+# other-lane pairs keep 250 points, against 58 % (BENCHMARKS §12b); and a query waits for its
+# answer, so MAGSAC works on 500 of the points
+RELOC_PAIR_CONFIG = LoopConfig(max_fb_px=0.5, essential_sample=500)
+
+
+def session_neighbour(table: KeyframeTable, poses: np.ndarray, row: int, conf: LoopConfig) -> int | None:
+    """The row of a keyframe of ``row``'s own session that sees its place from elsewhere: the
+    nearest in frame index that is ``two_view_min/max_separation_m`` away from it and looks the
+    same way within ``two_view_max_axis_deg``; None when none is. ``poses`` (N, 4, 4) are the
+    table's (one session's poses share a frame, whether or not it is aligned)."""
+    same = np.flatnonzero((table.sessions == table.sessions[row]) & (np.arange(len(table.ids)) != row))
+    if not len(same):
+        return None
+    gap = np.linalg.norm(poses[same, :3, 3] - poses[row, :3, 3], axis=1)
+    cos_axis = np.clip(poses[same, :3, 2] @ poses[row, :3, 2], -1.0, 1.0)
+    ok = (
+        (gap >= conf.two_view_min_separation_m)
+        & (gap <= conf.two_view_max_separation_m)
+        & (np.degrees(np.arccos(cos_axis)) <= conf.two_view_max_axis_deg)
+    )
+    if not ok.any():
+        return None
+    near = same[ok]
+    return int(near[np.argmin(np.abs(table.frame_index[near] - table.frame_index[row]))])
+
+
+def two_view_verification(v_a: Verification, v_n: Verification, T_a_n: np.ndarray, conf: LoopConfig) -> Verification:
+    """Keyframe a's verification of b that found the motion but no road for its scale, placed
+    by a second keyframe n of a's own session (``T_a_n``, metric, from the map): b's centre is
+    where the directions from a and from n meet (``models.reloc.two_view_pose``). That is what
+    a pair a lane apart needs: its baseline is sideways, and the road under a sideways baseline
+    is seldom found (2 % of the held-out route's other-lane pairs, BENCHMARKS §12b)."""
+    stats = {**v_a.stats, "two_view": 1.0}
+    if v_a.reason != NO_ROAD or v_a.motion is None:
+        return v_a
+    R, t_unit = v_a.motion
+    t_n = None if v_n.motion is None else v_n.motion[1]
+    if t_unit is None:
+        return v_a
+    if t_n is None:
+        return Verification(False, f"two-view: the second keyframe's pair failed ({v_n.reason})", None, stats)
+    T = two_view_pose((R, t_unit), t_n, T_a_n, conf.two_view_min_angle_deg)
+    if T is None:
+        return Verification(False, "two-view: the rays do not meet", None, stats, v_a.motion)
+    baseline = float(np.linalg.norm(T[:3, 3]))
+    stats["baseline_m"] = baseline
+    if baseline > conf.max_baseline_m:
+        return Verification(False, "implausible baseline", None, stats, v_a.motion)
+    return Verification(True, "ok (two-view)", T, stats, v_a.motion)
+
+
+def pair_motion(
+    flow: FlowFn,
+    kf_image: np.ndarray,
+    query_image: np.ndarray,
+    kf_intrinsics: Intrinsics,
+    kf_camera_height_m: float,
+    query_intrinsics: Intrinsics | None = None,
+    conf: LoopConfig = RELOC_PAIR_CONFIG,
+) -> PairMotion:
+    """What a keyframe and a query show of T_kf_query, for ``relocalize_loose``'s refinement.
+
+    The loop verification's geometry (:func:`verify_relative_pose`: flow both ways, MAGSAC from
+    scratch, the robust fit, the road under the keyframe's camera for the scale), which needs
+    no guess of the motion, so that a query from another lane or another vehicle is measured
+    as well as one from the same track. Metric where the verification accepts; the rotation
+    and direction where only the scale or the baseline's plausibility failed; nothing else.
+    """
+    v = verify_relative_pose(
+        flow, kf_image, query_image, kf_intrinsics, kf_camera_height_m, conf, intrinsics_b=query_intrinsics
+    )
+    if v.accepted:
+        return PairMotion(T=v.T_a_b, reason=v.reason)
+    if v.motion is not None:
+        return PairMotion(R=v.motion[0], t_unit=v.motion[1], reason=v.reason)
+    return PairMotion(reason=v.reason)
 
 
 def _metric_scale(
@@ -254,15 +369,20 @@ def _metric_scale(
     are tried, those whose answer comes back within 20 % of the prior are fixed points, and
     their median, polished by one more round, is the scale. None when no prior settles.
     """
+    X = triangulate(p1, p2, intrinsics, R, t_unit)  # once: only the choice of road points depends on the prior
+
+    def scale(prior: float) -> float | None:
+        return ground_scale(p1, p2, intrinsics, R, t_unit, prior, height, road=select_road(X, prior, height))
+
     settled = []
     for prior in np.geomspace(0.1, 10.0, 25):
-        s = ground_scale(p1, p2, intrinsics, R, t_unit, float(prior), height)
+        s = scale(float(prior))
         if s is not None and abs(s - prior) < 0.2 * prior:
             settled.append(s)
     if not settled:
         return None
     s0 = float(np.median(settled))
-    s1 = ground_scale(p1, p2, intrinsics, R, t_unit, s0, height)
+    s1 = scale(s0)
     return s0 if s1 is None else float(s1)
 
 
@@ -324,6 +444,7 @@ def consistent_groups(hypotheses: Sequence[LoopHypothesis], conf: LoopConfig) ->
 
 
 __all__ = [
+    "RELOC_PAIR_CONFIG",
     "Candidate",
     "KeyframeTable",
     "LoopConfig",
@@ -331,6 +452,9 @@ __all__ = [
     "Verification",
     "consistent_groups",
     "hypotheses_agree",
+    "pair_motion",
     "place_candidates",
+    "session_neighbour",
+    "two_view_verification",
     "verify_relative_pose",
 ]

@@ -3,7 +3,8 @@
 **Loosely coupled** (:func:`relocalize_loose`, the paper's experiments): embed the query,
 find the keyframe with the smallest embedding distance, decide whether that match is real
 (Fig. 6: the minimum must stand out from the distances to the rest of the map), then refine
-with VO between the keyframe image and the query: ``T_world_query = T_world_kf · T_kf_query``.
+with the geometry between the keyframe image and the query: ``T_world_query = T_world_kf ·
+T_kf_query`` (see "Refinement" below).
 
 **Tightly coupled** (:class:`RelocHead`, :func:`relocalize_tight`): "a dense neural network
 that estimates position and orientation directly from mapping embeddings", trained per map
@@ -36,6 +37,24 @@ optional absolute gate ``max_distance``). So ``is_outlier`` is exactly
 ``confidence < 0.5``: a match is accepted only when every test passes, and the confidence
 says by how much the weakest one did. With fewer than ``min_far_keyframes`` far keyframes
 (a map too small to have "other places") a test cannot be run and scores 0.5, undecided.
+
+Refinement (loose coupling)
+---------------------------
+A ``pair_motion_fn`` (``models.loops.pair_motion``) tells what the best keyframe's image and
+the query's show of their relative motion, as a :class:`PairMotion`:
+
+* metric (``T``, the road plane under the keyframe's camera gives the scale): the pose is
+  ``T_world_kf · T`` (``method="loose+vo"``);
+* the rotation and the direction only (no road plane: typically a query from another lane,
+  whose baseline is sideways): a second keyframe among the candidates, 1-10 m from the best,
+  gives another direction, and the query's centre is where the two rays from the keyframes
+  meet (:func:`intersect_rays`; ``"loose+two-view"``). Keyframes along a road and a query
+  between them are collinear, so the rays must meet at ``two_view_min_angle_deg`` or more;
+* else the rotation alone, the keyframe's position kept (``"loose+rotation"``).
+
+On the held-out route's other lane, 2.6 m to the left, the keyframe alone is 2.8 m off (the
+lane), and the old VO refinement, whose net and gates know only a drive's forward steps, made
+its rotation worse: 4.5 degrees against the keyframe's 1.0 (BENCHMARKS §12b).
 """
 
 from __future__ import annotations
@@ -60,6 +79,74 @@ if TYPE_CHECKING:
 
 # (keyframe image, query image), RGB uint8 (128, 416, 3) each -> T_kf_query (4, 4)
 RelativePoseFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class PairMotion:
+    """What one keyframe image and the query image show of T_kf_query.
+
+    ``T`` (4, 4) when the motion is metric; else ``R`` (3, 3) and ``t_unit`` (3,), the
+    rotation and the direction of the query's centre from the keyframe, when only those are
+    known; all None when the pair told nothing (``reason`` says why).
+    """
+
+    T: np.ndarray | None = None
+    R: np.ndarray | None = None
+    t_unit: np.ndarray | None = None
+    reason: str = ""
+
+
+# (keyframe id, keyframe image, query image) -> what the pair shows; the id names the
+# keyframe's camera, which may be another vehicle's than the query's
+PairMotionFn = Callable[[int, np.ndarray, np.ndarray], PairMotion]
+
+
+def intersect_rays(
+    c1: np.ndarray, d1: np.ndarray, c2: np.ndarray, d2: np.ndarray, min_angle_deg: float
+) -> tuple[np.ndarray, float] | None:
+    """Where two rays ``c + s d`` (s > 0, d unit) come closest: the midpoint and the gap (m).
+
+    None when they are within ``min_angle_deg`` of parallel or antiparallel (then the point
+    along them is ill-conditioned) or when the closest approach lies behind either origin.
+    """
+    cos = float(np.clip(d1 @ d2, -1.0, 1.0))
+    if np.degrees(np.arccos(abs(cos))) < min_angle_deg:
+        return None
+    A = np.stack([d1, -d2], axis=1)
+    s = np.linalg.lstsq(A, c2 - c1, rcond=None)[0]
+    if s[0] <= 0 or s[1] <= 0:
+        return None
+    p1, p2 = c1 + s[0] * d1, c2 + s[1] * d2
+    return 0.5 * (p1 + p2), float(np.linalg.norm(p1 - p2))
+
+
+def two_view_pose(
+    motion_1: tuple[np.ndarray, np.ndarray],
+    direction_2: np.ndarray,
+    T_1_2: np.ndarray,
+    min_angle_deg: float = 10.0,
+    max_gap_m: float = 0.5,
+    max_gap_frac: float = 0.1,
+) -> np.ndarray | None:
+    """T_1_q of a camera q seen from two posed cameras 1 and 2, from the directions alone.
+
+    ``motion_1`` is (R_1_q, t_unit): q's rotation and the direction of its centre in camera
+    1's frame; ``direction_2`` the direction of q's centre in camera 2's frame; ``T_1_2`` camera
+    2's pose in camera 1's frame (metric: it gives the scale). q's centre is where the two rays
+    meet (:func:`intersect_rays`); None when they meet at under ``min_angle_deg``, behind
+    either camera, or pass farther than ``max_gap_m`` plus ``max_gap_frac`` of the distance
+    apart.
+    """
+    R_1q, d1 = motion_1
+    met = intersect_rays(np.zeros(3), d1, T_1_2[:3, 3], T_1_2[:3, :3] @ direction_2, min_angle_deg)
+    if met is None:
+        return None
+    centre, gap = met
+    if gap > max_gap_m + max_gap_frac * float(np.linalg.norm(centre)):
+        return None
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R_1q, centre
+    return T
 
 
 # --------------------------------------------------------------------------- search
@@ -260,6 +347,15 @@ class LooseRelocConfig:
     # VO estimates that put the query farther than this from the keyframe are not trusted:
     # a matched keyframe is by construction near the query, so such a T_rel is a VO failure
     max_refine_translation_m: float = 20.0
+    # the query's centre from two keyframes' directions (see "Refinement"): the second keyframe
+    # is 1-10 m from the best and looks the same way within 30 degrees; the rays must meet at
+    # 10 degrees or more and pass within 0.5 m (plus 10 % of the distance) of each other
+    two_view_min_separation_m: float = 1.0
+    two_view_max_separation_m: float = 10.0
+    two_view_max_axis_deg: float = 30.0
+    two_view_min_angle_deg: float = 10.0
+    two_view_max_gap_m: float = 0.5
+    two_view_max_gap_frac: float = 0.1
 
     def __post_init__(self) -> None:
         if self.k < 1 or self.far_m <= 0 or self.min_far_keyframes < 1:
@@ -274,8 +370,11 @@ class RelocResult:
 
     ``pose`` is T_world_query. ``candidates`` are the k best keyframes as
     (keyframe id, embedding distance, T_world_keyframe), best first. ``method`` is
-    ``"loose+vo"`` (keyframe pose refined by VO), ``"loose"`` (keyframe pose as is: no VO
-    given, no images, or the VO estimate was rejected) or ``"tight"``.
+    ``"loose+vo"`` (keyframe pose refined by the pair's metric motion), ``"loose+two-view"``
+    (the query's centre where two keyframes' directions meet, the rotation from the best),
+    ``"loose+rotation"`` (the rotation refined, the keyframe's position kept), ``"loose"``
+    (keyframe pose as is: no refinement given, no images, or the pair told nothing) or
+    ``"tight"``.
     """
 
     pose: np.ndarray
@@ -359,6 +458,7 @@ def relocalize_loose(
     encoder: MappingEncoder | None = None,
     index: EmbeddingIndex | None = None,
     relative_pose_fn: RelativePoseFn | None = None,
+    pair_motion_fn: PairMotionFn | None = None,
     conf: LooseRelocConfig | None = None,
     device: str | torch.device = "cpu",
 ) -> RelocResult:
@@ -367,9 +467,10 @@ def relocalize_loose(
     The query is given as an embedding, or as an image plus the ``encoder`` that embedded the
     keyframes. With ``relative_pose_fn`` and both images (the query's and, through
     ``keyframes.images``, the best keyframe's) the keyframe pose is refined:
-    ``pose = T_world_kf @ relative_pose_fn(kf_image, query_image)``. Only the best candidate
-    is refined (one VO call per query); the other candidates are returned for a caller that
-    wants to verify more (loop closure does, ROADMAP).
+    ``pose = T_world_kf @ relative_pose_fn(kf_image, query_image)``. With ``pair_motion_fn``
+    instead, the refinement is the module's "Refinement": the best keyframe's pair, and a
+    second keyframe's where the first gives no scale. The other candidates are returned for a
+    caller that wants to verify more (loop closure does, ROADMAP).
 
     Shape:
         - query_embedding: (D,) float32; query_image: (H, W, 3) uint8 RGB (resized to
@@ -404,8 +505,13 @@ def relocalize_loose(
     )
 
     pose, method = T_world_kf.copy(), "loose"
-    kf_image = keyframes.image(best_id) if relative_pose_fn is not None and query_image is not None else None
-    if relative_pose_fn is not None and query_image is not None and kf_image is not None:
+    refine = relative_pose_fn is not None or pair_motion_fn is not None
+    kf_image = keyframes.image(best_id) if refine and query_image is not None else None
+    if pair_motion_fn is not None and query_image is not None and kf_image is not None:
+        pose, method = _refine_by_pairs(
+            keyframes, pair_motion_fn, best_id, kf_image, _service_size(query_image), wide_ids, wide_poses, conf
+        )
+    elif relative_pose_fn is not None and query_image is not None and kf_image is not None:
         T_rel = np.asarray(relative_pose_fn(_service_size(kf_image), _service_size(query_image)), dtype=np.float64)
         if T_rel.shape != (4, 4):
             raise ShapeError(f"relative_pose_fn must return T_kf_query (4, 4), got {T_rel.shape}")
@@ -423,6 +529,72 @@ def relocalize_loose(
         ratio=ratio,
         z_score=z,
     )
+
+
+def _plausible(T: np.ndarray | None, conf: LooseRelocConfig) -> bool:
+    return (
+        T is not None
+        and T.shape == (4, 4)
+        and bool(np.all(np.isfinite(T)))
+        and float(np.linalg.norm(T[:3, 3])) <= conf.max_refine_translation_m
+    )
+
+
+def _second_keyframe(
+    best: np.ndarray, wide_ids: np.ndarray, wide_poses: np.ndarray, conf: LooseRelocConfig
+) -> int | None:
+    """The first candidate after the best that sees the same place from elsewhere: 1-10 m
+    from it, its optical axis within ``two_view_max_axis_deg`` of the best's."""
+    for i, T in zip(wide_ids[1:], wide_poses[1:], strict=True):
+        gap = float(np.linalg.norm(T[:3, 3] - best[:3, 3]))
+        cos_axis = float(np.clip(T[:3, 2] @ best[:3, 2], -1.0, 1.0))
+        if (
+            conf.two_view_min_separation_m <= gap <= conf.two_view_max_separation_m
+            and np.degrees(np.arccos(cos_axis)) <= conf.two_view_max_axis_deg
+        ):
+            return int(i)
+    return None
+
+
+def _refine_by_pairs(
+    keyframes: KeyframeSet,
+    pair_motion_fn: PairMotionFn,
+    best_id: int,
+    kf_image: np.ndarray,
+    query_image: np.ndarray,
+    wide_ids: np.ndarray,
+    wide_poses: np.ndarray,
+    conf: LooseRelocConfig,
+) -> tuple[np.ndarray, str]:
+    """The best keyframe's pose refined as the module's "Refinement" says: (T_world_query, method)."""
+    T_w1 = wide_poses[0]
+    m1 = pair_motion_fn(best_id, _service_size(kf_image), query_image)
+    if _plausible(m1.T, conf):
+        assert m1.T is not None
+        return T_w1 @ m1.T, "loose+vo"
+    if m1.R is None:
+        return T_w1.copy(), "loose"
+    pose = T_w1.copy()
+    pose[:3, :3] = T_w1[:3, :3] @ m1.R
+    second = _second_keyframe(T_w1, wide_ids, wide_poses, conf) if m1.t_unit is not None else None
+    image2 = keyframes.image(second) if second is not None else None
+    if second is None or image2 is None or m1.t_unit is None:
+        return pose, "loose+rotation"
+    m2 = pair_motion_fn(second, _service_size(image2), query_image)
+    if m2.t_unit is None or m2.R is None:
+        return pose, "loose+rotation"
+    T_w2 = wide_poses[int(np.flatnonzero(wide_ids == second)[0])]
+    T_1q = two_view_pose(
+        (m1.R, m1.t_unit),
+        m2.t_unit,
+        np.linalg.inv(T_w1) @ T_w2,
+        conf.two_view_min_angle_deg,
+        conf.two_view_max_gap_m,
+        conf.two_view_max_gap_frac,
+    )
+    if T_1q is None or float(np.linalg.norm(T_1q[:3, 3])) > conf.max_refine_translation_m:
+        return pose, "loose+rotation"
+    return T_w1 @ T_1q, "loose+two-view"
 
 
 # --------------------------------------------------------------------------- tight coupling

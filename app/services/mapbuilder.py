@@ -57,11 +57,14 @@ from app.services.maps import decoded_keyframe_image
 from models.data.kitti import Intrinsics
 from models.geometry import rotation_angle, se3_inverse, to_homogeneous
 from models.loops import (
+    NO_ROAD,
     KeyframeTable,
     LoopConfig,
     LoopHypothesis,
     consistent_groups,
     place_candidates,
+    session_neighbour,
+    two_view_verification,
     verify_relative_pose,
 )
 from models.posegraph import GraphEdge, PoseGraphConfig, odometry_sigmas, optimise_pose_graph
@@ -379,7 +382,13 @@ class MapBuilder:
             baseline = float(np.linalg.norm(h.T_match_query[:3, 3]))
             new_edges.append(
                 repo.NewEdge(
-                    kind, status, h.match_id, h.query_id, h.T_match_query, self.loops.edge_sigmas(baseline), h.stats
+                    kind,
+                    status,
+                    h.match_id,
+                    h.query_id,
+                    h.T_match_query,
+                    self.loops.edge_sigmas(baseline, two_view=bool(h.stats.get("two_view"))),
+                    h.stats,
                 )
             )
         report.loops_accepted = len(accepted)
@@ -569,6 +578,14 @@ class MapBuilder:
                 v = verify_relative_pose(
                     pipeline.vo.flow, match_image, query_image, camera, height, self.loops, intrinsics_b=query_camera
                 )
+            n = session_neighbour(table, table_poses, m, self.loops) if v.reason == NO_ROAD else None
+            if n is not None:  # the motion but no road for its scale: a second keyframe places it
+                neighbour_image = decoded_keyframe_image(self.services, int(table.ids[n]))
+                with pipeline.inference():
+                    v_n = verify_relative_pose(
+                        pipeline.vo.flow, neighbour_image, query_image, camera, height, self.loops, query_camera
+                    )
+                v = two_view_verification(v, v_n, se3_inverse(table_poses[m]) @ table_poses[n], self.loops)
             if self._gives_way():
                 self.services.activity.give_way(time.perf_counter() - started, self.busy_share, self._stop)
             if not v.accepted or v.T_a_b is None:

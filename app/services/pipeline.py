@@ -25,7 +25,9 @@ from app.core.errors import InvalidInput, NotFound
 from models.data.kitti import Intrinsics
 from models.flow import flow_from_key
 from models.keyframes import KeyframeConfig, KeyframeSelector
+from models.loops import pair_motion
 from models.mapper import MappingEncoder, embed_images, load_mapper, read_mapper_checkpoint
+from models.reloc import PairMotion
 from models.speed import SpeedTrack
 from models.vo import VisualOdometry, VOMode, weights_version
 
@@ -191,12 +193,21 @@ class Pipeline:
             self.times.add("encoder", time.perf_counter() - t0, len(images))
         return out
 
-    def relative_pose(
-        self, image1: np.ndarray, image2: np.ndarray, intrinsics: Intrinsics, camera_height_m: float | None = None
-    ) -> np.ndarray:
-        """T_1_2 (4, 4) between two RGB images at :attr:`image_size`."""
+    def pair_motion(
+        self,
+        kf_image: np.ndarray,
+        query_image: np.ndarray,
+        kf_intrinsics: Intrinsics,
+        kf_camera_height_m: float,
+        query_intrinsics: Intrinsics,
+    ) -> PairMotion:
+        """What a keyframe and a query (RGB at :attr:`image_size`, intrinsics at that size) show
+        of T_kf_query: ``models.loops.pair_motion`` on VO's flow, under the inference lock."""
         with self._lock:
-            return self.vo.estimate(image1[None], image2[None], intrinsics, camera_height_m)[0]
+            t0 = time.perf_counter()
+            out = pair_motion(self.vo.flow, kf_image, query_image, kf_intrinsics, kf_camera_height_m, query_intrinsics)
+            self.times.add("reloc_pair", time.perf_counter() - t0, 1)
+            return out
 
     def process_batch(
         self,

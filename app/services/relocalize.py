@@ -40,6 +40,7 @@ from models.reloc import (
     RELOC_HEAD_FORMAT,
     KeyframeSet,
     LooseRelocConfig,
+    PairMotion,
     RelocHead,
     load_reloc_head,
     relocalize_loose,
@@ -49,6 +50,14 @@ from models.reloc import (
 
 HEAD_RETRAIN_GROWTH = 0.1
 MAX_K = 100
+# RelocResult.method -> the answer's ``refinement``: what refined the keyframe's pose
+REFINEMENTS = {
+    "loose+vo": "pair",
+    "loose+two-view": "two-keyframes",
+    "loose+rotation": "rotation",
+    "loose": "none",
+    "tight": "none",
+}
 
 
 class _FaissAdapter:
@@ -103,6 +112,8 @@ class _MapPoses:
     sessions: np.ndarray  # (N,) int64
     revision: int = -1
     aligned: dict[int, bool] = field(default_factory=dict)  # session id -> aligned
+    # session id -> its camera at its own size and its mount height (None: the default)
+    cameras: dict[int, tuple[Intrinsics, float | None]] = field(default_factory=dict)
     # the same keyframes as relocalize_loose reads them, built once per refresh: building it
     # sorts and checks every id, 16 ms a query at a million keyframes (bench.cost_curves)
     keyframes: KeyframeSet | None = None
@@ -140,10 +151,14 @@ class KeyframePoseCache:
             after = int(cur.ids[-1]) if len(cur.ids) else -1
             with services.sessions() as db:
                 rows = repo.keyframe_poses_after(db, map_id=map_id, after_id=after)
+                aligned, cameras = cur.aligned, cur.cameras
                 if len(rows.ids) or not cur.aligned:
-                    aligned = {s.id: bool(s.aligned) for s in repo.list_sessions(db, map_id=map_id)}
-                else:
-                    aligned = cur.aligned
+                    sessions = repo.list_sessions(db, map_id=map_id)
+                    aligned = {s.id: bool(s.aligned) for s in sessions}
+                    cameras = {
+                        s.id: (Intrinsics(s.fx, s.fy, s.cx, s.cy, s.width, s.height), s.mount_height_m)
+                        for s in sessions
+                    }
             if len(rows.ids) or aligned is not cur.aligned:
                 cur = _MapPoses(
                     np.concatenate([cur.ids, rows.ids]),
@@ -151,6 +166,7 @@ class KeyframePoseCache:
                     np.concatenate([cur.sessions, rows.session_ids]),
                     revision,
                     aligned,
+                    cameras,
                 )
             self._maps[map_id] = cur
             return cur
@@ -326,7 +342,6 @@ def relocalize(
     k: int = 5,
     method: str = "loose",
     camera: Intrinsics | None = None,
-    mount_height_m: float | None = None,
     pose_cache: KeyframePoseCache,
     heads: RelocHeads,
 ) -> tuple[dict[str, Any], dict[str, float]]:
@@ -357,24 +372,34 @@ def relocalize(
     index = _FaissAdapter(services, map_id, keyframes)
     vo_seconds = [0.0]
 
-    # VO needs the query's intrinsics: as given, else the camera of the nearest keyframe's session
+    def session_camera(keyframe_id: int) -> tuple[Intrinsics, float]:
+        """The camera (at the network's size) and mount height of the session a keyframe is of."""
+        session_id = int(kf.sessions[int(np.searchsorted(kf.ids, keyframe_id))])
+        known = kf.cameras.get(session_id)
+        if known is None:  # not in the snapshot's list (it cannot lag its keyframes): ask the database
+            with services.sessions() as db:
+                s = repo.get_session(db, session_id=session_id)
+            known = (Intrinsics(s.fx, s.fy, s.cx, s.cy, s.width, s.height), s.mount_height_m)
+        cam, height = known
+        return cam.scaled(*net_size), float(height or services.settings.camera_height_m)
+
+    # the refinement needs the query's intrinsics: as given, else the camera of the nearest
+    # keyframe's session
     if camera is None:
         _, nearest = index.search(embedding[None], 8)
         known = nearest[0][nearest[0] >= 0]
         if not len(known):
             raise NotFound(f"map {map_id} has no keyframes to relocalize against")
-        session_id = int(kf.sessions[int(np.searchsorted(kf.ids, known[0]))])
-        with services.sessions() as db:
-            s = repo.get_session(db, session_id=session_id)
-        camera = Intrinsics(s.fx, s.fy, s.cx, s.cy, s.width, s.height).scaled(rgb.shape[1], rgb.shape[0])
-        if mount_height_m is None:
-            mount_height_m = s.mount_height_m
-    net_camera = camera.scaled(*net_size)
+        query_camera = session_camera(int(known[0]))[0]
+    else:
+        query_camera = camera.scaled(*net_size)
 
-    def vo(kf_image: np.ndarray, query_image: np.ndarray) -> np.ndarray:
+    def pair(keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
         t0 = time.perf_counter()
         try:
-            return pipeline.relative_pose(kf_image, query_image, net_camera, mount_height_m)
+            # the road plane is fitted under the keyframe's camera: its intrinsics and height
+            kf_camera, kf_height = session_camera(keyframe_id)
+            return pipeline.pair_motion(kf_image, query_image, kf_camera, kf_height, query_camera)
         finally:
             vo_seconds[0] += time.perf_counter() - t0
 
@@ -383,7 +408,7 @@ def relocalize(
         query_embedding=embedding,
         query_image=query,
         index=index,
-        relative_pose_fn=vo if method == "loose" else None,
+        pair_motion_fn=pair if method == "loose" else None,
         conf=LooseRelocConfig(k=k),
     )
     pose = result.pose
@@ -410,6 +435,7 @@ def relocalize(
         "confidence": result.confidence,
         "is_outlier": result.is_outlier,
         "method": method,
-        "refined": result.method == "loose+vo",
+        "refined": result.method in ("loose+vo", "loose+two-view"),
+        "refinement": REFINEMENTS[result.method],
         "candidates": [{"keyframe_id": i, "distance": d, "pose": pose12(p)} for i, d, p in result.candidates],
     }, timings

@@ -448,6 +448,7 @@ def make_app(state: FakeState) -> FastAPI:
             "is_outlier": False,
             "method": method,
             "refined": method == "loose",
+            "refinement": "pair" if method == "loose" else "none",
             "session_id": mine[0]["session_id"],
             "aligned": state.sessions[mine[0]["session_id"]]["aligned"],
             "candidates": candidates,

@@ -9,13 +9,18 @@ from models.data.kitti import KittiSequence
 from models.data.synth.generate import generate_sequence
 from models.geometry import make_pose, rotation_angle, se3_inverse, so3_exp
 from models.loops import (
+    NO_ROAD,
     KeyframeTable,
     LoopConfig,
     LoopHypothesis,
     consistent_groups,
+    pair_motion,
     place_candidates,
+    session_neighbour,
+    two_view_verification,
     verify_relative_pose,
 )
+from models.reloc import KeyframeSet, relocalize_loose
 from models.vo import VisualOdometry
 from tests.utils.service import weights_dir
 
@@ -65,6 +70,111 @@ def test_verification_rejects_look_alike_places(two_passes, flow) -> None:  # ty
         v = verify_relative_pose(flow, _rgb(first, i), _rgb(second, j), first.intrinsics, 1.65, LoopConfig())
         assert not v.accepted, (i, j, v.stats)
         assert v.reason != "ok" and v.T_a_b is None
+
+
+@pytest.fixture(scope="module")
+def other_lane(tmp_path_factory: pytest.TempPathFactory) -> KittiSequence:
+    """The first pass's street driven 2.6 m to the left, with other exposure and noise."""
+    root = tmp_path_factory.mktemp("lane")
+    generate_sequence(
+        root, "00", frames=80, width=416, height=128, seed=12, photometric=True, photo_seed=6, lateral_offset_m=-2.6
+    )
+    return KittiSequence.open(root, "00")
+
+
+def test_relocalization_from_another_lane_finds_the_lane(two_passes, other_lane, flow) -> None:  # type: ignore[no-untyped-def]
+    """The refinement's real geometry on real renders: the keyframe alone is a lane (2.6 m) off."""
+    first, _ = two_passes
+    gt, truth = first.require_poses(), other_lane.require_poses()
+    kf = np.arange(0, 80, 2)
+    # retrieval as a perfect encoder would answer it: the embedding is the position
+    keyframes = KeyframeSet(
+        poses=gt[kf], embeddings=gt[kf, :3, 3].astype(np.float32), images=[_rgb(first, int(i)) for i in kf]
+    )
+    intr = first.intrinsics
+    answers = []
+    for j in (21, 37, 50, 63):
+        res = relocalize_loose(
+            keyframes,
+            query_embedding=truth[j, :3, 3].astype(np.float32),
+            query_image=_rgb(other_lane, j),
+            pair_motion_fn=lambda i, a, b: pair_motion(flow, a, b, intr, 1.65),
+        )
+        alone = float(np.linalg.norm(keyframes.pose(res.keyframe_id)[:3, 3] - truth[j, :3, 3]))
+        err = float(np.linalg.norm(res.pose[:3, 3] - truth[j, :3, 3]))
+        rot = float(np.degrees(rotation_angle(res.pose[:3, :3].T @ truth[j, :3, :3])))
+        answers.append((res.method, round(alone, 2), round(err, 2), round(rot, 3)))
+    assert all(a[1] > 2.0 for a in answers), answers  # the lane is what the keyframe alone misses
+    refined = [a for a in answers if a[0] in ("loose+vo", "loose+two-view")]
+    assert len(refined) >= 3, answers
+    assert max(a[2] for a in refined) < 0.8, answers
+    assert max(a[3] for a in answers if a[0] != "loose") < 0.5, answers
+
+
+def test_pair_motion_gives_the_direction_where_no_road_gives_the_scale(two_passes, other_lane, flow) -> None:  # type: ignore[no-untyped-def]
+    first, _ = two_passes
+    gt, truth = first.require_poses(), other_lane.require_poses()
+    for i in (20, 44):
+        m = pair_motion(flow, _rgb(first, i), _rgb(other_lane, i), first.intrinsics, 1.65)
+        T = se3_inverse(gt[i]) @ truth[i]
+        assert m.R is not None or m.T is not None, m.reason
+        R = m.T[:3, :3] if m.T is not None else m.R
+        assert np.degrees(rotation_angle(R.T @ T[:3, :3])) < 0.5
+        t_unit = m.T[:3, 3] / np.linalg.norm(m.T[:3, 3]) if m.T is not None else m.t_unit
+        cos = float(t_unit @ T[:3, 3] / np.linalg.norm(T[:3, 3]))
+        assert np.degrees(np.arccos(min(cos, 1.0))) < 3.0, (m.reason, t_unit, T[:3, 3])
+    # a pair of two places tells nothing
+    m = pair_motion(flow, _rgb(first, 5), _rgb(other_lane, 60), first.intrinsics, 1.65)
+    assert m.T is None
+
+
+def test_a_loop_a_lane_apart_is_placed_by_a_second_keyframe(two_passes, other_lane, flow) -> None:  # type: ignore[no-untyped-def]
+    """Where the road gives no scale to a sideways baseline, the match's neighbour does."""
+    first, _ = two_passes
+    gt, truth = first.require_poses(), other_lane.require_poses()
+    conf = LoopConfig()
+    placed = []
+    for a, b in ((20, 21), (36, 37), (52, 52), (64, 63)):
+        v = verify_relative_pose(flow, _rgb(first, a), _rgb(other_lane, b), first.intrinsics, 1.65, conf)
+        T_true = se3_inverse(gt[a]) @ truth[b]
+        if v.accepted:  # the road was found: the metric pose as it always was
+            assert np.linalg.norm(v.T_a_b[:3, 3] - T_true[:3, 3]) < 0.5
+            continue
+        if v.reason != NO_ROAD:
+            continue
+        n = a + 3  # about 2.5 m on along the first pass
+        v_n = verify_relative_pose(flow, _rgb(first, n), _rgb(other_lane, b), first.intrinsics, 1.65, conf)
+        w = two_view_verification(v, v_n, se3_inverse(gt[a]) @ gt[n], conf)
+        if w.accepted:
+            assert w.stats["two_view"] == 1.0
+            placed.append(float(np.linalg.norm(w.T_a_b[:3, 3] - T_true[:3, 3])))
+            # the rotation is the pair's own fit, as without the second keyframe
+            assert np.degrees(rotation_angle(w.T_a_b[:3, :3].T @ T_true[:3, :3])) < 2.0
+    assert len(placed) >= 2, placed
+    # a lane (2.6 m) is what the keyframe alone would be off; the temporal consistency stage
+    # is there for the odd pair that lands farther
+    assert np.median(placed) < 0.8, placed
+
+
+def test_session_neighbour_is_of_the_same_session_and_sees_the_same_way() -> None:
+    n = 12
+    sessions = np.array([1] * 6 + [2] * 6)
+    poses = np.repeat(np.eye(4)[None], n, 0)
+    poses[:6, 2, 3] = [0.0, 0.5, 2.0, 4.0, 20.0, 20.5]  # session 1 along z
+    poses[6:, 2, 3] = [0.0, 1.5, 3.0, 4.5, 6.0, 7.5]  # session 2 beside it
+    poses[3, :3, :3] = so3_exp(np.array([0.0, np.pi, 0.0]))  # session 1's 4 m keyframe looks back
+    table = KeyframeTable(
+        ids=np.arange(n),
+        sessions=sessions,
+        frame_index=np.array(list(range(6)) * 2),
+        component=np.zeros(n, int),
+        positions=poses[:, :3, 3],
+    )
+    conf = LoopConfig()
+    # row 0: 0.5 m is too near, 4 m looks the other way, 20 m is too far: 2 m is the one
+    assert session_neighbour(table, poses, 0, conf) == 2
+    assert session_neighbour(table, poses, 4, conf) is None  # 0.5 m and 16 m or more away: none
+    assert session_neighbour(table, poses, 6, conf) == 7  # its own session's, never session 1's
 
 
 def _table(n: int, sessions: np.ndarray) -> KeyframeTable:

@@ -12,6 +12,8 @@ from models.reloc import (
     EmbeddingIndex,
     KeyframeSet,
     LooseRelocConfig,
+    PairMotion,
+    intersect_rays,
     load_reloc_head,
     matrix_to_rotation_6d,
     pose_features,
@@ -190,6 +192,106 @@ def test_implausible_vo_is_not_applied(smooth_map):
     )
     assert res.method == "loose"
     np.testing.assert_array_equal(res.pose, smooth_map.poses[10])
+
+
+class TrueGeometry:
+    """Stands in for ``models.loops.pair_motion``: what each keyframe-query pair shows, from the
+    true poses (``metric``: the whole T, else the rotation and the direction only)."""
+
+    def __init__(self, poses: np.ndarray, query: np.ndarray, metric: bool) -> None:
+        self.poses, self.query, self.metric = poses, query, metric
+        self.asked: list[int] = []
+
+    def __call__(self, keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
+        assert kf_image.shape == query_image.shape == (128, 416, 3)
+        assert kf_image[0, 0, 0] == keyframe_id  # each keyframe's own image
+        self.asked.append(keyframe_id)
+        T = G.se3_inverse(self.poses[keyframe_id]) @ self.query
+        if self.metric:
+            return PairMotion(T=T, reason="ok")
+        return PairMotion(R=T[:3, :3], t_unit=T[:3, 3] / np.linalg.norm(T[:3, 3]), reason="no road plane")
+
+
+def _beside(pose: np.ndarray, right_m: float, ahead_m: float, yaw: float = 0.0) -> np.ndarray:
+    """A camera ``right_m`` to the right of ``pose`` and ``ahead_m`` ahead, turned by ``yaw``."""
+    return pose @ G.make_pose(G.so3_exp(np.array([0.0, yaw, 0.0])), [right_m, 0.0, ahead_m])
+
+
+def _straight_road(smooth_map: SmoothMap, n: int = 60) -> tuple[np.ndarray, KeyframeSet]:
+    """Keyframes every 1.5 m along a straight road (the camera looking along it), with the
+    smooth map's first embeddings, so that a keyframe's nearest ones are its neighbours."""
+    poses = G.make_pose(np.repeat(np.eye(3)[None], n, 0), np.stack([np.zeros(n), np.zeros(n), 1.5 * np.arange(n)], 1))
+    return poses, KeyframeSet(poses=poses, embeddings=smooth_map.embeddings[:n], images=kf_images(n))
+
+
+def test_a_query_from_another_lane_is_placed_where_two_keyframes_directions_meet(smooth_map):
+    straight, kfs = _straight_road(smooth_map)
+    query = _beside(straight[20], -2.6, 0.3, yaw=0.02)  # the lane to the left
+    geometry = TrueGeometry(straight, query, metric=False)
+    res = relocalize_loose(
+        kfs, query_embedding=smooth_map.embeddings[20], query_image=kf_images(1)[0], pair_motion_fn=geometry
+    )
+    assert res.method == "loose+two-view"
+    assert geometry.asked[0] == 20 and len(geometry.asked) == 2
+    second = geometry.asked[1]
+    assert 1.0 <= np.linalg.norm(straight[second][:3, 3] - straight[20][:3, 3]) <= 10.0
+    np.testing.assert_allclose(res.pose, query, atol=1e-9)
+
+
+def test_a_query_in_line_with_the_keyframes_keeps_the_keyframe_position(smooth_map):
+    """A query on the road between two keyframes: the two rays are one line."""
+    straight, kfs = _straight_road(smooth_map)
+    query = _beside(straight[20], 0.0, 0.5, yaw=0.01)
+    geometry = TrueGeometry(straight, query, metric=False)
+    res = relocalize_loose(
+        kfs, query_embedding=smooth_map.embeddings[20], query_image=kf_images(1)[0], pair_motion_fn=geometry
+    )
+    assert res.method == "loose+rotation"
+    np.testing.assert_allclose(res.pose[:3, :3], query[:3, :3], atol=1e-9)  # the rotation is refined
+    np.testing.assert_array_equal(res.pose[:3, 3], straight[20][:3, 3])  # the position is the keyframe's
+
+
+def test_a_metric_pair_needs_no_second_keyframe(smooth_map):
+    n = len(smooth_map.poses)
+    kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings, images=kf_images(n))
+    query = _beside(smooth_map.poses[50], 0.3, 1.0)
+    geometry = TrueGeometry(smooth_map.poses, query, metric=True)
+    res = relocalize_loose(
+        kfs, query_embedding=smooth_map.embeddings[50], query_image=kf_images(1)[0], pair_motion_fn=geometry
+    )
+    assert res.method == "loose+vo" and geometry.asked == [50]
+    np.testing.assert_allclose(res.pose, query, atol=1e-9)
+
+
+def test_a_pair_that_tells_nothing_leaves_the_keyframe_pose(smooth_map):
+    n = len(smooth_map.poses)
+    kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings, images=kf_images(n))
+    res = relocalize_loose(
+        kfs,
+        query_embedding=smooth_map.embeddings[12],
+        query_image=kf_images(1)[0],
+        pair_motion_fn=lambda i, a, b: PairMotion(reason="too few consistent correspondences"),
+    )
+    assert res.method == "loose"
+    np.testing.assert_array_equal(res.pose, smooth_map.poses[12])
+
+
+def test_rays_meet_where_they_should_and_not_when_parallel_or_behind():
+    c1, c2 = np.zeros(3), np.array([2.0, 0.0, 0.0])
+    target = np.array([1.0, 0.0, 5.0])
+    d1, d2 = target - c1, target - c2
+    met = intersect_rays(c1, d1 / np.linalg.norm(d1), c2, d2 / np.linalg.norm(d2), 10.0)
+    assert met is not None
+    np.testing.assert_allclose(met[0], target, atol=1e-12)
+    assert met[1] < 1e-12
+    ahead = np.array([0.0, 0.0, 1.0])
+    assert intersect_rays(c1, ahead, c2, ahead, 10.0) is None  # parallel
+    assert intersect_rays(c1, ahead, c2, -ahead, 10.0) is None  # antiparallel: in line
+    away1, away2 = -d1 / np.linalg.norm(d1), -d2 / np.linalg.norm(d2)
+    assert intersect_rays(c1, away1, c2, away2, 10.0) is None  # their lines meet behind both
+    # two rays 0.3 m apart at their closest: the midpoint, and the gap
+    met = intersect_rays(c1, d1 / np.linalg.norm(d1), c2 + np.array([0.0, 0.3, 0.0]), d2 / np.linalg.norm(d2), 10.0)
+    assert met is not None and abs(met[1] - 0.3) < 1e-9
 
 
 class SampledIndex:

@@ -121,21 +121,21 @@ def relocalize_image(
     camera: Annotated[
         str | None,
         Form(
-            description='Optional JSON {"fx","fy","cx","cy","width","height"} of the query camera, '
-            'with "mount_height_m" if known.'
+            description='Optional JSON {"fx","fy","cx","cy","width","height"} of the query camera '
+            "(default: the nearest keyframe's session camera). A mount_height_m in it is accepted and "
+            "not needed: the refinement measures the scale under the matched keyframe's camera."
         ),
     ] = None,
 ) -> Response:
     """Where was this image taken? Stage timings come back in the Server-Timing header."""
     access.authorize(who, map_id=map_id, action="read")
-    intr, mount = None, None
+    intr = None
     if camera is not None:
         try:
             cam = Camera.model_validate(json.loads(camera))
         except (ValueError, TypeError) as exc:
             raise InvalidInput(f"camera is not valid: {exc}") from None
         intr = Intrinsics(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
-        mount = cam.mount_height_m
     data = image.file.read()
     body, timings = relocalize.relocalize(
         services,
@@ -145,7 +145,6 @@ def relocalize_image(
         k=k,
         method=method,
         camera=intr,
-        mount_height_m=mount,
         pose_cache=pose_cache,
         heads=heads,
     )

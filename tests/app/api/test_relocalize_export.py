@@ -38,8 +38,8 @@ def test_a_keyframe_finds_itself(client: TestClient, mapped: dict, drive: Drive)
     assert ans["candidates"][0]["keyframe_id"] == kf["keyframe_id"]
     assert [c["distance"] for c in ans["candidates"]] == sorted(c["distance"] for c in ans["candidates"])
     assert ans["method"] == "loose"
-    assert ans["refined"] is True
-    # VO between a keyframe and itself is (nearly) the identity: the answer is the keyframe's pose
+    assert ans["refined"] is True and ans["refinement"] == "pair"
+    # a keyframe against itself is the same viewpoint: the answer is the keyframe's pose
     np.testing.assert_allclose(np.array(ans["pose"])[[3, 7, 11]], np.array(kf["pose"])[[3, 7, 11]], atol=0.15)
 
 
