@@ -41,11 +41,13 @@ bench: $(STAMP)
 	$(PY) -m bench.vo_drift --shared $(SHARED)
 	$(PY) -m bench.reloc --shared $(SHARED)
 	$(PY) -m bench.reloc_conditions --shared $(SHARED)
+	$(PY) -m bench.reloc_refine --shared $(SHARED)
 	$(PY) -m bench.speed
 	$(PY) -m bench.ingest
 	$(PY) -m bench.reloc_latency
 	$(PY) -m bench.cost_curves
 	$(PY) -m bench.shared_map --shared $(SHARED)
+	$(PY) -m bench.shared_map --shared $(SHARED) --parts lane --json runs/bench/shared_map_lane.json
 	$(PY) -m bench.drift_sources --shared $(SHARED)
 	$(PY) -m bench.speed_smoothing
 	$(PY) -m bench.load
