@@ -52,10 +52,11 @@ class LoopConfig:
     # verification
     min_points: int = 250  # forward-backward consistent correspondences (grid step 4 at 416x128)
     max_fb_px: float = 0.15  # the forward-backward round trip a correspondence must close within
-    # ... and where fewer than min_points close within it (a pair a lane apart, whose flow is
-    # large), those within this: at 0.5 px 92 % of the held-out route's other-lane pairs keep
-    # 250 points, against 58 % (BENCHMARKS §12b); pairs with enough points are unchanged
-    fallback_fb_px: float = 0.5
+    # ... and where fewer than min_points close within it, those within this (off at max_fb_px).
+    # At 0.5 px 92 % of the held-out route's other-lane pairs keep 250 points, against 58 %
+    # (BENCHMARKS §12b), but make demo's one-lane map went 0.37 -> 0.49 m with it, so the loop
+    # closer keeps it off
+    fallback_fb_px: float = 0.15
     min_inlier_share: float = 0.6
     max_baseline_m: float = 8.0
     max_rotation_deg: float = 30.0

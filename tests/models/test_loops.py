@@ -129,10 +129,11 @@ def test_pair_motion_gives_the_direction_where_no_road_gives_the_scale(two_passe
 
 
 def test_a_loop_a_lane_apart_is_placed_by_a_second_keyframe(two_passes, other_lane, flow) -> None:  # type: ignore[no-untyped-def]
-    """Where the road gives no scale to a sideways baseline, the match's neighbour does."""
+    """Where the road gives no scale to a sideways baseline, the match's neighbour does (with the
+    looser consistency check that such pairs need, which the loop closer keeps off by default)."""
     first, _ = two_passes
     gt, truth = first.require_poses(), other_lane.require_poses()
-    conf = LoopConfig()
+    conf = LoopConfig(fallback_fb_px=0.5)
     placed = []
     for a, b in ((20, 21), (36, 37), (52, 52), (64, 63)):
         v = verify_relative_pose(flow, _rgb(first, a), _rgb(other_lane, b), first.intrinsics, 1.65, conf)
