@@ -52,7 +52,9 @@ def _rigid(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray, flo
 class Harness:
     """One service (database, index, pipeline) and the drives, for the experiments below."""
 
-    def __init__(self, work: Path, database_url: str | None, weights: Path, warp_refine: bool = True) -> None:
+    def __init__(
+        self, work: Path, database_url: str | None, weights: Path, warp_refine: bool = True, settle_road: bool = True
+    ) -> None:
         from app.core.config import Settings
         from app.services.container import build_services
 
@@ -64,6 +66,7 @@ class Harness:
             mapper_weights=weights / "mapper.pt",
             worker=False,
             vo_warp_refine=warp_refine,
+            vo_settle_road=settle_road,
         )
         self.services = build_services(settings)
 
@@ -469,6 +472,11 @@ def main(argv: list[str] | None = None) -> None:
         help="VO's rotation on the plain flow, without the warp pass (ATDN_VO_WARP_REFINE=false)",
     )
     parser.add_argument(
+        "--road-once",
+        action="store_true",
+        help="VO's road plane picked once at the net's speed, not settled at its own scale (ATDN_VO_SETTLE_ROAD=false)",
+    )
+    parser.add_argument(
         "--parts",
         default="one,choices,two,cost",
         help="which experiments, comma-separated, of one (drive), choices (needs one), two (vehicles), cost, "
@@ -489,7 +497,9 @@ def main(argv: list[str] | None = None) -> None:
     base, second, third = (KittiSequence.open(args.work, n) for n in names)
     tmp = Path(tempfile.mkdtemp(prefix="atdn-bench-shared-"))
     try:
-        h = Harness(tmp, args.database_url, args.weights, warp_refine=not args.plain_flow)
+        h = Harness(
+            tmp, args.database_url, args.weights, warp_refine=not args.plain_flow, settle_road=not args.road_once
+        )
         parts = set(args.parts.split(","))
         if "choices" in parts and "one" not in parts:
             parser.error("--parts: choices needs one (it re-solves the one drive's graph)")

@@ -1,6 +1,7 @@
 """Geometric VO on the held-out route under other conditions (issue 11 §5's goal).
 
-    python -m bench.vo_conditions [--conditions overcast,dusk,traffic] [--frames N]
+    python -m bench.vo_conditions [--conditions overcast,dusk,traffic] [--lane] [--frames N]
+                                  [--settle-road on|off|both]
 
 The service's default VO (the bundled weights, ``geometric`` mode, ``dis-fine`` flow, the
 speed smoother) runs over the held-out KITTI-00 route as ``bench.vo_accuracy`` renders it (the
@@ -9,7 +10,11 @@ base condition), then over the same route rendered under each condition. Those r
 t_err, r_err and ATE against the rendered truth, and the share of pairs whose length came from
 the road plane. Issue 11 asks for t_err ≤ 1.5 % and r_err ≤ 0.006 deg/m under the base
 condition and at least overcast and dusk. ``traffic`` is the test of moving objects: the VO
-has nothing against them beyond its robust fits.
+has nothing against them beyond its robust fits. ``--lane`` adds the route driven in the lane
+2.6 m to the left (``bench.reloc_conditions``' render), about 1 m from the parked cars.
+``--settle-road both`` runs each sequence twice, with the road plane's points picked once at
+the net's speed (``off``) and settled at the plane's own scale (``on``, the default;
+``models.epipolar.settled_scale``), side by side in one run.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ GOAL = {"t_err_percent": 1.5, "r_err_deg_per_m": 0.006}
 DEFAULT_CONDITIONS = "overcast,dusk,traffic"
 
 
-def run_vo(weights: Path, root: Path, name: str, frames: int | None) -> dict[str, Any]:
+def run_vo(weights: Path, root: Path, name: str, frames: int | None, settle_road: bool = True) -> dict[str, Any]:
     """The service's geometric VO over one rendered sequence, against its truth."""
     from models.data.kitti import KittiSequence
     from models.metrics import evaluate_odometry
@@ -37,15 +42,18 @@ def run_vo(weights: Path, root: Path, name: str, frames: int | None) -> dict[str
     seq = KittiSequence.open(root, name)
     n = min(frames or len(seq), len(seq))
     gt = seq.require_poses()[:n]
-    vo = VisualOdometry.from_checkpoint(weights / "vo.pt", mode="geometric")
+    vo = VisualOdometry.from_checkpoint(weights / "vo.pt", mode="geometric", settle_road=4 if settle_road else 0)
     images = load_grey_images(seq, vo.image_size)[:n]
     intr = seq.intrinsics.scaled(*vo.image_size)
     t0 = time.perf_counter()
     traj = vo.run(images, intr, times=np.asarray(seq.times, dtype=np.float64)[:n])
     seconds = time.perf_counter() - t0
     r = evaluate_odometry(gt, traj)
+    true_steps = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
+    steps = np.linalg.norm(np.diff(traj[:, :3, 3], axis=0), axis=1)
     return {
         **r.as_dict(),
+        "length_ratio": float(steps.sum() / max(true_steps.sum(), 1e-9)),
         "frames": n,
         "geometric_share": vo.stats.geometric / max(vo.stats.pairs, 1),
         "ms_per_frame": 1000 * seconds / max(n - 1, 1),
@@ -59,11 +67,19 @@ def main(argv: list[str] | None = None) -> None:
         "--conditions", default=DEFAULT_CONDITIONS, help=f"comma-separated (default {DEFAULT_CONDITIONS})"
     )
     parser.add_argument("--frames", type=int, default=None, help="first N frames only (default: all 4541)")
+    parser.add_argument("--lane", action="store_true", help="also the route driven in the lane 2.6 m to the left")
+    parser.add_argument(
+        "--settle-road",
+        choices=("on", "off", "both"),
+        default="on",
+        help="the road plane settled at its own scale (on, the default), picked once at the net's speed (off), "
+        "or each sequence both ways",
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "vo_conditions.json")
     args = parser.parse_args(argv)
     set_threads(2)
 
-    from bench.reloc_conditions import Variant, render_variant
+    from bench.reloc_conditions import VARIANTS, Variant, render_variant
     from models.data.synth.conditions import CONDITIONS
     from models.train.default_weights import render_heldout
 
@@ -74,12 +90,19 @@ def main(argv: list[str] | None = None) -> None:
     rows: dict[str, dict[str, Any]] = {}
     sequences = [("base", render_heldout(args.shared, args.work))]
     sequences += [(c, render_variant(args.shared, args.work, Variant(c, {"condition": c}))) for c in names]
-    for label, name in sequences:
-        rows[label] = run_vo(args.weights, args.work, name, args.frames)
+    if args.lane:
+        lane = next(v for v in VARIANTS if v.label.startswith("other lane"))
+        sequences.append(("other lane", render_variant(args.shared, args.work, lane)))
+    settles = {"on": [True], "off": [False], "both": [False, True]}[args.settle_road]
+    runs = [(label, name, s) for label, name in sequences for s in settles]
+    for seq_label, name, settle in runs:
+        label = seq_label if args.settle_road != "both" else f"{seq_label}, road {'settled' if settle else 'once'}"
+        rows[label] = run_vo(args.weights, args.work, name, args.frames, settle_road=settle)
         r = rows[label]
         print(
             f"{label:10s} t_err {r['t_err_percent']:.2f} %  r_err {r['r_err_deg_per_m']:.4f} deg/m  "
-            f"ATE {r['ate_rmse_m']:.1f} m  road plane {100 * r['geometric_share']:.0f} %  "
+            f"ATE {r['ate_rmse_m']:.1f} m  length x{r['length_ratio']:.4f}  "
+            f"road plane {100 * r['geometric_share']:.0f} %  "
             f"{r['ms_per_frame']:.1f} ms/frame",
             flush=True,
         )
@@ -90,13 +113,13 @@ def main(argv: list[str] | None = None) -> None:
         "rows": rows,
     }
     write_json(args.json, payload)
-    print("\n| condition | t_err % | r_err deg/m | ATE m | goal met |")
-    print("|---|---:|---:|---:|---|")
+    print("\n| condition | t_err % | r_err deg/m | ATE m | length / true | goal met |")
+    print("|---|---:|---:|---:|---:|---|")
     for label, r in rows.items():
         met = r["t_err_percent"] <= GOAL["t_err_percent"] and r["r_err_deg_per_m"] <= GOAL["r_err_deg_per_m"]
         print(
             f"| {label} | {r['t_err_percent']:.2f} | {r['r_err_deg_per_m']:.4f} | {r['ate_rmse_m']:.1f} "
-            f"| {'yes' if met else 'no'} |"
+            f"| {r['length_ratio']:.4f} | {'yes' if met else 'no'} |"
         )
     print(f"\njson: {args.json}")
 

@@ -410,6 +410,11 @@ class LoopHypothesis:
     query_raw: np.ndarray
     stats: dict[str, float] = field(default_factory=dict)
 
+    def edge_sigmas(self, conf: LoopConfig) -> np.ndarray:
+        """(6,) its edge's standard deviations: by its baseline, wider where two keyframes placed it."""
+        baseline = float(np.linalg.norm(self.T_match_query[:3, 3]))
+        return conf.edge_sigmas(baseline, two_view=bool(self.stats.get("two_view")))
+
 
 def hypotheses_agree(a: LoopHypothesis, b: LoopHypothesis, conf: LoopConfig) -> bool:
     """Do two hypotheses place their queries as the query drive's own VO does?"""

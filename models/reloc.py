@@ -77,9 +77,6 @@ from models.errors import ConfigError, ShapeError, WeightsError
 if TYPE_CHECKING:
     from models.mapper import MappingEncoder
 
-# (keyframe image, query image), RGB uint8 (128, 416, 3) each -> T_kf_query (4, 4)
-RelativePoseFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
-
 
 @dataclass(frozen=True)
 class PairMotion:
@@ -457,7 +454,6 @@ def relocalize_loose(
     query_image: np.ndarray | None = None,
     encoder: MappingEncoder | None = None,
     index: EmbeddingIndex | None = None,
-    relative_pose_fn: RelativePoseFn | None = None,
     pair_motion_fn: PairMotionFn | None = None,
     conf: LooseRelocConfig | None = None,
     device: str | torch.device = "cpu",
@@ -465,11 +461,10 @@ def relocalize_loose(
     """Loosely coupled relocalization (§3.1): nearest keyframe embedding, outlier test, VO refinement.
 
     The query is given as an embedding, or as an image plus the ``encoder`` that embedded the
-    keyframes. With ``relative_pose_fn`` and both images (the query's and, through
-    ``keyframes.images``, the best keyframe's) the keyframe pose is refined:
-    ``pose = T_world_kf @ relative_pose_fn(kf_image, query_image)``. With ``pair_motion_fn``
-    instead, the refinement is the module's "Refinement": the best keyframe's pair, and a
-    second keyframe's where the first gives no scale. The other candidates are returned for a
+    keyframes. With ``pair_motion_fn`` and both images (the query's and, through
+    ``keyframes.images``, the best keyframe's) the keyframe pose is refined as the module's
+    "Refinement" says: by the best keyframe's pair, ``pose = T_world_kf @ T_kf_query``, and by
+    a second keyframe's where the first gives no scale. The other candidates are returned for a
     caller that wants to verify more (loop closure does, ROADMAP).
 
     Shape:
@@ -505,18 +500,11 @@ def relocalize_loose(
     )
 
     pose, method = T_world_kf.copy(), "loose"
-    refine = relative_pose_fn is not None or pair_motion_fn is not None
-    kf_image = keyframes.image(best_id) if refine and query_image is not None else None
+    kf_image = keyframes.image(best_id) if pair_motion_fn is not None and query_image is not None else None
     if pair_motion_fn is not None and query_image is not None and kf_image is not None:
         pose, method = _refine_by_pairs(
             keyframes, pair_motion_fn, best_id, kf_image, _service_size(query_image), wide_ids, wide_poses, conf
         )
-    elif relative_pose_fn is not None and query_image is not None and kf_image is not None:
-        T_rel = np.asarray(relative_pose_fn(_service_size(kf_image), _service_size(query_image)), dtype=np.float64)
-        if T_rel.shape != (4, 4):
-            raise ShapeError(f"relative_pose_fn must return T_kf_query (4, 4), got {T_rel.shape}")
-        if np.all(np.isfinite(T_rel)) and np.linalg.norm(T_rel[:3, 3]) <= conf.max_refine_translation_m:
-            pose, method = T_world_kf @ T_rel, "loose+vo"
     candidates = [(int(i), float(d), p.copy()) for i, d, p in zip(top_ids, top_d, top_poses, strict=True)]
     return RelocResult(
         pose=pose,

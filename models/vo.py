@@ -17,7 +17,8 @@ Inference modes of :class:`VisualOdometry`:
   translation direction and scale from the net;
 * ``geometric``: rotation and translation direction from the essential matrix, and the
   length of the translation from the road plane and the camera's mounting height
-  (:func:`ground_scale`); where no road is seen, from the net. Along a drive
+  (:func:`settled_scale`: the road's points are picked at the net's speed, then again at
+  the plane's own scale until it holds); where no road is seen, from the net. Along a drive
   (:meth:`VisualOdometry.estimate_drive`) those lengths are smoothed over about a second
   (``models.speed``): one pair's road-plane length is noisy, a vehicle's speed is not.
   Before that, each step is measured again on the road under the car once the car has
@@ -49,7 +50,7 @@ from torch import nn
 
 from models.checkpoint import read_checkpoint
 from models.data.kitti import KITTI_FRAME_S, Intrinsics
-from models.epipolar import consistent_points, ground_scale, refine_essential, road_points
+from models.epipolar import consistent_points, ground_scale, refine_essential, road_points, settled_scale, triangulate
 from models.errors import ConfigError, ShapeError, WeightsError
 from models.flow import FlowEstimator, downsample_flow, flow_from_key, forward_backward, warp_refine
 from models.geometry import make_pose, so3_exp, so3_log, vec_to_pose
@@ -483,6 +484,7 @@ class VisualOdometry:
         smoother: SpeedSmoother | None = SpeedSmoother(),
         under_car: UnderCar | None = UnderCar(),
         warp_refine: bool = True,
+        settle_road: int = 4,
     ) -> None:
         if mode not in VO_MODES:
             raise ConfigError(f"unknown VO mode {mode!r}; choose one of {', '.join(VO_MODES)}")
@@ -505,6 +507,9 @@ class VisualOdometry:
         # the epipolar fit on the flow after one warp-and-residual pass (models.flow.warp_refine),
         # the road's scale on the plain flow (see the class docstring)
         self.warp_refine = warp_refine
+        # the road plane's points picked again at its own scale, up to this many rounds
+        # (models.epipolar.settled_scale); 0: picked once, at the net's speed
+        self.settle_road = settle_road
         self.stats = VOStats()
         self._rays: dict[tuple[float, ...], tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -671,8 +676,12 @@ class VisualOdometry:
                 if geo is not None and self.mode == "geometric" and height and speed > 0:
                     if fit_flow is not flow:  # the road on the plain flow
                         p1, p2 = consistent_points(flow[b], back[b], step=4)
-                    road = road_points(p1, p2, intrinsics, geo[0], geo[1], speed, height)
-                    scale = ground_scale(p1, p2, intrinsics, geo[0], geo[1], speed, height, road=road)
+                    if self.settle_road:
+                        X = triangulate(p1, p2, intrinsics, geo[0], geo[1])
+                        scale, road = settled_scale(X, speed, height, rounds=self.settle_road)
+                    else:
+                        road = road_points(p1, p2, intrinsics, geo[0], geo[1], speed, height)
+                        scale = ground_scale(p1, p2, intrinsics, geo[0], geo[1], speed, height, road=road)
             out[b], used = fuse_with_essential(v, geo, self.mode, self.gate, scale)
             from_road[b] = used and scale is not None and self.gate.scale_plausible(scale, speed)
             if used and scale is not None and not from_road[b]:

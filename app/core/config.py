@@ -68,6 +68,12 @@ class Settings(BaseSettings):
         "takes out most of DIS's sub-pixel bias (r_err 13-43 % lower on two passes of the held-out route, the "
         "two-vehicle map 1.51 -> 0.97 m) for twice the flow's cost; the road's scale stays on the plain flow.",
     )
+    vo_settle_road: bool = Field(
+        default=True,
+        description="geometric: pick the road plane's points again at the plane's own scale until it holds "
+        "(models.epipolar.settled_scale), not once at the net's speed, which runs about 15 % long and then picks "
+        "the lower bodies of parked cars; false: once.",
+    )
     camera_height_m: float = Field(
         default=1.65,
         gt=0,

@@ -113,6 +113,7 @@ def build_pipeline(settings: Settings) -> Pipeline:
         vo_mode=settings.vo_mode,
         vo_flow=settings.vo_flow,
         vo_warp_refine=settings.vo_warp_refine,
+        vo_settle_road=settings.vo_settle_road,
         camera_height_m=settings.camera_height_m,
         keyframes=KeyframeConfig(
             min_translation_m=settings.keyframe_min_translation_m,

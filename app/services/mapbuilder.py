@@ -379,7 +379,6 @@ class MapBuilder:
                 continue
             existing.add(key)
             status = EDGE_ACCEPTED if i in confirmed else EDGE_PENDING
-            baseline = float(np.linalg.norm(h.T_match_query[:3, 3]))
             new_edges.append(
                 repo.NewEdge(
                     kind,
@@ -387,7 +386,7 @@ class MapBuilder:
                     h.match_id,
                     h.query_id,
                     h.T_match_query,
-                    self.loops.edge_sigmas(baseline, two_view=bool(h.stats.get("two_view"))),
+                    h.edge_sigmas(self.loops),
                     h.stats,
                 )
             )

@@ -136,7 +136,6 @@ def _cross_map_edges(
     for g in groups:
         for i in g:
             h = hyps[i]
-            baseline = float(np.linalg.norm(h.T_match_query[:3, 3]))
             out.append(
                 repo.NewEdge(
                     EDGE_INTER_SESSION,
@@ -144,7 +143,7 @@ def _cross_map_edges(
                     h.match_id,
                     h.query_id,
                     h.T_match_query,
-                    conf.edge_sigmas(baseline),
+                    h.edge_sigmas(conf),
                     {**h.stats, "merge": 1.0},
                 )
             )

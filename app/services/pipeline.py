@@ -109,6 +109,7 @@ class Pipeline:
         vo_mode: VOMode = "net",
         vo_flow: str | None = None,
         vo_warp_refine: bool = True,
+        vo_settle_road: bool = True,
         camera_height_m: float | None = 1.65,
         keyframes: KeyframeConfig | None = None,
         device: str = "cpu",
@@ -118,6 +119,7 @@ class Pipeline:
         self.vo_mode: VOMode = vo_mode
         self.vo_flow = vo_flow
         self.vo_warp_refine = vo_warp_refine
+        self.vo_settle_road = vo_settle_road
         self.camera_height_m = camera_height_m
         self.keyframe_config = keyframes or KeyframeConfig()
         self.device = device
@@ -142,6 +144,7 @@ class Pipeline:
                     flow=flow,
                     camera_height_m=self.camera_height_m,
                     warp_refine=self.vo_warp_refine,
+                    settle_road=4 if self.vo_settle_road else 0,
                 )
             return self._vo
 
@@ -162,7 +165,8 @@ class Pipeline:
         if self._versions is None:
             self._versions = {
                 "vo": f"{weights_version(self.vo.model)}:{self.vo_mode}"
-                + (":warp-refine" if self.vo_warp_refine else ""),
+                + (":warp-refine" if self.vo_warp_refine else "")
+                + (":settled-road" if self.vo_settle_road and self.vo_mode == "geometric" else ""),
                 "mapper": self.default_encoder_version,
                 "flow": self.vo.flow.key,
             }

@@ -44,7 +44,8 @@ def _errors(gt: np.ndarray, est: np.ndarray) -> tuple[float, float]:
     return float(np.mean(seg.t_err) * 100), float(np.degrees(np.mean(seg.r_err_rad)))
 
 
-# measured on this clip (50 and 100 m segments): net 18.7 %, 0.065 deg/m; geometric 1.8 %, 0.006 deg/m
+# measured on this clip (50 and 100 m segments): net 18.7 %, 0.065 deg/m; geometric 1.26 %, 0.0045 deg/m
+# (23 December: the warp pass, the road under the car and the settled road plane)
 @pytest.mark.parametrize(("mode", "t_max", "r_max"), [("net", 25.0, 0.1), ("geometric", 10.0, 0.05)])
 def test_vo_accuracy_floor(clip, mode: str, t_max: float, r_max: float) -> None:
     seq, images = clip

@@ -3,7 +3,15 @@ import pytest
 
 from models import geometry as G
 from models.data.kitti import KITTI_00_INTRINSICS
-from models.epipolar import consistent_points, essential_from_flow, ground_scale, refine_essential
+from models.epipolar import (
+    consistent_points,
+    essential_from_flow,
+    ground_scale,
+    plane_scale,
+    refine_essential,
+    select_road,
+    settled_scale,
+)
 from tests.utils.scenes import analytic_flow, street_depth
 
 INTR = KITTI_00_INTRINSICS.scaled(416, 128)
@@ -42,6 +50,42 @@ def test_ground_scale_declines_without_a_road():
     T = G.vec_to_pose(v)
     p1, p2 = consistent_points(analytic_flow(depth, INTR, T), None, step=4)
     assert ground_scale(p1, p2, INTR, T[:3, :3], np.array([0.0, 0.0, 1.0]), 1.0, 1.65) is None
+
+
+def _road_beside_parked_cars(rng: np.random.Generator) -> np.ndarray:
+    """Triangulated points (3, N) of a step 1 m long, in metres (= baseline units): the road
+    1.65 m below the camera, and the lower bodies of cars parked 1.5-3 m to the left, 0.1-0.5 m
+    above it."""
+    n_road, n_car = 600, 150
+    road = np.stack([rng.uniform(-6, 6, n_road), 1.65 + rng.normal(0, 0.02, n_road), rng.uniform(3, 25, n_road)])
+    car = np.stack([rng.uniform(-3, -1.5, n_car), 1.65 - rng.uniform(0.1, 0.5, n_car), rng.uniform(4, 15, n_car)])
+    return np.concatenate([road, car], 1)
+
+
+def test_a_long_prior_picks_the_cars_and_settling_finds_the_road_again():
+    X = _road_beside_parked_cars(np.random.default_rng(3))
+    # the net's speed 40 % long: at that scale the road lands below the band, the cars in it,
+    # and the plane through the cars confirms a step too long
+    once = plane_scale(select_road(X, 1.4, 1.65), 1.65)
+    assert once is not None and once > 1.05
+    scale, road = settled_scale(X, 1.4, 1.65)
+    assert scale == pytest.approx(1.0, abs=0.01)
+    assert np.median(road[1]) == pytest.approx(1.65, abs=0.03)  # the points it kept are the road's
+
+
+def test_settling_leaves_a_clean_road_where_it_was():
+    rng = np.random.default_rng(4)
+    X = _road_beside_parked_cars(rng)[:, :600] / 0.8  # the road alone, a step 0.8 m long
+    for prior in (0.7, 0.8, 0.95):
+        scale, _ = settled_scale(X, prior, 1.65)
+        assert scale == pytest.approx(0.8, rel=0.005)
+
+
+def test_settling_finds_no_scale_without_a_road():
+    rng = np.random.default_rng(5)
+    wall = np.stack([rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), np.full(400, 12.0)])  # a wall ahead
+    scale, _ = settled_scale(wall, 1.0, 1.65)
+    assert scale is None
 
 
 def test_refine_essential_converges_from_a_perturbed_start():

@@ -290,3 +290,26 @@ def test_verification_takes_each_camera_s_own_intrinsics(two_passes, flow) -> No
     assert max(right) < 0.5, right
     # with one camera's intrinsics for both, the geometry is wrong: rejected or far off
     assert min(ignored) > 0.3, ignored
+
+
+def test_an_edge_placed_by_two_keyframes_is_trusted_less_in_translation_only():
+    conf = LoopConfig()
+    T = make_pose(np.eye(3), [2.0, 0.0, 3.0])
+
+    def hypothesis(stats: dict[str, float]) -> LoopHypothesis:
+        return LoopHypothesis(
+            query_id=5,
+            query_session=2,
+            query_ordinal=0,
+            match_id=1,
+            match_session=1,
+            T_match_query=T,
+            predicted=T,
+            query_raw=np.eye(4),
+            stats=stats,
+        )
+
+    one, two = hypothesis({}), hypothesis({"two_view": 1.0})
+    np.testing.assert_allclose(one.edge_sigmas(conf), conf.edge_sigmas(np.hypot(2.0, 3.0)))
+    np.testing.assert_allclose(two.edge_sigmas(conf)[:3], one.edge_sigmas(conf)[:3])
+    np.testing.assert_allclose(two.edge_sigmas(conf)[3:], conf.two_view_sigma_factor * one.edge_sigmas(conf)[3:])

@@ -69,16 +69,17 @@ def kf_images(n: int) -> np.ndarray:
     return imgs
 
 
-class FakeVO:
-    """Stands in for the VO module: returns a known T_kf_query and records what it was given."""
+class FixedPair:
+    """Stands in for ``models.loops.pair_motion``: returns a known metric T_kf_query and records
+    what it was given."""
 
     def __init__(self, T_rel: np.ndarray) -> None:
         self.T_rel = T_rel
-        self.calls: list[tuple[np.ndarray, np.ndarray]] = []
+        self.calls: list[tuple[int, np.ndarray, np.ndarray]] = []
 
-    def __call__(self, kf_image: np.ndarray, query_image: np.ndarray) -> np.ndarray:
-        self.calls.append((kf_image, query_image))
-        return self.T_rel
+    def __call__(self, keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
+        self.calls.append((keyframe_id, kf_image, query_image))
+        return PairMotion(T=self.T_rel, reason="ok")
 
 
 # --------------------------------------------------------------------------- search
@@ -167,28 +168,29 @@ def test_is_outlier_is_exactly_low_confidence(smooth_map):
         assert res.is_outlier == (res.confidence < 0.5)
 
 
-def test_vo_refinement_composes_keyframe_pose_with_the_relative_pose(smooth_map):
+def test_a_metric_refinement_composes_keyframe_pose_with_the_relative_pose(smooth_map):
     n = len(smooth_map.poses)
     kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings, images=kf_images(n))
     T_rel = G.make_pose(G.so3_exp(np.array([0.01, -0.05, 0.02])), [0.3, -0.1, 1.2])
-    vo = FakeVO(T_rel)
+    pair = FixedPair(T_rel)
     query_image = np.full((256, 832, 3), 200, np.uint8)  # not the service size: must be resized
-    res = relocalize_loose(kfs, query_embedding=smooth_map.embeddings[33], query_image=query_image, relative_pose_fn=vo)
+    res = relocalize_loose(kfs, query_embedding=smooth_map.embeddings[33], query_image=query_image, pair_motion_fn=pair)
     assert res.method == "loose+vo"
     np.testing.assert_allclose(res.pose, smooth_map.poses[33] @ T_rel, atol=1e-12)
     # the composition order matters: T_rel @ T_kf is a different pose
     assert not np.allclose(res.pose, T_rel @ smooth_map.poses[33], atol=1e-3)
-    ((kf_img, q_img),) = vo.calls
+    ((kf_id, kf_img, q_img),) = pair.calls
+    assert kf_id == 33
     assert kf_img.shape == q_img.shape == (128, 416, 3)
     assert kf_img[0, 0, 0] == 33  # the best keyframe's own image
     assert q_img[0, 0, 0] == 200
 
 
-def test_implausible_vo_is_not_applied(smooth_map):
+def test_an_implausible_pair_is_not_applied(smooth_map):
     kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings, images=kf_images(200))
-    vo = FakeVO(G.make_pose(np.eye(3), [0.0, 0.0, 500.0]))
+    pair = FixedPair(G.make_pose(np.eye(3), [0.0, 0.0, 500.0]))
     res = relocalize_loose(
-        kfs, query_embedding=smooth_map.embeddings[10], query_image=kf_images(11)[10], relative_pose_fn=vo
+        kfs, query_embedding=smooth_map.embeddings[10], query_image=kf_images(11)[10], pair_motion_fn=pair
     )
     assert res.method == "loose"
     np.testing.assert_array_equal(res.pose, smooth_map.poses[10])

@@ -103,11 +103,23 @@ def test_the_warp_pass_is_on_by_default_and_can_be_turned_off(monkeypatch: pytes
 
     default = build_pipeline(Settings.explicit(data_dir=tmp_path, vo_mode="geometric"))
     assert default.vo.warp_refine is True
-    assert default.versions()["vo"].endswith(":geometric:warp-refine")
+    assert default.versions()["vo"].endswith(":geometric:warp-refine:settled-road")
     monkeypatch.setenv("ATDN_VO_WARP_REFINE", "false")
     plain = build_pipeline(Settings(data_dir=tmp_path, vo_mode="geometric"))
     assert plain.vo.warp_refine is False
-    assert plain.versions()["vo"].endswith(":geometric")
+    assert plain.versions()["vo"].endswith(":geometric:settled-road")
     monkeypatch.setenv("ATDN_VO_WARP_REFINE", "sometimes")
     with pytest.raises(ValidationError, match="vo_warp_refine"):
         Settings()
+
+
+def test_the_settled_road_is_on_by_default_and_can_be_turned_off(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from app.services.container import build_pipeline
+
+    assert build_pipeline(Settings.explicit(data_dir=tmp_path, vo_mode="geometric")).vo.settle_road > 0
+    monkeypatch.setenv("ATDN_VO_SETTLE_ROAD", "false")
+    once = build_pipeline(Settings(data_dir=tmp_path, vo_mode="geometric"))
+    assert once.vo.settle_road == 0
+    assert "settled-road" not in once.versions()["vo"]
