@@ -37,7 +37,7 @@ bench: $(STAMP)
 	$(PY) -m bench.synth_speed
 	$(PY) -m bench.vo_accuracy --shared $(SHARED)
 	$(PY) -m bench.vo_scale --shared $(SHARED)
-	$(PY) -m bench.vo_conditions --shared $(SHARED)
+	$(PY) -m bench.vo_conditions --shared $(SHARED) --conditions overcast,dusk,traffic --lane --settle-road both
 	$(PY) -m bench.vo_drift --shared $(SHARED)
 	$(PY) -m bench.reloc --shared $(SHARED)
 	$(PY) -m bench.reloc_conditions --shared $(SHARED)

@@ -150,7 +150,7 @@ def test_a_worker_giving_way_to_uploads_keeps_its_claim(make_client, street) -> 
     _upload(client, m["id"], a_drive, A_FRAMES, "A")
     b = _upload(client, m["id"], b_drive, B_FRAMES, "B")
     slow, other = MapBuilder(services), MapBuilder(services)
-    slow.busy_share = 0.25  # waits 3x each verification
+    slow.busy_share = 0.125  # waits 7x each verification
     done: list[list[mapbuilder.JobReport]] = []
     taken = []
     with services.activity.upload():  # an upload in flight all along
@@ -169,6 +169,7 @@ def test_a_worker_giving_way_to_uploads_keeps_its_claim(make_client, street) -> 
             time.sleep(0.05)
         job.join()
         took = time.perf_counter() - t0
+        print(f"the slow job took {took:.1f} s against a lease of {lease_s} s")
     assert not taken, "another worker took the map over while its job was giving way"
     assert took > 2 * lease_s, f"the job ({took:.1f} s) did not outlast its lease twice: nothing was tested"
     assert done and sum(r.loops_accepted for r in done[0]) >= 3
