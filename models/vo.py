@@ -50,7 +50,7 @@ from torch import nn
 
 from models.checkpoint import read_checkpoint
 from models.data.kitti import KITTI_FRAME_S, Intrinsics
-from models.epipolar import consistent_points, ground_scale, refine_essential, road_points, settled_scale, triangulate
+from models.epipolar import consistent_points, refine_essential, settled_scale, triangulate
 from models.errors import ConfigError, ShapeError, WeightsError
 from models.flow import FlowEstimator, downsample_flow, flow_from_key, forward_backward, warp_refine
 from models.geometry import make_pose, so3_exp, so3_log, vec_to_pose
@@ -676,12 +676,8 @@ class VisualOdometry:
                 if geo is not None and self.mode == "geometric" and height and speed > 0:
                     if fit_flow is not flow:  # the road on the plain flow
                         p1, p2 = consistent_points(flow[b], back[b], step=4)
-                    if self.settle_road:
-                        X = triangulate(p1, p2, intrinsics, geo[0], geo[1])
-                        scale, road = settled_scale(X, speed, height, rounds=self.settle_road)
-                    else:
-                        road = road_points(p1, p2, intrinsics, geo[0], geo[1], speed, height)
-                        scale = ground_scale(p1, p2, intrinsics, geo[0], geo[1], speed, height, road=road)
+                    X = triangulate(p1, p2, intrinsics, geo[0], geo[1])
+                    scale, road = settled_scale(X, speed, height, rounds=self.settle_road)  # 0 rounds: once
             out[b], used = fuse_with_essential(v, geo, self.mode, self.gate, scale)
             from_road[b] = used and scale is not None and self.gate.scale_plausible(scale, speed)
             if used and scale is not None and not from_road[b]:

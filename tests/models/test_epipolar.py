@@ -81,6 +81,16 @@ def test_settling_leaves_a_clean_road_where_it_was():
         assert scale == pytest.approx(0.8, rel=0.005)
 
 
+def test_no_rounds_is_the_road_picked_once_at_the_prior():
+    """``VisualOdometry(settle_road=0)`` and the benchmarks' "picked once" rows rely on this."""
+    X = _road_beside_parked_cars(np.random.default_rng(3))
+    for prior in (0.8, 1.0, 1.4):
+        scale, road = settled_scale(X, prior, 1.65, rounds=0)
+        assert scale == plane_scale(select_road(X, prior, 1.65), 1.65)
+        np.testing.assert_array_equal(road, select_road(X, prior, 1.65))
+    assert settled_scale(X, 1.4, 1.65, rounds=0)[0] != pytest.approx(settled_scale(X, 1.4, 1.65)[0], abs=0.01)
+
+
 def test_settling_finds_no_scale_without_a_road():
     rng = np.random.default_rng(5)
     wall = np.stack([rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), np.full(400, 12.0)])  # a wall ahead
