@@ -70,8 +70,10 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     heldout_arguments(parser)
     parser.add_argument("--queries", type=int, default=300, help="queries of each query drive (evenly spread)")
+    parser.add_argument("--pairs-only", action="store_true", help="only the options of the service's pair geometry")
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "reloc_refine.json")
     args = parser.parse_args(argv)
+    options = [o for o in OPTIONS if o.geometry == "pairs" or not args.pairs_only]
     set_threads(2)
 
     from bench.reloc_conditions import VARIANTS, render_variant
@@ -96,11 +98,12 @@ def main(argv: list[str] | None = None) -> None:
     from models.reloc import KeyframeSet, LooseRelocConfig, relocalize_loose
 
     keyframes = KeyframeSet(poses=poses[kf], embeddings=index.embeddings, images=kf_images)
-    methods: dict[str, int] = {}  # the service's refinement: how each query was refined
+    methods: dict[str, dict[str, int]] = {}  # the service's refinements: how each query was refined
 
     def refiner(o: Option) -> Any:
         if o.geometry == "pairs":
             flow = flow_from_key(o.flow)
+            counts = methods.setdefault(o.label, {})
 
             def motion(kf_id: int, a: np.ndarray, b: np.ndarray) -> Any:
                 return pair_motion(flow, a, b, intr, 1.65)
@@ -115,7 +118,7 @@ def main(argv: list[str] | None = None) -> None:
                     conf=LooseRelocConfig(k=5),
                 )
                 assert r.keyframe_id == k  # the same retrieval as the other options'
-                methods[r.method] = methods.get(r.method, 0) + 1
+                counts[r.method] = counts.get(r.method, 0) + 1
                 return np.linalg.inv(poses[kf[k]]) @ r.pose
 
             return refined
@@ -128,7 +131,7 @@ def main(argv: list[str] | None = None) -> None:
         )
         return lambda k, q_image, q_embedding: vo.estimate(kf_images[k][None], q_image[None], intr)[0]
 
-    vos = {o.label: refiner(o) for o in OPTIONS}
+    vos = {o.label: refiner(o) for o in options}
     lane = next(v for v in VARIANTS if v.label.startswith("other lane"))
     drives = {
         "revisit (exposure and noise)": render_heldout(args.shared, args.work, photo_seed=2001),
@@ -142,7 +145,7 @@ def main(argv: list[str] | None = None) -> None:
         q_images = np.stack([load_image(seq.image_paths[i], size) for i in pick])
         q_emb = embed_images(encoder, q_images)
         _, top = index.search(q_emb, 1)
-        errors: dict[str, dict[str, list[float]]] = {o.label: {"m": [], "deg": [], "ms": []} for o in OPTIONS}
+        errors: dict[str, dict[str, list[float]]] = {o.label: {"m": [], "deg": [], "ms": []} for o in options}
         alone: dict[str, list[float]] = {"m": [], "deg": []}
         missed = 0
         # the revisit drives the map's own poses, so many of its queries sit on a keyframe
@@ -187,9 +190,10 @@ def main(argv: list[str] | None = None) -> None:
                 f"{r['ms_p50']:.1f} ms",
                 flush=True,
             )
-        row["service refinement methods"] = dict(methods)
-        print(f"  the service's refinement, by method: {methods}", flush=True)
-        methods.clear()
+        row["service refinement methods"] = {label: dict(c) for label, c in methods.items()}
+        for label, c in methods.items():
+            print(f"  {label}, by method: {c}", flush=True)
+            c.clear()
         results[drive] = row
     write_json(
         args.json,

@@ -279,6 +279,7 @@ def settled_scale(
     rounds: int = 4,
     tol: float = 0.01,
     height_tolerance: float = 0.45,
+    keep_within: float = 0.05,
 ) -> tuple[float | None, np.ndarray]:
     """The road-plane scale of the triangulated points ``X`` (3, N), settled at its own answer.
 
@@ -294,11 +295,18 @@ def settled_scale(
     600-1499 of the held-out route (BENCHMARKS §3) the drive came out 1.7 % long at 0.15, 0.4 %
     long at 0.3, 0.4 % short at 0.45 and 1.0 % short at 0.6; in the lane beside the parked
     cars 3.5 % long picked once, then 3.5, 1.5, 1.1 and 0.8 % long.
+    Settling is a check on the first pick, not a better fit of a right one: where the settled
+    scale comes within ``keep_within`` of the first, the first stands, with its points. At the
+    true scale the road's per-pair length depends on the band by a few per cent, one way on
+    one world and the other way on another (BENCHMARKS §3), and on ``make demo``'s streets the
+    wider band's answer, taken everywhere, cost the map 6 cm on average over six streets.
     Returns the scale (None when a round finds no road plane: a scale that does not hold at
-    its own band is none) and the road points (3, M) of the last round, in baseline units.
+    its own band is none) and the road points (3, M) of the round it comes from, in baseline
+    units.
     """
     road = select_road(X, prior_speed_m, camera_height_m)
     scale = plane_scale(road, camera_height_m)
+    first = scale, road
     for _ in range(rounds):
         if scale is None:
             break
@@ -308,6 +316,8 @@ def settled_scale(
         scale, road = new, again
         if done:
             break
+    if scale is not None and first[0] is not None and abs(scale - first[0]) < keep_within * first[0]:
+        return first
     return scale, road
 
 

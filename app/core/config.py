@@ -72,7 +72,8 @@ class Settings(BaseSettings):
         default=True,
         description="geometric: pick the road plane's points again at the plane's own scale until it holds "
         "(models.epipolar.settled_scale), not once at the net's speed, which runs about 15 % long and then picks "
-        "the lower bodies of parked cars; false: once.",
+        "the lower bodies of parked cars; where settling moves the first pick by under 5 %, the first pick stands "
+        "(its narrower band's fit is the better one on a clean road); false: once.",
     )
     camera_height_m: float = Field(
         default=1.65,

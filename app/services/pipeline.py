@@ -166,7 +166,7 @@ class Pipeline:
             self._versions = {
                 "vo": f"{weights_version(self.vo.model)}:{self.vo_mode}"
                 + (":warp-refine" if self.vo_warp_refine else "")
-                + (":settled-road" if self.vo_settle_road and self.vo_mode == "geometric" else ""),
+                + (":settled-road-checked" if self.vo_settle_road and self.vo_mode == "geometric" else ""),
                 "mapper": self.default_encoder_version,
                 "flow": self.vo.flow.key,
             }

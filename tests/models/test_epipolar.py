@@ -91,6 +91,23 @@ def test_no_rounds_is_the_road_picked_once_at_the_prior():
     assert settled_scale(X, 1.4, 1.65, rounds=0)[0] != pytest.approx(settled_scale(X, 1.4, 1.65)[0], abs=0.01)
 
 
+def test_a_first_pick_that_settling_confirms_stands_with_its_own_points():
+    """Settling only overrides a first pick it moves by more than ``keep_within``: a clean road
+    at a near prior keeps the narrow band's answer exactly, while the cars' pick is overridden."""
+    rng = np.random.default_rng(7)
+    scatter = rng.normal(0, 0.4, (3, 60)) + np.array([[0.0], [1.65], [10.0]])  # badly triangulated points near the road
+    X = np.concatenate([_road_beside_parked_cars(rng)[:, :600], scatter], 1)
+    first = plane_scale(select_road(X, 1.0, 1.65), 1.65)
+    wide, _ = settled_scale(X, 1.0, 1.65, keep_within=0.0)
+    assert first is not None and wide is not None and first != wide  # the bands' fits differ ...
+    assert abs(wide - first) < 0.05 * first  # ... by less than the check's margin
+    scale, road = settled_scale(X, 1.0, 1.65)
+    assert scale == first
+    np.testing.assert_array_equal(road, select_road(X, 1.0, 1.65))
+    cars = _road_beside_parked_cars(np.random.default_rng(3))
+    assert settled_scale(cars, 1.4, 1.65)[0] == settled_scale(cars, 1.4, 1.65, keep_within=0.0)[0]
+
+
 def test_settling_finds_no_scale_without_a_road():
     rng = np.random.default_rng(5)
     wall = np.stack([rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), np.full(400, 12.0)])  # a wall ahead

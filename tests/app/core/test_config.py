@@ -103,11 +103,11 @@ def test_the_warp_pass_is_on_by_default_and_can_be_turned_off(monkeypatch: pytes
 
     default = build_pipeline(Settings.explicit(data_dir=tmp_path, vo_mode="geometric"))
     assert default.vo.warp_refine is True
-    assert default.versions()["vo"].endswith(":geometric:warp-refine:settled-road")
+    assert default.versions()["vo"].endswith(":geometric:warp-refine:settled-road-checked")
     monkeypatch.setenv("ATDN_VO_WARP_REFINE", "false")
     plain = build_pipeline(Settings(data_dir=tmp_path, vo_mode="geometric"))
     assert plain.vo.warp_refine is False
-    assert plain.versions()["vo"].endswith(":geometric:settled-road")
+    assert plain.versions()["vo"].endswith(":geometric:settled-road-checked")
     monkeypatch.setenv("ATDN_VO_WARP_REFINE", "sometimes")
     with pytest.raises(ValidationError, match="vo_warp_refine"):
         Settings()
