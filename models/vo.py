@@ -18,7 +18,8 @@ Inference modes of :class:`VisualOdometry`:
 * ``geometric``: rotation and translation direction from the essential matrix, and the
   length of the translation from the road plane and the camera's mounting height
   (:func:`settled_scale`: the road's points are picked at the net's speed, then again at
-  the plane's own scale until it holds); where no road is seen, from the net. Along a drive
+  the plane's own scale until it holds, which overrides the first pick only where it moves
+  it by more than 5 %); where no road is seen, from the net. Along a drive
   (:meth:`VisualOdometry.estimate_drive`) those lengths are smoothed over about a second
   (``models.speed``): one pair's road-plane length is noisy, a vehicle's speed is not.
   Before that, each step is measured again on the road under the car once the car has
