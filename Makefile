@@ -48,6 +48,7 @@ bench: $(STAMP)
 	$(PY) -m bench.cost_curves
 	$(PY) -m bench.shared_map --shared $(SHARED)
 	$(PY) -m bench.shared_map --shared $(SHARED) --parts lane --json runs/bench/shared_map_lane.json
+	$(PY) -m bench.demo_streets --settle-road both
 	$(PY) -m bench.drift_sources --shared $(SHARED)
 	$(PY) -m bench.speed_smoothing
 	$(PY) -m bench.load

@@ -246,8 +246,24 @@ def main(argv: list[str] | None = None) -> None:
         for label, key, unit in (("map ATE", "ate", " m"), ("reloc median", "reloc_median", " m")):
             print(f"{label:<16} before {before[key]:.2f}{unit}, after {after[key]:.2f}{unit} (against the truth)")
         print(f"reloc within 5 m before {before['reloc_5m']:.0%}, after {after['reloc_5m']:.0%}")
-        print(f"files            {out}: map.atdn.zip, shared_map.png, trajectory.txt, trajectory.png, service.log")
-        print(f"took             {time.time() - t_start:.0f} s")
+        took = time.time() - t_start
+        summary_json = {
+            "seed": args.seed,
+            "frames": n,
+            "length_m": round(float(length), 1),
+            "odometry_a": {k: metrics[k] for k in ("t_err_percent", "r_err_deg_per_m", "ate_rmse_m")},
+            "map_ate_m": {"before": before["ate"], "after": after["ate"]},
+            "reloc_median_m": {"before": before["reloc_median"], "after": after["reloc_median"]},
+            "reloc_within_5m": {"before": before["reloc_5m"], "after": after["reloc_5m"]},
+            "upload_frames_per_s": {k: u.frames_per_s for k, u in uploads.items()},
+            "seconds": round(took, 1),
+        }
+        (out / "summary.json").write_text(json.dumps(summary_json, indent=1))
+        print(
+            f"files            {out}: map.atdn.zip, shared_map.png, trajectory.txt, trajectory.png, service.log, "
+            "summary.json"
+        )
+        print(f"took             {took:.0f} s")
     finally:
         server.send_signal(signal.SIGINT)
         try:

@@ -1,0 +1,30 @@
+"""bench.demo_streets' reading of a demo's summary and its means over streets."""
+
+from __future__ import annotations
+
+import pytest
+
+from bench.demo_streets import figures, means
+
+
+def _summary(t_err: float, ate_after: float, median_after: float, within: float) -> dict[str, object]:
+    return {
+        "odometry_a": {"t_err_percent": t_err, "r_err_deg_per_m": 0.002, "ate_rmse_m": 0.3},
+        "map_ate_m": {"before": 40.0, "after": ate_after},
+        "reloc_median_m": {"before": 41.0, "after": median_after},
+        "reloc_within_5m": {"before": 0.0, "after": within},
+    }
+
+
+def test_the_figures_are_the_ones_after_the_worker() -> None:
+    f = figures(_summary(0.5, 0.35, 0.31, 1.0))
+    assert f == {"A's t_err %": 0.5, "map ATE m": 0.35, "reloc median m": 0.31, "reloc within 5 m": 1.0}
+
+
+def test_the_mean_is_over_streets_per_figure() -> None:
+    rows = [figures(_summary(0.4, 0.30, 0.20, 1.0)), figures(_summary(0.8, 0.50, 0.60, 0.5))]
+    m = means(rows)
+    assert m["A's t_err %"] == pytest.approx(0.6)
+    assert m["map ATE m"] == pytest.approx(0.40)
+    assert m["reloc median m"] == pytest.approx(0.40)
+    assert m["reloc within 5 m"] == pytest.approx(0.75)
