@@ -306,7 +306,7 @@ def settled_scale(
     """
     road = select_road(X, prior_speed_m, camera_height_m)
     scale = plane_scale(road, camera_height_m)
-    first = scale, road
+    first_scale, first_road = scale, road
     for _ in range(rounds):
         if scale is None:
             break
@@ -316,8 +316,8 @@ def settled_scale(
         scale, road = new, again
         if done:
             break
-    if scale is not None and first[0] is not None and abs(scale - first[0]) < keep_within * first[0]:
-        return first
+    if scale is not None and first_scale is not None and abs(scale - first_scale) < keep_within * first_scale:
+        return first_scale, first_road
     return scale, road
 
 
