@@ -236,8 +236,8 @@ def write_json(path: Path, payload: dict[str, Any]) -> Path:
 
 def stage_seconds(pipeline: Any) -> dict[str, dict[str, float | int]]:
     """A copy of ``pipeline.times``: seconds and frame counts per stage since start."""
-    t = pipeline.times
-    return {k: {"seconds": round(t.seconds[k], 4), "frames": int(t.counts.get(k, 0))} for k in sorted(t.seconds)}
+    seconds, counts = pipeline.times.snapshot()
+    return {k: {"seconds": round(seconds[k], 4), "frames": int(counts.get(k, 0))} for k in sorted(seconds)}
 
 
 def stage_delta(

@@ -83,6 +83,11 @@ class _OpenCVFlow(ABC):
     def _one(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """The (H, W, 2) flow of one grey pair."""
 
+    @abstractmethod
+    def fork(self) -> _OpenCVFlow:
+        """The same estimator with threads of its own: a caller that must not queue behind
+        another's batch (the service's relocalization queries beside an upload) uses a fork."""
+
     @property
     def key(self) -> str:
         return self.name
@@ -148,6 +153,9 @@ class DISFlow(_OpenCVFlow):
     def key(self) -> str:
         return f"dis-{self.preset}"
 
+    def fork(self) -> DISFlow:
+        return DISFlow(self.preset, self.threads)
+
     def _one(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         import cv2
 
@@ -166,6 +174,9 @@ class FarnebackFlow(_OpenCVFlow):
     """OpenCV Farnebäck flow with OpenCV's documented example parameters."""
 
     name = "farneback"
+
+    def fork(self) -> FarnebackFlow:
+        return FarnebackFlow(self.threads)
 
     def _one(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         import cv2
@@ -360,8 +371,13 @@ def downsample_flow(flow: np.ndarray, factor: int) -> np.ndarray:
     B, C, H, W = flow.shape
     if H % factor or W % factor:
         raise ShapeError(f"downsample_flow: {H}x{W} is not divisible by {factor}")
-    pooled = flow.reshape(B, C, H // factor, factor, W // factor, factor).mean(axis=(3, 5))
-    return (pooled / factor).astype(np.float32, copy=False)
+    # the factor**2 strided views summed: numpy's mean over two strided axes of a 6-d reshape
+    # was about 4x slower (2.5 ms a pair of 416x128 at factor 2, BENCHMARKS §11g)
+    total = np.zeros((B, C, H // factor, W // factor), dtype=np.float64)
+    for i in range(factor):
+        for j in range(factor):
+            total += flow[:, :, i::factor, j::factor]
+    return (total / factor**3).astype(np.float32)
 
 
 # --------------------------------------------------------------------------- the training cache

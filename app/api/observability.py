@@ -105,15 +105,21 @@ class _ServiceCollector:
         yield reloc
         seconds = CounterMetricFamily("atdn_stage_seconds", "Seconds spent per pipeline stage", labels=["stage"])
         frames = CounterMetricFamily("atdn_stage_frames", "Frames through each pipeline stage", labels=["stage"])
-        times = self.services.pipeline.times
+        stage_s, counts = self.services.pipeline.times.snapshot()
         vo_stats = self.services.pipeline.vo_stats()
-        stages = {**dict(times.seconds), **{f"vo_{k}": v for k, v in vo_stats.items()}}
+        stages = {**stage_s, **{f"vo_{k}": v for k, v in vo_stats.items()}}
         for stage, value in sorted(stages.items()):
             seconds.add_metric([stage], value)
-        for stage, count in sorted(times.counts.items()):
+        for stage, count in sorted(counts.items()):
             frames.add_metric([stage], count)
         yield seconds
         yield frames
+        queued = GaugeMetricFamily(
+            "atdn_inference_waiting", "Callers queued now for each inference lane, behind its holder", labels=["lane"]
+        )
+        for lane in self.services.pipeline.lanes():
+            queued.add_metric([lane.name], lane.waiting)
+        yield queued
         sizes = GaugeMetricFamily("atdn_index_vectors", "Vectors in each loaded map index", labels=["map_id"])
         for map_id, n in sorted(self.services.index.sizes().items()):
             sizes.add_metric([str(map_id)], n)

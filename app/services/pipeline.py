@@ -1,8 +1,16 @@
 """The vision core as the service runs it: batched flow, VO and the mapping encoder.
 
-One :class:`Pipeline` per process. Models load lazily on first use; inference is serialised
-by one lock, because torch and OpenCV already use every core for one batch and two batches
-at once would only thrash.
+One :class:`Pipeline` per process. Models load lazily on first use. Inference runs in two
+lanes (:class:`app.services.lanes.Lane`), each one call at a time, first come first served:
+
+* **uploads** (and the map-building worker and merges, through :meth:`Pipeline.inference`):
+  an upload batch takes seconds, and torch and OpenCV already spread one batch over every
+  core, so two batches at once would only thrash;
+* **relocalization queries** (:meth:`Pipeline.embed`, :meth:`Pipeline.pair_motion`), beside
+  the uploads, with a flow estimator of their own, so that a query shares the cores with an
+  upload batch for its few tens of milliseconds instead of queueing for the whole batch. In
+  the lane of uploads, a query waited 12-14 s (p50) under 8 uploading vehicles; in its own,
+  0.3 s (BENCHMARKS §9a).
 
 Encoders are looked up by version: a map's keyframes carry the version of the encoder that
 embedded them, and the map's queries must be embedded by the same weights. The bundled
@@ -22,8 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import InvalidInput, NotFound
+from app.services.lanes import Lane
 from models.data.kitti import Intrinsics
-from models.flow import flow_from_key
+from models.flow import FlowEstimator, flow_from_key
 from models.keyframes import KeyframeConfig, KeyframeSelector
 from models.loops import pair_motion
 from models.mapper import MappingEncoder, embed_images, load_mapper, read_mapper_checkpoint
@@ -36,14 +45,22 @@ DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "models" / "weights"
 
 @dataclass
 class StageTimes:
-    """Seconds spent per stage since start (read by /metrics and the benchmarks)."""
+    """Seconds spent per stage since start (read by /metrics and the benchmarks); both
+    inference lanes add to it."""
 
     seconds: dict[str, float] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def add(self, stage: str, seconds: float, count: int = 1) -> None:
-        self.seconds[stage] = self.seconds.get(stage, 0.0) + seconds
-        self.counts[stage] = self.counts.get(stage, 0) + count
+        with self._lock:
+            self.seconds[stage] = self.seconds.get(stage, 0.0) + seconds
+            self.counts[stage] = self.counts.get(stage, 0) + count
+
+    def snapshot(self) -> tuple[dict[str, float], dict[str, int]]:
+        """Copies of (seconds, counts), taken together, while the lanes go on adding."""
+        with self._lock:
+            return dict(self.seconds), dict(self.counts)
 
 
 @dataclass(frozen=True)
@@ -128,13 +145,18 @@ class Pipeline:
         self._vo: VisualOdometry | None = None
         self._default_encoder: str | None = None
         self._versions: dict[str, str] | None = None
-        self._lock = threading.RLock()
+        self._query_flow: FlowEstimator | None = None
+        self._loading = threading.RLock()  # the models' lazy loading, never held for inference
+        self._lock = Lane("uploads", self.times.add)  # the lane of uploads, the worker and merges
+        self._query_lane = Lane("queries", self.times.add)  # the lane of relocalization queries
 
     # ------------------------------------------------------------------ models
 
     @property
     def vo(self) -> VisualOdometry:
-        with self._lock:
+        if self._vo is not None:  # loaded: no lock, so that a query never waits for an upload
+            return self._vo
+        with self._loading:
             if self._vo is None:
                 flow = flow_from_key(self.vo_flow) if self.vo_flow else None
                 self._vo = VisualOdometry.from_checkpoint(
@@ -149,8 +171,19 @@ class Pipeline:
             return self._vo
 
     @property
+    def query_flow(self) -> FlowEstimator:
+        """VO's flow estimator as the query lane's own copy (its own threads, so that a query's
+        two flows do not queue behind an upload batch's), or VO's own where it has no copy."""
+        if self._query_flow is None:
+            with self._loading:
+                if self._query_flow is None:
+                    fork = getattr(self.vo.flow, "fork", None)
+                    self._query_flow = fork() if fork is not None else self.vo.flow
+        return self._query_flow
+
+    @property
     def default_encoder_version(self) -> str:
-        with self._lock:
+        with self._loading:
             if self._default_encoder is None:
                 self._default_encoder = self.encoders.register(self.mapper_weights)
             return self._default_encoder
@@ -183,15 +216,21 @@ class Pipeline:
 
     # ------------------------------------------------------------------ inference
 
-    def inference(self) -> threading.RLock:
-        """The lock every inference runs under (``with pipeline.inference(): ...``), for callers
-        such as the map-building worker that use :attr:`vo` directly; hold it briefly."""
+    def inference(self) -> Lane:
+        """The lane of uploads (``with pipeline.inference(): ...``), for callers such as the
+        map-building worker that use :attr:`vo` directly; hold it briefly. Relocalization
+        queries run in a lane of their own and do not wait for it."""
         return self._lock
 
+    def lanes(self) -> tuple[Lane, Lane]:
+        """The lanes of uploads and of queries, for ``/metrics`` to read their queues."""
+        return self._lock, self._query_lane
+
     def embed(self, images: np.ndarray, encoder_version: str) -> np.ndarray:
-        """Embeddings (N, D) of RGB images (N, H, W, 3) uint8 by the given encoder."""
+        """Embeddings (N, D) of RGB images (N, H, W, 3) uint8 by the given encoder, in the
+        query lane."""
         encoder = self.encoders.get(encoder_version)
-        with self._lock:
+        with self._query_lane:
             t0 = time.perf_counter()
             out = embed_images(encoder, images, self.device)
             self.times.add("encoder", time.perf_counter() - t0, len(images))
@@ -206,10 +245,11 @@ class Pipeline:
         query_intrinsics: Intrinsics,
     ) -> PairMotion:
         """What a keyframe and a query (RGB at :attr:`image_size`, intrinsics at that size) show
-        of T_kf_query: ``models.loops.pair_motion`` on VO's flow, under the inference lock."""
-        with self._lock:
+        of T_kf_query: ``models.loops.pair_motion`` on VO's flow, in the query lane."""
+        flow = self.query_flow
+        with self._query_lane:
             t0 = time.perf_counter()
-            out = pair_motion(self.vo.flow, kf_image, query_image, kf_intrinsics, kf_camera_height_m, query_intrinsics)
+            out = pair_motion(flow, kf_image, query_image, kf_intrinsics, kf_camera_height_m, query_intrinsics)
             self.times.add("reloc_pair", time.perf_counter() - t0, 1)
             return out
 

@@ -133,6 +133,19 @@ def test_downsample_flow_averages_and_rescales():
     assert out[0, 1, 1, 1] == pytest.approx(2.0)
 
 
+@pytest.mark.parametrize("factor", [2, 4])
+def test_downsample_flow_is_the_block_mean_of_every_block(factor):
+    rng = np.random.default_rng(factor)
+    flow = (rng.normal(size=(3, 2, 16, 24)) * 7).astype(np.float32)
+    out = downsample_flow(flow, factor)
+    b, c, y, x = 2, 1, 1, 3  # one block, spelled out
+    block = flow[b, c, y * factor : (y + 1) * factor, x * factor : (x + 1) * factor]
+    assert out[b, c, y, x] == pytest.approx(float(block.mean()) / factor, abs=1e-6)
+    blocks = flow.reshape(3, 2, 16 // factor, factor, 24 // factor, factor).astype(np.float64)
+    np.testing.assert_allclose(out, blocks.mean(axis=(3, 5)) / factor, atol=1e-5)
+    assert out.dtype == np.float32
+
+
 def test_flow_cache_keys_and_round_trip(tmp_path):
     rng = np.random.default_rng(1)
     base = cv2.GaussianBlur(rng.integers(0, 255, (40, 120), np.uint8), (5, 5), 0)
@@ -223,3 +236,17 @@ def test_a_warp_pass_takes_out_most_of_dis_sub_pixel_bias(dx, dy):
     assert np.all(bias(rf, 1) < 0.3 * bias(fwd, 1)), (bias(fwd, 1), bias(rf, 1))
     assert np.all(bias(rb, -1) < 0.3 * bias(bwd, -1)), (bias(bwd, -1), bias(rb, -1))
     assert rf.shape == fwd.shape and rf.dtype == np.float32
+
+
+def test_a_fork_computes_the_same_flow_on_threads_of_its_own():
+    """The service's relocalization queries run on a fork of VO's flow, so that they do not
+    queue behind an upload batch's pairs: the same settings, the same flow, another pool."""
+    rng = np.random.default_rng(3)
+    base = cv2.GaussianBlur(rng.integers(0, 255, (64, 160), np.uint8), (5, 5), 0)
+    a = np.stack([base, base])
+    b = np.stack([np.roll(base, 2, axis=1), np.roll(base, 1, axis=0)])
+    for flow in (make_flow("dis", preset="fine"), make_flow("farneback")):
+        fork = flow.fork()  # type: ignore[attr-defined]
+        assert fork.key == flow.key and fork is not flow
+        np.testing.assert_array_equal(fork(a, b), flow(a, b))
+        assert fork._pool is not None and fork._pool is not flow._pool  # type: ignore[attr-defined]

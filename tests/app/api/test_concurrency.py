@@ -85,3 +85,40 @@ def test_uploads_relocalizations_and_health_at_once(migrated_url, data_dir, pipe
         assert kf["count"] == got["keyframe_count"] == len(kf["data"])
         index = services.index.index(m["id"])
         assert sorted(index.ids().tolist()) == sorted(k["id"] for k in kf["data"])
+
+
+def test_a_relocalization_is_answered_while_an_upload_holds_the_pipeline(  # type: ignore[no-untyped-def]
+    migrated_url, data_dir, pipeline, drive: Drive
+) -> None:
+    """Queries run in a lane of their own: while the lane of uploads is held, as an upload
+    batch holds it for seconds, a relocalization through a real uvicorn is still answered and
+    refined by the pair's geometry, and an upload still waits for its turn."""
+    app = create_app(service_settings(data_dir, migrated_url, worker=False), pipeline=pipeline)
+    with loopback_server(app) as url, httpx.Client(base_url=url, timeout=120) as http:
+        m = http.post("/v1/maps", json={"name": "lanes"}).json()
+        sid = http.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "a", "camera": drive.camera}).json()["id"]
+        files, data = frames_form(drive, 0, 16)
+        assert http.post(f"/v1/sessions/{sid}/frames", files=files, data=data).status_code == 200
+        upload: dict[str, int] = {}
+
+        def second_batch() -> None:
+            files, data = frames_form(drive, 16, 24)
+            with httpx.Client(base_url=url, timeout=120) as c:
+                upload["status"] = c.post(f"/v1/sessions/{sid}/frames", files=files, data=data).status_code
+
+        with app.state.services.pipeline.inference():  # an upload batch in progress
+            waiting = threading.Thread(target=second_batch)
+            waiting.start()
+            r = http.post(
+                f"/v1/maps/{m['id']}/relocalize",
+                files={"image": ("q.png", drive.pngs[9], "image/png")},
+                timeout=30,
+            )
+            assert r.status_code == 200, r.text
+            body = r.json()
+            assert body["refined"] and body["keyframe_id"] is not None, body
+            time.sleep(0.5)
+            assert waiting.is_alive() and "status" not in upload  # the upload waits for its lane
+        waiting.join(120)
+        assert upload.get("status") == 200
+        assert http.get(f"/v1/maps/{m['id']}").json()["frame_count"] == 24

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
+import time
 
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
@@ -45,6 +47,40 @@ def test_metrics_count_uploads_relocalizations_and_requests(client: TestClient, 
         assert m[key] > before.get(key, 0.0), stage
     key = ("atdn_stage_frames_total", (("stage", "decode"),))
     assert m[key] - before.get(key, 0.0) == 8
+    # each lane counts its callers' waits: the upload took its lane once, the query its own
+    # twice or more (the embedding, then each pair it refines against)
+    waits = {
+        lane: m[("atdn_stage_frames_total", (("stage", f"{lane}_wait"),))]
+        - before.get(("atdn_stage_frames_total", (("stage", f"{lane}_wait"),)), 0.0)
+        for lane in ("uploads", "queries")
+    }
+    assert waits["uploads"] == 1 and waits["queries"] >= 2, waits
+    for lane in ("uploads", "queries"):
+        assert m[("atdn_inference_waiting", (("lane", lane),))] == 0  # nothing queued now
+
+
+def test_metrics_show_an_upload_queued_behind_another(client: TestClient, session_id: int, drive: Drive) -> None:
+    """While one upload holds the lane of uploads, a second one waits, and /metrics counts it."""
+    pipeline = client.app.state.services.pipeline  # type: ignore[attr-defined]
+    uploads, _ = pipeline.lanes()
+    files, data = frames_form(drive, 0, 4)
+    answers: list[int] = []
+    with pipeline.inference():  # an upload batch in progress
+        waiting = threading.Thread(
+            target=lambda: answers.append(
+                client.post(f"/v1/sessions/{session_id}/frames", files=files, data=data).status_code
+            )
+        )
+        waiting.start()
+        deadline = time.monotonic() + 30
+        while uploads.waiting < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        m = _samples(client.get("/metrics").text)
+        assert m[("atdn_inference_waiting", (("lane", "uploads"),))] == 1
+        assert m[("atdn_inference_waiting", (("lane", "queries"),))] == 0
+    waiting.join(120)
+    assert answers == [200]
+    assert _samples(client.get("/metrics").text)[("atdn_inference_waiting", (("lane", "uploads"),))] == 0
 
 
 def test_every_request_has_an_id_and_one_json_log_line(client: TestClient, caplog) -> None:  # type: ignore[no-untyped-def]
