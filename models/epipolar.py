@@ -132,8 +132,11 @@ def refine_essential(
         t = t / np.linalg.norm(t, axis=1, keepdims=True)
         # X1 = R X2 + t: the epipolar constraint of T_1_2 is x1^T [t]x R x2 = 0
         E = hat(t) @ so3_exp(P[:, :3])
-        Ex2 = E @ x2
-        Etx1 = np.transpose(E, (0, 2, 1)) @ x1
+        k = len(P)
+        # as two plain 2-d products (the K matrices stacked), and of E^T x1 only the two rows
+        # the Sampson denominator reads, rather than batched 3x3 products (BENCHMARKS §11g)
+        Ex2 = (E.reshape(3 * k, 3) @ x2).reshape(k, 3, n_pts)
+        Etx1 = (np.ascontiguousarray(np.transpose(E[:, :, :2], (0, 2, 1))).reshape(2 * k, 3) @ x1).reshape(k, 2, n_pts)
         err = np.einsum("in,kin->kn", x1, Ex2)
         denom = Ex2[:, 0] ** 2 + Ex2[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
         return err / np.sqrt(denom + 1e-18) * focal
@@ -208,16 +211,22 @@ def select_road(
     X: np.ndarray, prior_speed_m: float, camera_height_m: float, height_tolerance: float = 0.3
 ) -> np.ndarray:
     """Of the points :func:`triangulate` gave (3, N), those :func:`road_points` takes for the road."""
-    Xm = X * prior_speed_m
+    return X[:, road_mask(X, prior_speed_m, camera_height_m, height_tolerance)]
+
+
+def road_mask(
+    X: np.ndarray, prior_speed_m: float | np.ndarray, camera_height_m: float, height_tolerance: float = 0.3
+) -> np.ndarray:
+    """Which of the points (3, N) :func:`select_road` takes: (N,) bool, or (K, N) for K priors."""
+    prior = np.asarray(prior_speed_m, dtype=np.float64)[..., None]
     with np.errstate(invalid="ignore"):
-        road = (
+        return (
             np.isfinite(X[2])
-            & (Xm[2] > 3.0)
-            & (Xm[2] < 25.0)
-            & (np.abs(Xm[1] - camera_height_m) < height_tolerance * camera_height_m)
-            & (np.abs(Xm[0]) < 6.0)
+            & (X[2] * prior > 3.0)
+            & (X[2] * prior < 25.0)
+            & (np.abs(X[1] * prior - camera_height_m) < height_tolerance * camera_height_m)
+            & (np.abs(X[0] * prior) < 6.0)
         )
-    return X[:, road]
 
 
 def ground_scale(
@@ -252,24 +261,61 @@ def ground_scale(
 def plane_scale(P: np.ndarray, camera_height_m: float, min_points: int = 15, max_tilt: float = 0.25) -> float | None:
     """The step length at which road points ``P`` (3, M, baseline units) lie on a plane
     ``camera_height_m`` below the camera: :func:`ground_scale`'s fit, on points already picked."""
-    if P.shape[1] < min_points:
-        return None
-    A = np.stack([P[0], P[2], np.ones(P.shape[1])], 1)
+    scale = plane_scales(P, np.ones((1, P.shape[1]), dtype=bool), camera_height_m, min_points, max_tilt)[0]
+    return float(scale) if np.isfinite(scale) else None
+
+
+def plane_scales(
+    X: np.ndarray, masks: np.ndarray, camera_height_m: float, min_points: int = 15, max_tilt: float = 0.25
+) -> np.ndarray:
+    """:func:`plane_scale` of each choice of road points at once: (K,), NaN where there is none.
+
+    ``X`` (3, N) are points in baseline units and ``masks`` (K, N) bool the K choices of them
+    (the bands of K prior step lengths, say). Each choice's plane ``y = a x + b z + h`` is
+    fitted by five rounds of Cauchy-reweighted least squares, its weights' scale 1.4826 times
+    the median absolute residual; a plane tilted more than ``max_tilt`` is not the road (a wall
+    band at road height, or a degenerate fit). The K fits share their arithmetic: the loops'
+    scale tries 25 bands of one pair, 4.9 ms one at a time and 2.1 ms together (BENCHMARKS §11g).
+    """
+    masks = np.asarray(masks, dtype=bool)
+    out = np.full(len(masks), np.nan)
+    counts = masks.sum(axis=1)
+    rows = np.flatnonzero(counts >= min_points)
+    if not len(rows):
+        return out
+    cols = masks[rows].any(axis=0)  # the points some choice takes (all finite: see road_mask)
+    m, P = masks[rows][:, cols], X[:, cols]
+    n = counts[rows]
+    A = np.stack([P[0], P[2], np.ones(P.shape[1])], 1)  # (M, 3)
     y = P[1]
-    w = np.ones(len(y))
-    coef = np.zeros(3)
+    outer = (A[:, :, None] * A[:, None, :]).reshape(-1, 9)  # each point's A^T A, (M, 9)
+    Ay = A * y[:, None]
+    w = m.astype(np.float64)
+    mid_lo, mid_hi = (n - 1) // 2, n // 2  # the middle of each choice's sorted residuals
+    pick = np.arange(len(rows))
+    posed = None
     for _ in range(5):  # y = a x + b z + h, Cauchy-reweighted
-        coef = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0]
-        r = y - A @ coef
-        s = 1.4826 * float(np.median(np.abs(r))) + 1e-12
-        w = 1.0 / (1.0 + (r / (2.0 * s)) ** 2)
-    a, b, h = coef
-    if abs(a) > max_tilt or abs(b) > max_tilt:
-        return None  # not the road: a wall band at road height, or a degenerate fit
-    height_units = h / np.sqrt(1.0 + a * a + b * b)
-    if not np.isfinite(height_units) or height_units <= 0:
-        return None
-    return float(camera_height_m / height_units)
+        w2 = w * w
+        lhs, rhs = (w2 @ outer).reshape(-1, 3, 3), w2 @ Ay
+        if posed is None:  # a choice whose points nearly lie on one line (a wall band seen
+            posed = np.linalg.cond(lhs) < 1e8  # edge-on) is solved as least squares of its rows
+        coef = np.empty((len(rows), 3))
+        if posed.any():
+            coef[posed] = np.linalg.solve(lhs[posed], rhs[posed][..., None])[..., 0]
+        for k in np.flatnonzero(~posed):
+            coef[k] = np.linalg.lstsq(A * w[k][:, None], y * w[k], rcond=None)[0]
+        r = y[None] - coef @ A.T  # (K, M)
+        ranked = np.sort(np.where(m, np.abs(r), np.inf), axis=1)
+        median = (ranked[pick, mid_lo] + ranked[pick, mid_hi]) / 2
+        s = 1.4826 * median + 1e-12
+        w = m / (1.0 + (r / (2.0 * s[:, None])) ** 2)
+    a, b, h = coef.T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        height_units = h / np.sqrt(1.0 + a * a + b * b)
+        scale = camera_height_m / height_units
+    good = (np.abs(a) <= max_tilt) & (np.abs(b) <= max_tilt) & np.isfinite(height_units) & (height_units > 0)
+    out[rows[good]] = scale[good]
+    return out
 
 
 def settled_scale(
@@ -327,7 +373,9 @@ __all__ = [
     "essential_from_flow",
     "ground_scale",
     "plane_scale",
+    "plane_scales",
     "refine_essential",
+    "road_mask",
     "road_points",
     "select_road",
     "settled_scale",

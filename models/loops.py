@@ -31,7 +31,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models.data.kitti import Intrinsics
-from models.epipolar import consistent_points, ground_scale, refine_essential, select_road, triangulate
+from models.epipolar import (
+    consistent_points,
+    plane_scale,
+    plane_scales,
+    refine_essential,
+    road_mask,
+    select_road,
+    triangulate,
+)
 from models.errors import ConfigError, ShapeError
 from models.flow import forward_backward
 from models.geometry import make_pose, rotation_angle, se3_inverse, so3_log
@@ -371,19 +379,15 @@ def _metric_scale(
     their median, polished by one more round, is the scale. None when no prior settles.
     """
     X = triangulate(p1, p2, intrinsics, R, t_unit)  # once: only the choice of road points depends on the prior
-
-    def scale(prior: float) -> float | None:
-        return ground_scale(p1, p2, intrinsics, R, t_unit, prior, height, road=select_road(X, prior, height))
-
-    settled = []
-    for prior in np.geomspace(0.1, 10.0, 25):
-        s = scale(float(prior))
-        if s is not None and abs(s - prior) < 0.2 * prior:
-            settled.append(s)
-    if not settled:
+    priors = np.geomspace(0.1, 10.0, 25)
+    # the 25 bands' planes fitted at once (plane_scales): the same fits as one at a time
+    scales = plane_scales(X, road_mask(X, priors, height), height)
+    with np.errstate(invalid="ignore"):
+        settled = scales[np.abs(scales - priors) < 0.2 * priors]
+    if not len(settled):
         return None
     s0 = float(np.median(settled))
-    s1 = scale(s0)
+    s1 = plane_scale(select_road(X, s0, height), height)
     return s0 if s1 is None else float(s1)
 
 

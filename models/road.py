@@ -279,7 +279,7 @@ class UnderCar:
         down = R_later[cams, :, 1]  # each camera's down axis, in world axes
         est, weight = [], []
         for n, d in zip(cams, down, strict=True):
-            a = float(np.median(W[under[n]] @ d))  # the road under camera n, below it, in step units
+            a = _median(W[under[n]] @ d)  # the road under camera n, below it, in step units
             dy = float(d @ (c_later[n] - c_i))  # how far camera n sits below camera i
             if a > 0:
                 est.append((height + dy) / a)
@@ -299,6 +299,16 @@ class UnderCar:
                 old = memory.times < last_time - self.keep_s
             n = max(n, int(np.flatnonzero(old)[-1]) + 1 if old.any() else 0)
         return memory.drop_first(n)
+
+
+def _median(a: np.ndarray) -> float:
+    """``np.median`` of a finite 1-d array, without the overhead of its generality: 5 against
+    27 microseconds, and a drive's batch asks for thousands (BENCHMARKS §11g)."""
+    k = len(a) // 2
+    if len(a) % 2:
+        return float(np.partition(a, k)[k])
+    middle = np.partition(a, (k - 1, k))
+    return float((middle[k - 1] + middle[k]) / 2)
 
 
 __all__ = ["RoadMemory", "UnderCar"]

@@ -8,7 +8,9 @@ from models.epipolar import (
     essential_from_flow,
     ground_scale,
     plane_scale,
+    plane_scales,
     refine_essential,
+    road_mask,
     select_road,
     settled_scale,
 )
@@ -126,3 +128,64 @@ def test_refine_essential_converges_from_a_perturbed_start():
     assert np.degrees(G.rotation_angle(R.T @ T[:3, :3])) < 0.005
     np.testing.assert_allclose(t_dir, v[:3] / np.linalg.norm(v[:3]), atol=1e-3)
     assert refine_essential(p1[:, :10], p2[:, :10], INTR, start) is None  # too few points
+
+
+def _plane_scale_reference(P: np.ndarray, camera_height_m: float, min_points: int = 15, max_tilt: float = 0.25):
+    """The road plane's fit one choice at a time, as it was written before plane_scales: least
+    squares by SVD, numpy's median."""
+    if P.shape[1] < min_points:
+        return None
+    A = np.stack([P[0], P[2], np.ones(P.shape[1])], 1)
+    w = np.ones(P.shape[1])
+    for _ in range(5):
+        coef = np.linalg.lstsq(A * w[:, None], P[1] * w, rcond=None)[0]
+        r = P[1] - A @ coef
+        s = 1.4826 * float(np.median(np.abs(r))) + 1e-12
+        w = 1.0 / (1.0 + (r / (2.0 * s)) ** 2)
+    a, b, h = coef
+    if abs(a) > max_tilt or abs(b) > max_tilt:
+        return None
+    units = h / np.sqrt(1.0 + a * a + b * b)
+    return float(camera_height_m / units) if units > 0 else None
+
+
+def test_the_planes_of_many_bands_at_once_are_the_planes_fitted_one_at_a_time():
+    """The loops' scale fits 25 bands of one pair together (plane_scales). A road 1.65 m below
+    a camera at a step of 1.3 m, cars' lower bodies 0.4 m above it, a wall beside it, and NaN
+    where triangulation failed: every band's scale, or its absence, is the one-at-a-time fit's."""
+    rng = np.random.default_rng(5)
+    step, height = 1.3, 1.65
+    road = np.stack([rng.uniform(-5, 5, 600), height + rng.normal(0, 0.02, 600), rng.uniform(3, 24, 600)])
+    cars = np.stack([rng.uniform(2, 4, 150), height - 0.4 + rng.normal(0, 0.05, 150), rng.uniform(5, 20, 150)])
+    wall = np.stack([np.full(100, -5.5), rng.uniform(0.5, 2.5, 100), rng.uniform(4, 20, 100)])
+    X = np.concatenate([road, cars, wall, np.full((3, 20), np.nan)], axis=1) / step
+    priors = np.geomspace(0.1, 10.0, 25)
+    masks = np.stack([road_mask(X, float(p), height) for p in priors])
+    masks[3] = False
+    masks[3, :10] = True  # too few points
+    batched = plane_scales(X, masks, height)
+    for k, mask in enumerate(masks):
+        expected = _plane_scale_reference(X[:, mask], height)
+        if expected is None:
+            assert np.isnan(batched[k]), k
+        else:
+            assert batched[k] == pytest.approx(expected, rel=1e-9), k
+        assert plane_scale(X[:, mask], height) == (None if expected is None else pytest.approx(expected, rel=1e-9))
+    assert np.isfinite(batched).sum() >= 3  # bands near the true step find the road
+    near = np.argmin(np.abs(priors - step))
+    assert batched[near] == pytest.approx(step, rel=0.02)
+
+
+def test_a_degenerate_band_has_no_plane_and_breaks_no_other():
+    """Points on one line across the road (every z the same) give no plane; the fit of the
+    other band, solved in the same call, still stands."""
+    rng = np.random.default_rng(6)
+    good = np.stack([rng.uniform(-4, 4, 200), np.full(200, 1.65), rng.uniform(4, 20, 200)])
+    line = np.stack([rng.uniform(-4, 4, 40), np.full(40, 1.65), np.full(40, 8.0)])
+    X = np.concatenate([good, line], axis=1)
+    masks = np.zeros((2, X.shape[1]), dtype=bool)
+    masks[0, :200] = True
+    masks[1, 200:] = True
+    out = plane_scales(X, masks, 1.65)
+    assert out[0] == pytest.approx(1.0, rel=1e-6)
+    assert out[1] == pytest.approx(_plane_scale_reference(X[:, 200:], 1.65) or np.nan, rel=1e-6, nan_ok=True)

@@ -115,3 +115,11 @@ def test_config_and_shapes_are_checked():
             np.zeros((3, 3, 3)), np.zeros((3, 3)), np.ones(3), np.zeros(3), np.zeros(3), [None], np.zeros(3, bool)
         )
     assert UnderCar().keep_points(np.ones((3, 4)), 0.05) is None  # no baseline to triangulate with
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 11, 500, 501])
+def test_the_quick_median_is_numpys(n: int) -> None:
+    from models.road import _median
+
+    a = np.random.default_rng(n).normal(size=n)
+    assert _median(a) == float(np.median(a))
