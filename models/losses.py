@@ -156,3 +156,42 @@ def reconstruction_loss(recon: torch.Tensor, target: torch.Tensor) -> torch.Tens
             f"reconstruction_loss: expected two (B, C, H, W), got {tuple(recon.shape)}, {tuple(target.shape)}"
         )
     return (recon - target).abs().mean()
+
+
+def place_contrastive_loss(
+    views: torch.Tensor, bank: torch.Tensor, positive: torch.Tensor, ignore: torch.Tensor, temperature: float = 0.1
+) -> torch.Tensor:
+    """Cross-view place loss: each view's embedding nearer its own keyframe's than other places'.
+
+    Beyond the paper. EDL (eq. 1) shapes ratios of distances along one drive; it never says that
+    a place seen at dusk, from another lane or through another camera is the same place seen in
+    daylight, which is what relocalization under a changed world needs (issue 11). This is the
+    InfoNCE of metric learning: row ``r`` of ``views`` is another view of the keyframe at
+    ``bank[positive[r]]``, and every other bank entry is a negative, except those ``ignore``
+    marks (places too near the keyframe to call different, such as its neighbours along the
+    drive), which are left out of the softmax. Embeddings are compared by dot product over
+    ``temperature``; give unit-norm ones (the stored embeddings are).
+
+    Shape:
+        - views: (V, D); bank: (N, D); positive: (V,) int64 into the bank
+        - ignore: (V, N) bool, True where a bank entry is neither the positive nor a negative
+        - output: scalar, the mean over views of -log softmax at the positive
+    """
+    if views.dim() != 2 or bank.dim() != 2 or views.shape[1] != bank.shape[1]:
+        raise ShapeError(
+            f"place_contrastive_loss: expected (V, D) views and (N, D) bank, got {tuple(views.shape)}, "
+            f"{tuple(bank.shape)}"
+        )
+    if positive.shape != (views.shape[0],) or ignore.shape != (views.shape[0], bank.shape[0]):
+        raise ShapeError(
+            f"place_contrastive_loss: positive {tuple(positive.shape)} and ignore {tuple(ignore.shape)} do not "
+            f"match {views.shape[0]} views and {bank.shape[0]} bank entries"
+        )
+    if temperature <= 0:
+        raise ValueError(f"temperature must be positive, got {temperature}")
+    logits = views @ bank.T / temperature
+    rows = torch.arange(views.shape[0], device=views.device)
+    keep = ~ignore
+    keep[rows, positive] = True  # the positive is always in its own softmax
+    logits = logits.masked_fill(~keep, float("-inf"))
+    return -(logits[rows, positive] - torch.logsumexp(logits, dim=1)).mean()

@@ -56,6 +56,9 @@ CHECKPOINT_FORMAT = 1
 
 
 INPUT_NORMS = ("none", "local_contrast", "both")
+CONTRAST_DOMAINS = ("linear", "log")
+# the offset inside the log domain's log(x + offset): a dark pixel's sensor noise is not blown up
+LOG_CONTRAST_OFFSET = 0.02
 
 
 @dataclass(frozen=True)
@@ -86,10 +89,22 @@ class MapperConfig:
     # counts as flat (its noise is not blown up to full contrast), on the [0, 1] scale
     contrast_sigma: float = 4.0
     contrast_floor: float = 0.04
+    # where the local contrast is taken: "linear", of the image itself, or "log", of
+    # log(image + LOG_CONTRAST_OFFSET), where a change of light that scales the brightness is an
+    # offset that the local mean takes away, so a dark frame (dusk) keeps its detail above the
+    # floor. The floor is then in log units (0.1: about a tenth of the brightness). A
+    # training-free test on the held-out route (a 104x32 thumbnail of the local contrast, matched
+    # by cosine): dusk 0.880 linear with the floor at 0.04, 0.962 in the log domain with 0.1,
+    # and the same 0.99 either way on the revisit and under morning and evening light
+    contrast_domain: str = "linear"
 
     def __post_init__(self) -> None:
         if self.input_norm not in INPUT_NORMS:
             raise ConfigError(f"unknown input_norm {self.input_norm!r}; choose one of {', '.join(INPUT_NORMS)}")
+        if self.contrast_domain not in CONTRAST_DOMAINS:
+            raise ConfigError(
+                f"unknown contrast_domain {self.contrast_domain!r}; choose one of {', '.join(CONTRAST_DOMAINS)}"
+            )
         if self.contrast_sigma <= 0 or self.contrast_floor <= 0:
             raise ConfigError(
                 f"contrast_sigma and contrast_floor must be positive, got {self.contrast_sigma}, {self.contrast_floor}"
@@ -240,16 +255,21 @@ class MappingEncoder(nn.Module):
         """
         self._check_input(x)
         if self.config.input_norm == "local_contrast":
-            h = self.features(local_contrast(x, self._contrast_taps, self.config.contrast_floor))
+            h = self.features(self._local_contrast(x))
         elif self.config.input_norm == "both":
-            contrast = local_contrast(x, self._contrast_taps, self.config.contrast_floor)
-            h = self.features(torch.cat([(x - 0.5) * 2.0, contrast], dim=1))
+            h = self.features(torch.cat([(x - 0.5) * 2.0, self._local_contrast(x)], dim=1))
         else:
             h = self.features((x - 0.5) * 2.0)
         stats = self.to_stats(h.flatten(1))
         mu, logvar = stats.chunk(2, dim=1)
         # a bounded log-variance keeps exp() finite early in training when KL is still large
         return mu, logvar.clamp(-12.0, 8.0)
+
+    def _local_contrast(self, x: torch.Tensor) -> torch.Tensor:
+        """The encoder's local-contrast channels, in the config's domain."""
+        if self.config.contrast_domain == "log":
+            x = torch.log(x + LOG_CONTRAST_OFFSET)
+        return local_contrast(x, self._contrast_taps, self.config.contrast_floor)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """Codes (B, latent_dim) -> reconstructions (B, 3, H, W) in [0, 1]."""

@@ -51,12 +51,16 @@ class Recipe:
     mapper_epochs: int = 8
     # each drive is also rendered under this many of MAPPER_VARIANTS (the next ones in turn,
     # drive by drive), for the mapper's cross-condition training (issue 11 §3)
-    variants_per_drive: int = 3
+    variants_per_drive: int = 4
     # what the mapper's encoder sees (MapperConfig.input_norm): the image and its local
     # contrast. Against the image alone: evening 0.36 -> 0.79, fog 0.72 -> 0.95, winter 0.77 ->
     # 0.90, the revisit held, dusk 0.44 -> 0.21. The local contrast alone lost the geometry
     # (another vehicle 0.20) and the revisit (BENCHMARKS §12a)
     mapper_input_norm: str = "both"
+    # its local contrast taken of the log image, floored at 0.1 (MapperConfig.contrast_domain):
+    # a dark frame keeps its detail (dusk fell 0.44 -> 0.21 with "both" in the linear domain)
+    mapper_contrast_domain: str = "log"
+    mapper_contrast_floor: float = 0.1
     seed: int = 0
 
     @classmethod
@@ -92,13 +96,17 @@ def git_revision() -> str:
 # named conditions of models.data.synth.conditions, another lane, and another vehicle's camera
 # (drawn per drive, so that no one rig is learned; the held-out benchmark's rig is not among
 # them by construction, bench.reloc_conditions)
-MAPPER_VARIANTS = ("dusk", "fog", "rain", "winter", "traffic", "evening", "autumn", "overcast", "lane", "rig")
+MAPPER_VARIANTS = ("dusk", "fog", "rain", "winter", "traffic", "evening", "autumn", "overcast", "lanes", "rig")
 
 
 def variant_options(variant: str, seed: int) -> dict[str, Any]:
     """The ``generate_sequence`` options of one of :data:`MAPPER_VARIANTS` for the drive of ``seed``."""
-    if variant == "lane":
-        return {"lateral_offset_m": 2.6}
+    if variant == "lanes":
+        # another lane 1.5-3 m over, drawn per drive like the rig, to the right of odd seeds'
+        # drives and the left of even ones, so that both sides are seen (until 23 December, a
+        # fixed 2.6 m to the right: "lane")
+        rng = np.random.default_rng([seed, 7002])
+        return {"lateral_offset_m": float((1.0 if seed % 2 else -1.0) * rng.uniform(1.5, 3.0))}
     if variant == "rig":
         rng = np.random.default_rng([seed, 7001])
         return {
@@ -253,7 +261,11 @@ def build_weights(
         )
         vo_best, vo_source = vo_result.best, "trained in this run"
     mapper_conf = MapperTrainConfig(
-        model=MapperConfig(input_norm=recipe.mapper_input_norm),
+        model=MapperConfig(
+            input_norm=recipe.mapper_input_norm,
+            contrast_domain=recipe.mapper_contrast_domain,
+            contrast_floor=recipe.mapper_contrast_floor,
+        ),
         epochs=recipe.mapper_epochs,
         val_sequences=(val,),
         seed=recipe.seed,

@@ -19,9 +19,14 @@ comes with *variants* (the same drive rendered under another condition, in anoth
 from another vehicle's camera: ``models.data.synth.conditions``), the encoder's input is, with
 probability ``variant_prob``, the same keyframe seen in a random variant, and the decoder must
 still reconstruct the base image; EDL then pulls the code of that view towards its neighbours'
-as seen in other variants. Random occluders (``PhotometricAugment.occlusion_prob``: boxes of
-flat colour, as a parked van or a passing truck) stand for the objects that change, and a veil
-towards a grey (``veil_prob``) for haze and glare.
+as seen in other variants. EDL alone never says that two views of one place are the same
+place, so with variants there is also a cross-view place loss (``lambda_place``): each
+triplet's first keyframe is seen once more, through a random variant, and that view's embedding
+must lie nearer its keyframe's embedding in the batch than any other place's (InfoNCE, with the
+same drive's keyframes within ``place_ignore_m`` left out). Random occluders
+(``PhotometricAugment.occlusion_prob``: boxes of flat colour, as a parked van or a passing
+truck) stand for the objects that change, and a veil towards a grey (``veil_prob``) for haze
+and glare.
 
 Validation (the criterion for keeping the best checkpoint) is place recognition, the
 mapper's actual job (Fig. 6): frames that are *not* keyframes, photometrically perturbed
@@ -56,7 +61,7 @@ import typer
 from models.data.kitti import KittiSequence, load_image, read_kitti_poses
 from models.errors import ConfigError, DataFormatError
 from models.keyframes import KeyframeConfig, select_keyframes
-from models.losses import embedding_distance_loss, kl_divergence, reconstruction_loss
+from models.losses import embedding_distance_loss, kl_divergence, place_contrastive_loss, reconstruction_loss
 from models.mapper import (
     SERVICE_IMAGE_SIZE,
     MapperConfig,
@@ -175,6 +180,14 @@ class MapperTrainConfig:
     augment: PhotometricAugment = field(default_factory=lambda: PhotometricAugment(veil_prob=0.3, occlusion_prob=0.3))
     # where a sequence has variants: the share of inputs taken from a random variant
     variant_prob: float = 0.6
+    # where a sequence has variants, the cross-view place loss (models.losses.
+    # place_contrastive_loss): each triplet's first keyframe seen once more, in a random variant,
+    # must embed nearest its own view of the batch. Its weight (ramped in with the warm-up like
+    # EDL's), its temperature, and the radius within which another keyframe of the same drive
+    # counts as neither the same place nor another (the recall's 5 m, and the outlier test's 10)
+    lambda_place: float = 1.0
+    place_temperature: float = 0.1
+    place_ignore_m: float = 10.0
     grad_clip: float = 5.0
     val_sequences: tuple[str, ...] = ()
     val_queries: int = 200
@@ -198,6 +211,11 @@ class MapperTrainConfig:
             raise ConfigError(f"loss weights must be >= 0, got beta={self.beta}, lambda_edl={self.lambda_edl}")
         if not 0.0 <= self.variant_prob <= 1.0:
             raise ConfigError(f"variant_prob is a probability, got {self.variant_prob}")
+        if self.lambda_place < 0 or self.place_temperature <= 0 or self.place_ignore_m < 0:
+            raise ConfigError(
+                f"need lambda_place >= 0, place_temperature > 0 and place_ignore_m >= 0, got {self.lambda_place}, "
+                f"{self.place_temperature}, {self.place_ignore_m}"
+            )
 
 
 @dataclass
@@ -313,6 +331,36 @@ def _triplet_batch(data: Sequence[KeyframeData], rows: np.ndarray, device: str) 
     return x, torch.from_numpy(np.concatenate(pos)).float().to(device)
 
 
+def _second_views(
+    data: Sequence[KeyframeData], rows: np.ndarray, rng: np.random.Generator, device: str
+) -> torch.Tensor:
+    """Another view (B, 3, h, w) of each triplet's first keyframe, for the place loss: the keyframe
+    in a random variant of its sequence, or its base image where the sequence has none."""
+    imgs = []
+    for s, r in zip(rows[:, 0], rows, strict=True):
+        d, k = data[s], r[1]
+        if d.variant_images is not None:
+            imgs.append(d.variant_images[int(rng.integers(len(d.variant_images))), k])
+        else:
+            imgs.append(d.images[k])
+    return to_tensor(np.stack(imgs), device)
+
+
+def _place_ignore(data: Sequence[KeyframeData], rows: np.ndarray, radius_m: float, device: str) -> torch.Tensor:
+    """(B, 3B) bool: for each triplet's first keyframe, the batch's keyframes (laid out as
+    :func:`_triplet_batch`'s) of the same drive within ``radius_m`` of it, itself excepted, which
+    the place loss counts neither as the same place nor as another. Positions are the base drive's."""
+    seq = np.tile(rows[:, 0], 3)
+    pos = np.concatenate(
+        [np.stack([data[s].positions[r[col]] for s, r in zip(rows[:, 0], rows, strict=True)]) for col in (1, 2, 3)]
+    )
+    b = len(rows)
+    near = np.linalg.norm(pos[:b, None] - pos[None], axis=2) < radius_m
+    ignore = near & (seq[:b, None] == seq[None])
+    ignore[np.arange(b), np.arange(b)] = False
+    return torch.from_numpy(ignore).to(device)
+
+
 def _variant_inputs(
     data: Sequence[KeyframeData], rows: np.ndarray, prob: float, rng: np.random.Generator, device: str
 ) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -343,20 +391,36 @@ def mapper_loss(
     positions: torch.Tensor,
     conf: MapperTrainConfig,
     warmup: float = 1.0,
+    second: torch.Tensor | None = None,
+    place_ignore: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """The three terms on one batch of triplets laid out as [i..., a..., b...] (see _triplet_batch).
+    """The terms on one batch of triplets laid out as [i..., a..., b...] (see _triplet_batch).
 
-    ``warmup`` in [0, 1] scales the VAE's sampling noise, β and λ (``MapperTrainConfig.warmup``).
+    ``warmup`` in [0, 1] scales the VAE's sampling noise, β and the λs (``MapperTrainConfig.warmup``).
+    ``second`` (B, 3, h, w) are other views of the B first keyframes, for the cross-view place
+    loss, with ``place_ignore`` (B, 3B) its :func:`_place_ignore`; without them that term is 0.
     """
     recon, mu, logvar = model(noisy, noise_scale=warmup)
     terms = {"recon": reconstruction_loss(recon, clean)}
     terms["kl"] = kl_divergence(mu, logvar) if model.config.variational else torch.zeros((), device=clean.device)
     # EDL on the stored embedding (normalised mu), the geometry the search will use
-    E_i, E_a, E_b = model.embedding_from_mu(mu).chunk(3)
+    embeddings = model.embedding_from_mu(mu)
+    E_i, E_a, E_b = embeddings.chunk(3)
     p_i, p_a, p_b = positions.chunk(3)
     terms["edl"] = embedding_distance_loss(E_i, E_a, E_b, p_i, p_a, p_b, min_baseline_m=conf.edl_min_baseline_m)
+    if second is not None and place_ignore is not None:
+        anchors = torch.arange(len(second), device=second.device)  # the i slot of each triplet
+        terms["place"] = place_contrastive_loss(
+            model.embed(second), embeddings, anchors, place_ignore, conf.place_temperature
+        )
+    else:
+        terms["place"] = torch.zeros((), device=clean.device)
     beta = conf.beta * warmup if model.config.variational else 0.0
-    terms["loss"] = terms["recon"] + beta * terms["kl"] + conf.lambda_edl * warmup * terms["edl"]
+    terms["loss"] = (
+        terms["recon"]
+        + beta * terms["kl"]
+        + warmup * (conf.lambda_edl * terms["edl"] + conf.lambda_place * terms["place"])
+    )
     return terms
 
 
@@ -561,7 +625,7 @@ def train_mapper(
 
     for epoch in range(1, conf.epochs + 1):
         model.train()
-        sums: dict[str, float] = {"loss": 0.0, "recon": 0.0, "kl": 0.0, "edl": 0.0}
+        sums: dict[str, float] = {"loss": 0.0, "recon": 0.0, "kl": 0.0, "edl": 0.0, "place": 0.0}
         it: Any = _batches(rows, conf.batch_size, rng)
         if conf.progress:
             from tqdm import tqdm
@@ -576,8 +640,22 @@ def train_mapper(
             else:
                 seen_from = clean
             noisy = conf.augment(seen_from, gen) if conf.denoise else seen_from
+            second = ignore = None
+            if inputs is not None and conf.lambda_place > 0:
+                second = _second_views(train, batch, rng, conf.device)
+                second = conf.augment(second, gen) if conf.denoise else second
+                ignore = _place_ignore(train, batch, conf.place_ignore_m, conf.device)
             warm = conf.warmup * total_steps
-            terms = mapper_loss(model, clean, noisy, pos, conf, warmup=min(1.0, step / warm) if warm else 1.0)
+            terms = mapper_loss(
+                model,
+                clean,
+                noisy,
+                pos,
+                conf,
+                warmup=min(1.0, step / warm) if warm else 1.0,
+                second=second,
+                place_ignore=ignore,
+            )
             step += 1
             opt.zero_grad(set_to_none=True)
             terms["loss"].backward()
@@ -588,7 +666,11 @@ def train_mapper(
             for k in sums:
                 sums[k] += float(terms[k].detach()) * len(batch)
             if conf.progress:
-                it.set_postfix(loss=f"{sums['loss'] / seen:.4f}", edl=f"{sums['edl'] / seen:.3f}")
+                it.set_postfix(
+                    loss=f"{sums['loss'] / seen:.4f}",
+                    edl=f"{sums['edl'] / seen:.3f}",
+                    place=f"{sums['place'] / seen:.3f}",
+                )
         metrics = evaluate(model, val, conf)
         entry = {
             "epoch": epoch,
@@ -605,7 +687,8 @@ def train_mapper(
 
             tqdm.write(
                 f"epoch {epoch}: loss {entry['train']['loss']:.4f} (recon {entry['train']['recon']:.4f}, "
-                f"edl {entry['train']['edl']:.3f})  val recall@1 {metrics['recall_at_1']:.3f}  "
+                f"edl {entry['train']['edl']:.3f}, place {entry['train']['place']:.3f})  "
+                f"val recall@1 {metrics['recall_at_1']:.3f}  "
                 f"val loss {metrics['loss']:.4f}"
             )
         save_mapper(model, last_path, checkpoint_meta(epoch, metrics))
@@ -638,6 +721,12 @@ def train_mapper_command(
     input_norm: Annotated[
         str, typer.Option(help="What the encoder sees: none (the image), local_contrast or both (BENCHMARKS §12a).")
     ] = "both",
+    contrast_domain: Annotated[
+        str, typer.Option(help="Where the local contrast is taken: linear or log (of the image).")
+    ] = "log",
+    contrast_floor: Annotated[
+        float, typer.Option(help="Local spread under which a patch counts as flat (log units in the log domain).")
+    ] = 0.1,
     beta: Annotated[float, typer.Option(help="KL weight.")] = 1e-4,
     lambda_edl: Annotated[float, typer.Option(help="EDL weight.")] = 0.1,
     triplet_a: Annotated[int, typer.Option(help="EDL triplet offset a (paper: 2).")] = 2,
@@ -653,7 +742,13 @@ def train_mapper_command(
     if poses is not None and len(seqs) != 1:
         raise ConfigError("--poses replaces the ground truth of one sequence; give exactly one in --sequences")
     conf = MapperTrainConfig(
-        model=dataclasses.replace(MapperConfig(), variational=variational, input_norm=input_norm),
+        model=dataclasses.replace(
+            MapperConfig(),
+            variational=variational,
+            input_norm=input_norm,
+            contrast_domain=contrast_domain,
+            contrast_floor=contrast_floor,
+        ),
         keyframes=KeyframeConfig(min_translation_m=kf_translation_m, min_rotation_deg=kf_rotation_deg),
         epochs=epochs,
         batch_size=batch_size,

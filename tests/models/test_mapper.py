@@ -128,6 +128,31 @@ def test_both_inputs_give_the_encoder_six_channels_and_see_the_light_through_one
     torch.testing.assert_close(m.embed(lit), m.embed(x), atol=1e-4, rtol=0)
 
 
+@torch.no_grad()
+def test_the_log_domain_keeps_a_dark_frames_detail_where_the_linear_floor_flattens_it():
+    """A frame at a tenth of its brightness (dusk): in the log domain its local contrast keeps
+    the bright frame's pattern and strength; in the linear domain its detail falls under the
+    floor and is flattened. A bad domain name is a config error; a checkpoint without the
+    field is linear."""
+    bright = prepare_images(images(2), LCN) * 0.8 + 0.1
+    dark = bright * 0.1
+    log = MapperConfig(**{**LCN.to_dict(), "contrast_domain": "log", "contrast_floor": 0.1})
+
+    def kept(config: MapperConfig) -> tuple[float, float]:
+        m = MappingEncoder(config).eval()
+        a, b = m._local_contrast(bright).flatten(1), m._local_contrast(dark).flatten(1)
+        return float(torch.nn.functional.cosine_similarity(a, b).min()), float((b.norm(dim=1) / a.norm(dim=1)).min())
+
+    (log_cos, log_strength), (_, lin_strength) = kept(log), kept(LCN)
+    assert log_cos > 0.95 and log_strength > 0.8, (log_cos, log_strength)
+    assert lin_strength < 0.6, lin_strength
+    with pytest.raises(ConfigError, match="unknown contrast_domain 'gamma'"):
+        MapperConfig(contrast_domain="gamma")
+    old = LCN.to_dict()
+    old.pop("contrast_domain")
+    assert MapperConfig.from_dict(old).contrast_domain == "linear"
+
+
 def test_an_older_checkpoint_without_input_norm_loads_as_the_plain_input(model, tmp_path):
     """Checkpoints written before the option have no ``input_norm`` in their config."""
     config = SMALL.to_dict()

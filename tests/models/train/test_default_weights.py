@@ -49,7 +49,12 @@ def test_variant_options_are_the_conditions_a_lane_and_a_rig_of_each_drive():
     from models.train.default_weights import MAPPER_VARIANTS, drive_variants, variant_options
 
     assert variant_options("fog", 101) == {"condition": "fog"}
-    assert variant_options("lane", 101) == {"lateral_offset_m": 2.6}
+    lanes = [variant_options("lanes", seed)["lateral_offset_m"] for seed in range(101, 121)]
+    assert lanes[0] == variant_options("lanes", 101)["lateral_offset_m"]  # drawn from the drive's seed
+    assert all(1.5 <= abs(m) <= 3.0 for m in lanes)
+    assert all(
+        (m > 0) == (seed % 2 == 1) for seed, m in zip(range(101, 121), lanes, strict=True)
+    )  # both sides, in turn
     a, b = variant_options("rig", 101), variant_options("rig", 102)
     assert a == variant_options("rig", 101) and a != b  # one rig per drive, drawn from its seed
     for rig in (a, b):
@@ -58,5 +63,5 @@ def test_variant_options_are_the_conditions_a_lane_and_a_rig_of_each_drive():
     with pytest.raises(ConfigError, match="unknown mapper variant"):
         variant_options("sunny", 101)
     every = drive_variants(Recipe())
-    assert all(len(set(v)) == 3 for v in every.values())
+    assert all(len(set(v)) == 4 for v in every.values())
     assert {name.split("_", 1)[1] for v in every.values() for name in v} == set(MAPPER_VARIANTS)

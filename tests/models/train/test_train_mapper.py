@@ -12,7 +12,7 @@ from models.data.kitti import KITTI_00_INTRINSICS, write_calib, write_kitti_pose
 from models.errors import ConfigError
 from models.geometry import make_pose
 from models.keyframes import KeyframeConfig
-from models.mapper import MapperConfig, load_mapper, read_mapper_checkpoint
+from models.mapper import MapperConfig, load_mapper, read_mapper_checkpoint, to_tensor
 from models.reloc import load_reloc_head
 from models.train.mapper import (
     KeyframeData,
@@ -254,13 +254,45 @@ def test_variants_feed_the_encoder_other_views_of_the_same_keyframes(tmp_path):
     assert _variant_inputs([plain], rows, 0.6, rng, "cpu") is None
 
 
+def test_the_place_loss_sees_each_first_keyframe_again_and_ignores_its_neighbours(tmp_path):
+    from models.train.mapper import _place_ignore, _second_views, _triplet_batch, load_keyframes
+
+    make_drive(tmp_path)
+    make_drive(tmp_path, "01")
+    _variant_drive(tmp_path, "00", "00_dusk")
+    conf = tiny_conf()
+    data = [load_keyframes(tmp_path, "00", conf, variants=["00_dusk"]), load_keyframes(tmp_path, "01", conf)]
+    rows = np.array([[0, 0, 1, 3], [1, 0, 1, 3], [0, 2, 3, 5]])
+    second = _second_views(data, rows, np.random.default_rng(0), "cpu")
+    clean, _ = _triplet_batch(data, rows, "cpu")
+    assert second.shape == (3, *clean.shape[1:])
+    # drive 00's first keyframes are seen through its only variant; drive 01 has none
+    torch.testing.assert_close(second[0], to_tensor(data[0].variant_images[0, 0:1])[0])
+    torch.testing.assert_close(second[1], clean[1])
+    torch.testing.assert_close(second[2], to_tensor(data[0].variant_images[0, 2:3])[0])
+    gap = float(np.linalg.norm(data[0].positions[1] - data[0].positions[0]))  # one keyframe apart
+    ignore = _place_ignore(data, rows, radius_m=2.5 * gap, device="cpu").numpy()
+    assert ignore.shape == (3, 9) and not ignore[np.arange(3), np.arange(3)].any()  # never its own view
+    # row 0 (drive 00, keyframe 0): keyframes 1 and 2 of drive 00 are near, 3 and 5 are not, and
+    # drive 01's keyframes at the same coordinates are another place
+    near_row0 = {(int(rows[j % 3, 0]), int(rows[j % 3, 1 + j // 3])) for j in np.flatnonzero(ignore[0])}
+    assert near_row0 == {(0, 1), (0, 2)}
+    assert not ignore[1].any() or {int(rows[j % 3, 0]) for j in np.flatnonzero(ignore[1])} == {1}
+
+
 def test_training_with_variants_records_them_and_refuses_strangers(tmp_path):
     make_drive(tmp_path)
     _variant_drive(tmp_path, "00", "00_dusk")
     out = tmp_path / "m.pt"
-    train_mapper(tiny_conf(epochs=1), tmp_path, ["00"], out, variants={"00": ["00_dusk"]})
+    train_mapper(tiny_conf(epochs=2), tmp_path, ["00"], out, variants={"00": ["00_dusk"]})
     meta = read_mapper_checkpoint(out).metadata
     assert meta["training_data"]["variants"] == {"00": ["00_dusk"]}
+    log = [json.loads(line) for line in out.with_name("m.log.jsonl").read_text().splitlines()]
+    assert all(entry["train"]["place"] > 0 for entry in log)  # the cross-view place loss ran
+    # with its weight at zero it does not run
+    plain = tmp_path / "p.pt"
+    train_mapper(tiny_conf(epochs=1, lambda_place=0.0), tmp_path, ["00"], plain, variants={"00": ["00_dusk"]})
+    assert json.loads(plain.with_name("p.log.jsonl").read_text().splitlines()[0])["train"]["place"] == 0.0
     with pytest.raises(ConfigError, match="neither trained nor validated"):
         train_mapper(tiny_conf(epochs=1), tmp_path, ["00"], out, variants={"07": ["00_dusk"]})
 
