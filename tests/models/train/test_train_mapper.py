@@ -273,11 +273,14 @@ def test_the_place_loss_sees_each_first_keyframe_again_and_ignores_its_neighbour
     gap = float(np.linalg.norm(data[0].positions[1] - data[0].positions[0]))  # one keyframe apart
     ignore = _place_ignore(data, rows, radius_m=2.5 * gap, device="cpu").numpy()
     assert ignore.shape == (3, 9) and not ignore[np.arange(3), np.arange(3)].any()  # never its own view
+
     # row 0 (drive 00, keyframe 0): keyframes 1 and 2 of drive 00 are near, 3 and 5 are not, and
     # drive 01's keyframes at the same coordinates are another place
-    near_row0 = {(int(rows[j % 3, 0]), int(rows[j % 3, 1 + j // 3])) for j in np.flatnonzero(ignore[0])}
-    assert near_row0 == {(0, 1), (0, 2)}
-    assert not ignore[1].any() or {int(rows[j % 3, 0]) for j in np.flatnonzero(ignore[1])} == {1}
+    def near(row: int) -> set[tuple[int, int]]:  # (drive, keyframe) of the entries ignored for a row
+        return {(int(rows[j % 3, 0]), int(rows[j % 3, 1 + j // 3])) for j in np.flatnonzero(ignore[row])}
+
+    assert near(0) == {(0, 1), (0, 2)}
+    assert near(1) == {(1, 1)}  # its own drive's neighbour; drive 00's keyframe 1 stays a negative
 
 
 def test_training_with_variants_records_them_and_refuses_strangers(tmp_path):
