@@ -150,7 +150,8 @@ def test_a_worker_giving_way_to_uploads_keeps_its_claim(make_client, street) -> 
     _upload(client, m["id"], a_drive, A_FRAMES, "A")
     b = _upload(client, m["id"], b_drive, B_FRAMES, "B")
     slow, other = MapBuilder(services), MapBuilder(services)
-    slow.busy_share = 0.125  # waits 7x each verification
+    # waits 15x each verification (at 7x the job took 2.5-3.3 s on a faster machine, 24 December)
+    slow.busy_share = 0.0625
     done: list[list[mapbuilder.JobReport]] = []
     taken = []
     with services.activity.upload():  # an upload in flight all along
