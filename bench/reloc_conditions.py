@@ -9,7 +9,12 @@ this measures place recognition, not VO drift. Every variant drives the same rou
 same world (seed 2000), with another exposure and noise seed, under one change: each named
 condition of ``models.data.synth.conditions`` (light, weather, season, traffic), another lane,
 and another vehicle's camera (yaw, pitch, mounting height and field of view). Every ``stride``-th
-frame of a variant is a query.
+frame of a variant is a query. The encoder sees each query through the map's camera
+(``models.views.to_camera`` with its drive's calibration), as the service does with a query
+sent with its intrinsics and with every upload; ``--no-intrinsics`` measures without. The
+baselines are scored on the frames as taken, and where a variant's camera differs from the
+map's, on the resampled frames too (``thumbnails_resampled``, ``hog_resampled``): which suits
+them better depends on the camera (BENCHMARKS §12d).
 
 Reported per variant, for the mapping encoder, the 32x10 grey thumbnails and HOG
 (``models.baselines``): recall@1 and recall@5 within 5 m and 10 m of the query's true camera
@@ -56,6 +61,17 @@ VARIANTS = [
         "other vehicle (yaw 4, pitch -3 deg, 1.95 m up, fov 95)",
         {"camera_yaw_deg": 4.0, "camera_pitch_deg": -3.0, "mount_height_m": 1.95, "fov_deg": 95.0},
     ),
+    # two more, outside every range the training rigs are drawn from (fov 70-100 degrees,
+    # 1.3-2.1 m up, yaw within 6 and pitch within 3 degrees): a wide lens on a low car and a
+    # narrow one on a van (added 24 December)
+    Variant(
+        "wide vehicle (yaw -3, pitch 2 deg, 1.2 m up, fov 115)",
+        {"camera_yaw_deg": -3.0, "camera_pitch_deg": 2.0, "mount_height_m": 1.2, "fov_deg": 115.0},
+    ),
+    Variant(
+        "narrow vehicle (yaw 2, pitch -1 deg, 2.3 m up, fov 60)",
+        {"camera_yaw_deg": 2.0, "camera_pitch_deg": -1.0, "mount_height_m": 2.3, "fov_deg": 60.0},
+    ),
 ]
 QUERY_PHOTO_SEED = 3001  # every variant's exposure and noise: not the map's, not bench.reloc's
 
@@ -86,12 +102,18 @@ def load_frames(seq: Any, frames: np.ndarray) -> np.ndarray:
     return np.stack([load_image(seq.image_paths[int(i)], SERVICE_IMAGE_SIZE) for i in frames])
 
 
-def descriptors(images: np.ndarray, encoder: Any) -> dict[str, np.ndarray]:
+def descriptors(images: np.ndarray, encoder: Any, camera: Any = None) -> dict[str, np.ndarray]:
+    """Each method's descriptors of RGB frames. ``camera`` (the frames' intrinsics) is for the
+    encoder, which sees them through the map's camera as the service does; the baselines get the
+    frames as taken, which suits them better (BENCHMARKS §12d)."""
     from models.baselines import hog_descriptors, thumbnail_descriptors
     from models.mapper import embed_images
 
+    def encode(batch: np.ndarray) -> np.ndarray:
+        return embed_images(encoder, batch, camera=camera)
+
     return {
-        "encoder": np.concatenate([embed_images(encoder, images[s : s + 256]) for s in range(0, len(images), 256)]),
+        "encoder": np.concatenate([encode(images[s : s + 256]) for s in range(0, len(images), 256)]),
         "thumbnails": thumbnail_descriptors(images),
         "hog": hog_descriptors(images),
     }
@@ -120,15 +142,22 @@ def main(argv: list[str] | None = None) -> None:
     heldout_arguments(parser)
     parser.add_argument("--stride", type=int, default=3, help="query every N-th frame of each variant")
     parser.add_argument("--variants", default=None, help="comma-separated labels' first words (default: all)")
+    parser.add_argument(
+        "--no-intrinsics",
+        action="store_true",
+        help="take every query as from the map's camera, as a client that sends no intrinsics (before 24 December)",
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "reloc_conditions.json")
     args = parser.parse_args(argv)
     set_threads(2)
 
+    from models.baselines import hog_descriptors, thumbnail_descriptors
     from models.data.kitti import KittiSequence
     from models.keyframes import select_keyframes
-    from models.mapper import load_mapper
+    from models.mapper import SERVICE_IMAGE_SIZE, load_mapper
     from models.reloc import BruteForceIndex, KeyframeSet
     from models.train.default_weights import render_heldout
+    from models.views import is_canonical, to_camera
 
     chosen = VARIANTS
     if args.variants:
@@ -152,11 +181,19 @@ def main(argv: list[str] | None = None) -> None:
         t_render = time.perf_counter() - t0
         q = np.arange(0, len(seq), args.stride)
         q_pos = seq.require_poses()[q, :3, 3]
-        q_desc = descriptors(load_frames(seq, q), encoder)
+        # the encoder as the service runs it on a query sent with its camera's intrinsics
+        camera = None if args.no_intrinsics else seq.intrinsics.scaled(*SERVICE_IMAGE_SIZE)
+        q_images = load_frames(seq, q)
+        q_desc = descriptors(q_images, encoder, camera)
+        if camera is not None and not is_canonical(camera):
+            # the baselines given the encoder's input too, where it differs: each keeps its better
+            resampled = to_camera(q_images, camera)
+            q_desc["thumbnails_resampled"] = thumbnail_descriptors(resampled)
+            q_desc["hog_resampled"] = hog_descriptors(resampled)
         dist = np.linalg.norm(q_pos[:, None] - kf_pos[None], axis=2)
         row: dict[str, Any] = {"queries": len(q), "render_s": round(t_render, 1)}
-        for name, idx in indexes.items():
-            _, ranked = idx.search(q_desc[name], 5)
+        for name, d in q_desc.items():
+            _, ranked = indexes[name.removesuffix("_resampled")].search(d, 5)
             row[name] = {
                 f"recall@{k}_{r:g}m": round(recall(dist, ranked, k, r), 3) for k in (1, 5) for r in (5.0, 10.0)
             }
@@ -164,8 +201,12 @@ def main(argv: list[str] | None = None) -> None:
         results[variant.label] = row
         e, t, h = (row[n]["recall@1_5m"] for n in ("encoder", "thumbnails", "hog"))
         o = row["outlier_test"]
+        also = ""
+        if "hog_resampled" in row:
+            rt, rh = (row[f"{n}_resampled"]["recall@1_5m"] for n in ("thumbnails", "hog"))
+            also = f" (resampled {rt:.3f}, {rh:.3f})"
         print(
-            f"{variant.label:55s} R@1 5m: encoder {e:.3f}  thumbnails {t:.3f}  hog {h:.3f}  "
+            f"{variant.label:55s} R@1 5m: encoder {e:.3f}  thumbnails {t:.3f}  hog {h:.3f}{also}  "
             f"flags: wrong {o['wrong_flagged']} of {o['wrong_answers']}, right {o['right_flagged']}",
             flush=True,
         )
@@ -176,6 +217,7 @@ def main(argv: list[str] | None = None) -> None:
             "machine": machine(),
             "map_keyframes": len(kf),
             "query_photo_seed": QUERY_PHOTO_SEED,
+            "query_intrinsics": not args.no_intrinsics,
             "results": results,
         },
     )

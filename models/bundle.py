@@ -26,6 +26,7 @@ from models.geometry import to_homogeneous
 from models.loops import pair_motion
 from models.mapper import MappingEncoder, embed_images, load_mapper
 from models.reloc import KeyframeSet, LooseRelocConfig, PairMotion, RelocResult, relocalize_loose
+from models.views import is_canonical
 from models.vo import VisualOdometry
 
 BUNDLE_FORMAT = "atdn-map-bundle"
@@ -118,19 +119,28 @@ class OfflineMap:
         intr = Intrinsics(cam["fx"], cam["fy"], cam["cx"], cam["cy"], int(cam["width"]), int(cam["height"]))
         return intr, None if height is None else float(height)
 
-    def relocalize(self, image: np.ndarray, k: int = 5, camera_height_m: float = 1.65) -> RelocResult:
+    def relocalize(
+        self, image: np.ndarray, k: int = 5, camera_height_m: float = 1.65, camera: Intrinsics | None = None
+    ) -> RelocResult:
         """Loosely coupled relocalization of one RGB image (H, W, 3) uint8 against the bundle.
 
-        With VO weights loaded, the pose is refined as the service refines it
-        (``models.reloc``'s "Refinement", on VO's flow); the query is taken to be of the nearest
-        keyframe's camera, and ``camera_height_m`` stands in for a session's unknown mount height.
+        ``camera`` is the query's intrinsics; without them the query is taken to be of the
+        nearest keyframe's camera, as the service takes it. The image is embedded as the
+        encoder's camera would see it (``models.views``). With VO weights loaded, the pose is
+        refined as the service refines it (``models.reloc``'s "Refinement", on VO's flow), and
+        ``camera_height_m`` stands in for a session's unknown mount height.
         """
-        embedding = embed_images(self.encoder, np.asarray(image)[None])[0]
+        query = np.asarray(image)
+        embedding = embed_images(self.encoder, query[None], camera=camera)[0]
+        if camera is None:
+            best = int(self.keyframes.index().search(embedding[None], 1)[1][0, 0])
+            camera = self.camera(best)
+            if not is_canonical(camera):
+                embedding = embed_images(self.encoder, query[None], camera=camera)[0]
         motion = None
         if self.vo is not None:
             flow, size = self.vo.flow, self.vo.image_size
-            best = int(self.keyframes.index().search(embedding[None], 1)[1][0, 0])
-            query_camera = self.camera(best).scaled(*size)
+            query_camera = camera.scaled(*size)
 
             def motion(keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
                 cam, height = self._session_camera(keyframe_id)
@@ -140,7 +150,7 @@ class OfflineMap:
         return relocalize_loose(
             self.keyframes,
             query_embedding=embedding,
-            query_image=np.asarray(image),
+            query_image=query,
             pair_motion_fn=motion,
             conf=LooseRelocConfig(k=k),
         )

@@ -226,13 +226,13 @@ class Pipeline:
         """The lanes of uploads and of queries, for ``/metrics`` to read their queues."""
         return self._lock, self._query_lane
 
-    def embed(self, images: np.ndarray, encoder_version: str) -> np.ndarray:
+    def embed(self, images: np.ndarray, encoder_version: str, camera: Intrinsics | None = None) -> np.ndarray:
         """Embeddings (N, D) of RGB images (N, H, W, 3) uint8 by the given encoder, in the
-        query lane."""
+        query lane; ``camera``, their intrinsics where known (``models.mapper.embed_images``)."""
         encoder = self.encoders.get(encoder_version)
         with self._query_lane:
             t0 = time.perf_counter()
-            out = embed_images(encoder, images, self.device)
+            out = embed_images(encoder, images, self.device, camera=camera)
             self.times.add("encoder", time.perf_counter() - t0, len(images))
         return out
 
@@ -303,7 +303,8 @@ class Pipeline:
                 pose = pose @ T
                 chain.append(pose)
             poses = np.stack(chain)
-            embeddings = embed_images(self.encoders.get(encoder_version), images, self.device)
+            # seen through the encoder's own camera: another vehicle's keyframes embed as ours
+            embeddings = embed_images(self.encoders.get(encoder_version), images, self.device, camera=intrinsics)
             t2 = time.perf_counter()
             keyframes = selector.update(poses, embeddings) - (selector.frames_seen - n)
             self.times.add("vo", t1 - t0, n)

@@ -47,6 +47,7 @@ from models.reloc import (
     relocalize_tight,
     save_reloc_head,
 )
+from models.views import is_canonical
 
 HEAD_RETRAIN_GROWTH = 0.1
 MAX_K = 100
@@ -367,7 +368,8 @@ def relocalize(
     net_size = pipeline.image_size
     query = resize_for_network([rgb], net_size)[0]
     t_embed = time.perf_counter()
-    embedding = pipeline.embed(query[None], version)[0]
+    given_camera = None if camera is None else camera.scaled(*net_size)
+    embedding = pipeline.embed(query[None], version, camera=given_camera)[0]
     t_embed = time.perf_counter() - t_embed
     index = _FaissAdapter(services, map_id, keyframes)
     vo_seconds = [0.0]
@@ -391,6 +393,11 @@ def relocalize(
         if not len(known):
             raise NotFound(f"map {map_id} has no keyframes to relocalize against")
         query_camera = session_camera(int(known[0]))[0]
+        if not is_canonical(query_camera):
+            # taken, as far as we know, with that session's camera: seen through the encoder's
+            t0 = time.perf_counter()
+            embedding = pipeline.embed(query[None], version, camera=query_camera)[0]
+            t_embed += time.perf_counter() - t0
     else:
         query_camera = camera.scaled(*net_size)
 

@@ -48,10 +48,17 @@ class Recipe:
     vo_channels: tuple[int, ...] = (32, 64, 128, 192, 256)
     vo_hidden: int = 512
     # 3 were enough for one condition; across conditions the validation recall still rose at 3
-    mapper_epochs: int = 8
+    mapper_epochs: int = 10
     # each drive is also rendered under this many of MAPPER_VARIANTS (the next ones in turn,
     # drive by drive), for the mapper's cross-condition training (issue 11 §3)
     variants_per_drive: int = 4
+    # and every drive also under these, whatever its turn: another vehicle's camera, drawn per
+    # drive (until 24 December only 3 of the 8 training drives had one, and the other vehicle's
+    # recall fell to 0.51 as the lanes and the light rose)
+    every_drive_variants: tuple[str, ...] = ("rig",)
+    # the share of the mapper's inputs turned and zoomed as another camera would see them
+    # (models.train.mapper.ViewAugment): every vehicle's mounting differs
+    mapper_view_prob: float = 0.25
     # what the mapper's encoder sees (MapperConfig.input_norm): the image and its local
     # contrast. Against the image alone: evening 0.36 -> 0.79, fog 0.72 -> 0.95, winter 0.77 ->
     # 0.90, the revisit held, dusk 0.44 -> 0.21. The local contrast alone lost the geometry
@@ -76,6 +83,7 @@ class Recipe:
             vo_hidden=32,
             mapper_epochs=1,
             variants_per_drive=1,
+            every_drive_variants=(),
         )
 
 
@@ -124,10 +132,15 @@ def drive_variants(recipe: Recipe) -> dict[str, list[str]]:
     """Each drive's variant sequence names (``<drive>_<variant>``), training drives then validation."""
     seeds = [*recipe.train_seeds, recipe.val_seed]
     k, n = recipe.variants_per_drive, len(MAPPER_VARIANTS)
-    return {
-        seq_name(seed): [f"{seq_name(seed)}_{MAPPER_VARIANTS[(i * k + j) % n]}" for j in range(min(k, n))]
-        for i, seed in enumerate(seeds)
-    }
+    unknown = set(recipe.every_drive_variants) - set(MAPPER_VARIANTS)
+    if unknown:
+        raise ConfigError(f"unknown mapper variants {sorted(unknown)}; choose from {', '.join(MAPPER_VARIANTS)}")
+    out = {}
+    for i, seed in enumerate(seeds):
+        turn = [MAPPER_VARIANTS[(i * k + j) % n] for j in range(min(k, n))]
+        names = turn + [v for v in recipe.every_drive_variants if v not in turn]
+        out[seq_name(seed)] = [f"{seq_name(seed)}_{v}" for v in names]
+    return out
 
 
 def render_training_data(recipe: Recipe, root: Path) -> list[str]:
@@ -237,7 +250,7 @@ def build_weights(
     if (out / "manifest.json").is_file():
         earlier = json.loads((out / "manifest.json").read_text()).get("seconds", {})
     from models.mapper import MapperConfig, read_mapper_checkpoint
-    from models.train.mapper import MapperTrainConfig, train_mapper
+    from models.train.mapper import MapperTrainConfig, ViewAugment, train_mapper
     from models.train.vo import Stage, VOTrainConfig, train_vo
     from models.vo import VOConfig, load_vo_checkpoint, weights_version
 
@@ -267,6 +280,7 @@ def build_weights(
             contrast_floor=recipe.mapper_contrast_floor,
         ),
         epochs=recipe.mapper_epochs,
+        view=ViewAugment(prob=recipe.mapper_view_prob),
         val_sequences=(val,),
         seed=recipe.seed,
     )

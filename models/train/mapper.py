@@ -72,6 +72,7 @@ from models.mapper import (
     to_tensor,
     weights_version,
 )
+from models.views import to_camera
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "weights" / "mapper.pt"
 
@@ -121,6 +122,77 @@ class PhotometricAugment:
         if self.occlusion_prob > 0:
             y = _occlude(y, self.occlusion_prob, self.occluders, generator)
         return y
+
+
+@dataclass(frozen=True)
+class ViewAugment:
+    """Another vehicle's camera at the same place, as far as one image can show it: the camera
+    turned by a yaw, pitch and roll drawn uniformly within the ranges, and its focal length
+    scaled by a log-uniform factor, applied as the homography of :mod:`models.views` (what the
+    original did not see is reflected in from its border), in a share ``prob`` of the images.
+    ``tan_half_fov`` is the training images' horizontal half field of view (KITTI's camera:
+    the service's frames are resampled to it before they are embedded)."""
+
+    prob: float = 0.0
+    yaw_deg: float = 6.0
+    pitch_deg: float = 3.0
+    roll_deg: float = 1.5
+    focal_scale: tuple[float, float] = (0.87, 1.15)
+    tan_half_fov: float = 0.5 * 1241 / 718.856
+
+    def __call__(self, x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """Warp (B, 3, H, W) images; randomness only from ``generator`` (on CPU)."""
+        b = x.shape[0]
+        if self.prob <= 0:
+            return x
+        r = torch.rand((b, 5), generator=generator, dtype=torch.float64)
+        on = r[:, 0] < self.prob
+        if not bool(on.any()):
+            return x
+        yaw, pitch, roll = (
+            (2 * r[:, i] - 1) * lim for i, lim in ((1, self.yaw_deg), (2, self.pitch_deg), (3, self.roll_deg))
+        )
+        lo, hi = math.log(self.focal_scale[0]), math.log(self.focal_scale[1])
+        warped = self.warp(x, yaw, pitch, roll, torch.exp(lo + (hi - lo) * r[:, 4]))
+        return torch.where(on.to(x.device)[:, None, None, None], warped, x)
+
+    def warp(
+        self,
+        x: torch.Tensor,
+        yaw_deg: torch.Tensor,
+        pitch_deg: torch.Tensor,
+        roll_deg: torch.Tensor,
+        scale: torch.Tensor,
+    ) -> torch.Tensor:
+        """(B, 3, H, W) images as a camera turned by the (B,) angles (degrees) and with its focal
+        length times ``scale`` (B,) would see them."""
+        b, _, h, w = x.shape
+        rot = _rotation_yxz(*(torch.deg2rad(a.double()) for a in (yaw_deg, pitch_deg, roll_deg)))
+        scale = scale.double()
+        # rays of the new camera's pixels, in normalised image coordinates (x / z, y / z) on the
+        # grid_sample convention (align_corners=False): u = tan_h * (2 (i + 0.5) / w - 1)
+        tan_h, tan_v = self.tan_half_fov, self.tan_half_fov * h / w
+        us = (torch.arange(w, dtype=torch.float64) + 0.5) * 2 / w - 1
+        vs = (torch.arange(h, dtype=torch.float64) + 0.5) * 2 / h - 1
+        gv, gu = torch.meshgrid(vs, us, indexing="ij")
+        rays = torch.stack([gu * tan_h, gv * tan_v, torch.ones_like(gu)], -1).reshape(1, -1, 3)
+        rays = rays * torch.stack([1 / scale, 1 / scale, torch.ones_like(scale)], -1)[:, None, :]
+        src = torch.einsum("bij,bnj->bni", rot, rays)
+        z = src[..., 2].clamp_min(1e-6)
+        grid = torch.stack([src[..., 0] / z / tan_h, src[..., 1] / z / tan_v], -1).reshape(b, h, w, 2)
+        return F.grid_sample(
+            x, grid.to(x.dtype).to(x.device), mode="bilinear", padding_mode="reflection", align_corners=False
+        )
+
+
+def _rotation_yxz(yaw: torch.Tensor, pitch: torch.Tensor, roll: torch.Tensor) -> torch.Tensor:
+    """(B, 3, 3) rotations R_y(yaw) R_x(pitch) R_z(roll) in the camera frame (x right, y down, z ahead)."""
+    c, s = torch.cos, torch.sin
+    one, zero = torch.ones_like(yaw), torch.zeros_like(yaw)
+    ry = torch.stack([c(yaw), zero, s(yaw), zero, one, zero, -s(yaw), zero, c(yaw)], -1).reshape(-1, 3, 3)
+    rx = torch.stack([one, zero, zero, zero, c(pitch), -s(pitch), zero, s(pitch), c(pitch)], -1).reshape(-1, 3, 3)
+    rz = torch.stack([c(roll), -s(roll), zero, s(roll), c(roll), zero, zero, zero, one], -1).reshape(-1, 3, 3)
+    return ry @ rx @ rz
 
 
 def _occlude(x: torch.Tensor, prob: float, boxes: int, generator: torch.Generator) -> torch.Tensor:
@@ -178,6 +250,9 @@ class MapperTrainConfig:
     edl_min_baseline_m: float = 0.1
     denoise: bool = True
     augment: PhotometricAugment = field(default_factory=lambda: PhotometricAugment(veil_prob=0.3, occlusion_prob=0.3))
+    # another vehicle's camera turned and zoomed (ViewAugment), on the encoder's inputs and on
+    # the place loss's second views, with the photometric augmentation
+    view: ViewAugment = field(default_factory=lambda: ViewAugment(prob=0.5))
     # where a sequence has variants: the share of inputs taken from a random variant
     variant_prob: float = 0.6
     # where a sequence has variants, the cross-view place loss (models.losses.
@@ -211,6 +286,11 @@ class MapperTrainConfig:
             raise ConfigError(f"loss weights must be >= 0, got beta={self.beta}, lambda_edl={self.lambda_edl}")
         if not 0.0 <= self.variant_prob <= 1.0:
             raise ConfigError(f"variant_prob is a probability, got {self.variant_prob}")
+        v = self.view
+        if not 0.0 <= v.prob <= 1.0 or min(v.yaw_deg, v.pitch_deg, v.roll_deg) < 0:
+            raise ConfigError(f"the view augmentation needs a probability and ranges >= 0, got {v}")
+        if not 0 < v.focal_scale[0] <= v.focal_scale[1] or v.tan_half_fov <= 0:
+            raise ConfigError(f"the view augmentation needs 0 < focal_scale[0] <= [1] and tan_half_fov > 0, got {v}")
         if self.lambda_place < 0 or self.place_temperature <= 0 or self.place_ignore_m < 0:
             raise ConfigError(
                 f"need lambda_place >= 0, place_temperature > 0 and place_ignore_m >= 0, got {self.lambda_place}, "
@@ -250,8 +330,14 @@ def _load_images(
         from tqdm import tqdm
 
         it = tqdm(frames, desc=desc, unit="img", leave=False)
-    # read at the service's size first, then the mapper's own resize: the same path as an upload
-    return np.stack([resize_images(load_image(seq.image_paths[int(f)], SERVICE_IMAGE_SIZE), model_conf)[0] for f in it])
+    # read at the service's size first, seen through the encoder's camera (another vehicle's
+    # render is resampled to it), then the mapper's own resize: the same path as an upload
+    camera = seq.intrinsics.scaled(*SERVICE_IMAGE_SIZE)
+
+    def one(f: int) -> np.ndarray:
+        return resize_images(to_camera(load_image(seq.image_paths[f], SERVICE_IMAGE_SIZE)[None], camera), model_conf)[0]
+
+    return np.stack([one(int(f)) for f in it])
 
 
 def load_keyframes(
@@ -639,11 +725,11 @@ def train_mapper(
                 seen_from, pos = inputs
             else:
                 seen_from = clean
-            noisy = conf.augment(seen_from, gen) if conf.denoise else seen_from
+            noisy = conf.augment(conf.view(seen_from, gen), gen) if conf.denoise else seen_from
             second = ignore = None
             if inputs is not None and conf.lambda_place > 0:
                 second = _second_views(train, batch, rng, conf.device)
-                second = conf.augment(second, gen) if conf.denoise else second
+                second = conf.augment(conf.view(second, gen), gen) if conf.denoise else second
                 ignore = _place_ignore(train, batch, conf.place_ignore_m, conf.device)
             warm = conf.warmup * total_steps
             terms = mapper_loss(

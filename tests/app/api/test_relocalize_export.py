@@ -132,6 +132,31 @@ def test_the_background_worker_trains_heads_only_while_uploads_pause(client: Tes
     assert builder.train_one_head() and len(list(heads.glob("*.pt"))) == 1
 
 
+def test_another_vehicles_wider_camera_is_seen_through_the_maps_when_it_sends_its_intrinsics(
+    client: TestClient, mapped: dict, drive: Drive
+) -> None:
+    import cv2
+
+    from models.data.kitti import Intrinsics
+    from models.views import to_camera
+
+    frames = mapped["body"]["frames"]
+    kf = next(f for f in frames[8:] if f["keyframe_id"] is not None)
+    ours = Intrinsics(**drive.camera)
+    # the keyframe as a camera 95 degrees wide would have taken it from the same place
+    fx = ours.width / (2 * np.tan(np.radians(95) / 2))
+    wide = Intrinsics(fx, fx * ours.fy / ours.fx, ours.cx, ours.cy, ours.width, ours.height)
+    rgb = cv2.cvtColor(
+        cv2.imdecode(np.frombuffer(drive.pngs[kf["index"]], np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB
+    )
+    png = cv2.imencode(".png", cv2.cvtColor(to_camera(rgb[None], ours, wide)[0], cv2.COLOR_RGB2BGR))[1].tobytes()
+    told = relocalize(client, mapped["map_id"], png, camera=json.dumps(wide.as_dict()))
+    untold = relocalize(client, mapped["map_id"], png)
+    assert told["keyframe_id"] == kf["keyframe_id"]
+    # seen through the map's camera the wide frame is the keyframe again, to two resamplings
+    assert told["distance"] < 0.05 < untold["distance"]
+
+
 def test_relocalize_errors(client: TestClient, mapped: dict, drive: Drive) -> None:
     url = f"/v1/maps/{mapped['map_id']}/relocalize"
     png = {"image": ("q.png", drive.pngs[3], "image/png")}

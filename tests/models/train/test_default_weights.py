@@ -21,6 +21,7 @@ def test_quick_recipe_builds_loadable_weights_and_a_manifest(tmp_path):
     # each drive also rendered under one variant, the next in turn, and the mapper saw them
     assert manifest["data"]["variants"] == {"101": ["101_dusk"], "102": ["102_fog"], "109": ["109_rain"]}
     assert mapper.metadata["training_data"]["variants"] == manifest["data"]["variants"]
+    assert mapper.metadata["train_config"]["view"]["prob"] == Recipe.quick().mapper_view_prob > 0
     assert (tmp_path / "work" / "data" / "poses" / "102_fog.txt").is_file()
     assert meta["training_data"]["train_sequences"] == ["101", "102"]
     assert vo.config.channels == (8, 16, 16, 32, 32)
@@ -63,5 +64,9 @@ def test_variant_options_are_the_conditions_a_lane_and_a_rig_of_each_drive():
     with pytest.raises(ConfigError, match="unknown mapper variant"):
         variant_options("sunny", 101)
     every = drive_variants(Recipe())
-    assert all(len(set(v)) == 4 for v in every.values())
+    # four in turn, and another vehicle's camera for every drive (once, where it is its turn)
+    assert all(4 <= len(set(v)) == len(v) <= 5 and f"{d}_rig" in v for d, v in every.items())
     assert {name.split("_", 1)[1] for v in every.values() for name in v} == set(MAPPER_VARIANTS)
+    assert sum(len(v) == 4 for v in every.values()) == 3  # the drives whose turn holds the rig
+    with pytest.raises(ConfigError, match="unknown mapper variants"):
+        drive_variants(Recipe(every_drive_variants=("sunny",)))

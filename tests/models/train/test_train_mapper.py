@@ -18,11 +18,13 @@ from models.train.mapper import (
     KeyframeData,
     MapperTrainConfig,
     PhotometricAugment,
+    ViewAugment,
     train_mapper,
     train_mapper_command,
     triplets,
 )
 from models.train.reloc_head import train_reloc_head_command
+from tests.models.test_views import ray_scene
 
 STEP_M = 0.5
 
@@ -339,3 +341,76 @@ def test_the_veil_pulls_chosen_images_towards_one_grey():
     grey = (y[veiled] - 0.5 * x[veiled]) / 0.5
     assert float((grey.flatten(1).amax(1) - grey.flatten(1).amin(1)).max()) < 1e-4
     torch.testing.assert_close(y[~veiled], x[~veiled])
+
+
+def _turned(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """R_y(yaw) R_x(pitch) R_z(roll), degrees, in the camera frame (x right, y down, z ahead)."""
+    y, p, r = np.radians([yaw, pitch, roll])
+    ry = np.array([[np.cos(y), 0, np.sin(y)], [0, 1, 0], [-np.sin(y), 0, np.cos(y)]])
+    rx = np.array([[1, 0, 0], [0, np.cos(p), -np.sin(p)], [0, np.sin(p), np.cos(p)]])
+    rz = np.array([[np.cos(r), -np.sin(r), 0], [np.sin(r), np.cos(r), 0], [0, 0, 1]])
+    return ry @ rx @ rz
+
+
+def test_the_view_augment_shows_what_a_turned_and_zoomed_camera_would_see():
+    from models.data.kitti import Intrinsics
+
+    aug = ViewAugment(prob=1.0)
+    w, h = 208, 64
+    fx = w / (2 * aug.tan_half_fov)
+    camera = Intrinsics(fx, fx, (w - 1) / 2, (h - 1) / 2, w, h)  # ViewAugment's: centred, square pixels
+    x = to_tensor(ray_scene(camera))
+    cases = [(4.0, -2.0, 1.0, 1.0), (0.0, 0.0, 0.0, 1.12), (-5.0, 2.5, -1.5, 1.1)]
+    for yaw, pitch, roll, scale in cases:
+        y = aug.warp(x, *(torch.tensor([v]) for v in (yaw, pitch, roll, scale)))
+        zoomed = Intrinsics(fx * scale, fx * scale, camera.cx, camera.cy, w, h)
+        truth = to_tensor(ray_scene(zoomed, _turned(yaw, pitch, roll)))
+        # inside what the original saw (a zoom-in sees nothing new; a turn loses a margin)
+        inner = (..., slice(h // 5, h - h // 5), slice(w // 6, w - w // 6))
+        err, change = (float((a[inner] - truth[inner]).abs().mean()) for a in (y, x))
+        assert err < 0.004 and change > 4 * err, (yaw, pitch, roll, scale)  # the test sees the change
+    # no change at all is the identity
+    same = aug.warp(x, *(torch.tensor([v]) for v in (0.0, 0.0, 0.0, 1.0)))
+    torch.testing.assert_close(same, x, atol=1e-5, rtol=0)
+
+
+def test_the_view_augment_turns_its_share_of_the_images_and_no_more():
+    x = torch.rand((200, 3, 16, 48), generator=torch.Generator().manual_seed(1))
+    y = ViewAugment(prob=0.4)(x, torch.Generator().manual_seed(0))
+    moved = (y - x).flatten(1).abs().amax(1) > 1e-4
+    assert 0.3 < float(moved.float().mean()) < 0.5
+    torch.testing.assert_close(y[~moved], x[~moved])
+    assert ViewAugment()(x, torch.Generator()) is x  # off by default
+    with pytest.raises(ConfigError, match="view augmentation"):
+        MapperTrainConfig(view=ViewAugment(prob=1.5)).validate()
+    with pytest.raises(ConfigError, match="focal_scale"):
+        MapperTrainConfig(view=ViewAugment(focal_scale=(1.2, 0.9))).validate()
+
+
+def test_a_variant_from_a_wider_camera_is_loaded_as_the_encoders_camera_sees_it(tmp_path):
+    from models.data.kitti import Intrinsics
+    from models.mapper import resize_images
+    from models.train.mapper import load_keyframes
+    from models.views import to_camera
+
+    make_drive(tmp_path)
+    _variant_drive(tmp_path, "00", "00_rig")
+    ours = KITTI_00_INTRINSICS.scaled(416, 128)
+    fx = 416 / (2 * np.tan(np.radians(95) / 2))
+    wide = Intrinsics(fx, fx * ours.fy / ours.fx, ours.cx, ours.cy, 416, 128)
+    write_calib(tmp_path / "sequences" / "00_rig" / "calib.txt", wide)
+    conf = tiny_conf()
+    data = load_keyframes(tmp_path, "00", conf, variants=["00_rig"])
+    assert data.variant_images is not None
+    for j, f in enumerate(data.frames[:3]):
+        raw = cv2.cvtColor(
+            cv2.imread(str(tmp_path / "sequences" / "00_rig" / "image_2" / f"{f:06d}.png")), cv2.COLOR_BGR2RGB
+        )
+        expected = resize_images(to_camera(raw[None], wide), conf.model)[0]
+        np.testing.assert_array_equal(data.variant_images[0, j], expected)
+        assert np.abs(data.variant_images[0, j].astype(int) - resize_images(raw, conf.model)[0]).mean() > 5
+    # the drive of our own camera comes in as it is
+    base = cv2.cvtColor(
+        cv2.imread(str(tmp_path / "sequences" / "00" / "image_2" / f"{data.frames[0]:06d}.png")), cv2.COLOR_BGR2RGB
+    )
+    np.testing.assert_array_equal(data.images[0], resize_images(base, conf.model)[0])

@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+
+from models.data.kitti import Intrinsics
+from models.errors import ShapeError
+from models.views import CANONICAL_CAMERA, homography, is_canonical, same_camera, to_camera
+
+
+def ray_scene(camera: Intrinsics, rotation: np.ndarray | None = None) -> np.ndarray:
+    """One (1, H, W, 3) uint8 view of a world painted on the sphere of directions: each pixel's
+    colour a smooth function of its ray in the world frame (``rotation``: camera -> world)."""
+    r = np.eye(3) if rotation is None else rotation
+    v, u = np.mgrid[0 : camera.height, 0 : camera.width].astype(np.float64)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(camera.K).T @ r.T
+    x, y = rays[..., 0] / rays[..., 2], rays[..., 1] / rays[..., 2]
+    img = np.stack([np.sin(4 * x), np.cos(5 * y + x), np.sin(3 * x * y + 2 * y)], -1)
+    return ((img * 0.5 + 0.5) * 255).round().astype(np.uint8)[None]
+
+
+def wider(camera: Intrinsics, fov_deg: float, centre_shift_px: float = 0.0) -> Intrinsics:
+    fx = camera.width / (2 * np.tan(np.radians(fov_deg) / 2))
+    return Intrinsics(
+        fx, fx * camera.fy / camera.fx, camera.cx + centre_shift_px, camera.cy, camera.width, camera.height
+    )
+
+
+def test_a_wider_camera_is_resampled_to_what_the_canonical_one_sees():
+    vehicle = wider(CANONICAL_CAMERA, 95.0, centre_shift_px=6.0)
+    truth = ray_scene(CANONICAL_CAMERA).astype(np.float64)
+    seen = ray_scene(vehicle)
+    as_canonical = to_camera(seen, vehicle).astype(np.float64)
+    assert as_canonical.shape == truth.shape
+    # the wider view holds everything the canonical one sees: the whole frame agrees to
+    # interpolation error, where the raw frame is another picture
+    assert np.abs(as_canonical - truth).mean() < 1.5
+    assert np.abs(seen.astype(np.float64) - truth).mean() > 20
+
+
+def test_a_narrower_camera_fills_the_centre_exactly_and_reflects_the_rest():
+    tele = wider(CANONICAL_CAMERA, 70.0)
+    out = to_camera(ray_scene(tele), tele).astype(np.float64)
+    truth = ray_scene(CANONICAL_CAMERA).astype(np.float64)
+    # the tele camera saw the central 0.82 of the canonical frame's width
+    h, w = truth.shape[1:3]
+    inner = (slice(None), slice(h // 8, h - h // 8), slice(w // 8, w - w // 8))
+    assert np.abs(out[inner] - truth[inner]).mean() < 1.5
+    assert np.isfinite(out).all() and out.shape == truth.shape
+
+
+def test_the_same_camera_at_another_size_passes_unchanged():
+    full = Intrinsics(718.856, 718.856, 607.1928, 185.2157, 1241, 376)  # KITTI's, as a vehicle sends it
+    images = ray_scene(CANONICAL_CAMERA)
+    assert to_camera(images, full) is images
+    assert is_canonical(full) and not is_canonical(wider(full, 95.0))
+    assert same_camera(CANONICAL_CAMERA, CANONICAL_CAMERA)
+    assert not same_camera(CANONICAL_CAMERA, CANONICAL_CAMERA.scaled(208, 64))
+
+
+def test_the_homography_maps_pixels_through_the_rotation():
+    yaw = np.radians(5.0)
+    rot = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+    m = homography(CANONICAL_CAMERA, CANONICAL_CAMERA, rot)
+    # the principal point of the turned camera looks along its optical axis, which the original
+    # sees at fx tan(yaw) right of its own principal point
+    p = m @ np.array([CANONICAL_CAMERA.cx, CANONICAL_CAMERA.cy, 1.0])
+    assert p[0] / p[2] == pytest.approx(CANONICAL_CAMERA.cx + CANONICAL_CAMERA.fx * np.tan(yaw))
+    assert p[1] / p[2] == pytest.approx(CANONICAL_CAMERA.cy)
+    with pytest.raises(ShapeError, match="3x3"):
+        homography(CANONICAL_CAMERA, CANONICAL_CAMERA, np.eye(4))
+
+
+def test_to_camera_refuses_what_is_not_rgb_uint8():
+    with pytest.raises(ShapeError, match="uint8 RGB"):
+        to_camera(np.zeros((1, 8, 8, 3), np.float32), CANONICAL_CAMERA)
+    with pytest.raises(ShapeError, match="uint8 RGB"):
+        to_camera(np.zeros((8, 8, 3), np.uint8), CANONICAL_CAMERA)
