@@ -105,7 +105,7 @@ def load_frames(seq: Any, frames: np.ndarray) -> np.ndarray:
 def descriptors(images: np.ndarray, encoder: Any, camera: Any = None) -> dict[str, np.ndarray]:
     """Each method's descriptors of RGB frames. ``camera`` (the frames' intrinsics) is for the
     encoder, which sees them through the map's camera as the service does; the baselines get the
-    frames as taken, which suits them better (BENCHMARKS §12d)."""
+    frames as taken (``main`` scores them on the resampled frames as well)."""
     from models.baselines import hog_descriptors, thumbnail_descriptors
     from models.mapper import embed_images
 

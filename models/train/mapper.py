@@ -72,7 +72,7 @@ from models.mapper import (
     to_tensor,
     weights_version,
 )
-from models.views import to_camera
+from models.views import CANONICAL_CAMERA, to_camera
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "weights" / "mapper.pt"
 
@@ -138,7 +138,7 @@ class ViewAugment:
     pitch_deg: float = 3.0
     roll_deg: float = 1.5
     focal_scale: tuple[float, float] = (0.87, 1.15)
-    tan_half_fov: float = 0.5 * 1241 / 718.856
+    tan_half_fov: float = CANONICAL_CAMERA.width / (2 * CANONICAL_CAMERA.fx)
 
     def __call__(self, x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         """Warp (B, 3, H, W) images; randomness only from ``generator`` (on CPU)."""
@@ -251,8 +251,9 @@ class MapperTrainConfig:
     denoise: bool = True
     augment: PhotometricAugment = field(default_factory=lambda: PhotometricAugment(veil_prob=0.3, occlusion_prob=0.3))
     # another vehicle's camera turned and zoomed (ViewAugment), on the encoder's inputs and on
-    # the place loss's second views, with the photometric augmentation
-    view: ViewAugment = field(default_factory=lambda: ViewAugment(prob=0.5))
+    # the place loss's second views, with the photometric augmentation: in a quarter of them,
+    # where half cost dusk and winter 11 points (BENCHMARKS §12d)
+    view: ViewAugment = field(default_factory=lambda: ViewAugment(prob=0.25))
     # where a sequence has variants: the share of inputs taken from a random variant
     variant_prob: float = 0.6
     # where a sequence has variants, the cross-view place loss (models.losses.
