@@ -1,7 +1,10 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
 from models.data.kitti import Intrinsics
+from models.data.synth.conditions import CameraRig
 from models.errors import ShapeError
 from models.views import CANONICAL_CAMERA, homography, is_canonical, same_camera, to_camera
 
@@ -18,10 +21,9 @@ def ray_scene(camera: Intrinsics, rotation: np.ndarray | None = None) -> np.ndar
 
 
 def wider(camera: Intrinsics, fov_deg: float, centre_shift_px: float = 0.0) -> Intrinsics:
-    fx = camera.width / (2 * np.tan(np.radians(fov_deg) / 2))
-    return Intrinsics(
-        fx, fx * camera.fy / camera.fx, camera.cx + centre_shift_px, camera.cy, camera.width, camera.height
-    )
+    """``camera`` with another field of view (as the renderer's rig has it) and its centre moved."""
+    other = CameraRig(fov_deg=fov_deg).intrinsics(camera)
+    return dataclasses.replace(other, cx=other.cx + centre_shift_px)
 
 
 def test_a_wider_camera_is_resampled_to_what_the_canonical_one_sees():

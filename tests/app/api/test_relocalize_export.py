@@ -138,14 +138,14 @@ def test_another_vehicles_wider_camera_is_seen_through_the_maps_when_it_sends_it
     import cv2
 
     from models.data.kitti import Intrinsics
+    from models.data.synth.conditions import CameraRig
     from models.views import to_camera
 
     frames = mapped["body"]["frames"]
     kf = next(f for f in frames[8:] if f["keyframe_id"] is not None)
     ours = Intrinsics(**drive.camera)
     # the keyframe as a camera 95 degrees wide would have taken it from the same place
-    fx = ours.width / (2 * np.tan(np.radians(95) / 2))
-    wide = Intrinsics(fx, fx * ours.fy / ours.fx, ours.cx, ours.cy, ours.width, ours.height)
+    wide = CameraRig(fov_deg=95).intrinsics(ours)
     rgb = cv2.cvtColor(
         cv2.imdecode(np.frombuffer(drive.pngs[kf["index"]], np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB
     )

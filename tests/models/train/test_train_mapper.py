@@ -388,16 +388,14 @@ def test_the_view_augment_turns_its_share_of_the_images_and_no_more():
 
 
 def test_a_variant_from_a_wider_camera_is_loaded_as_the_encoders_camera_sees_it(tmp_path):
-    from models.data.kitti import Intrinsics
+    from models.data.synth.conditions import CameraRig
     from models.mapper import resize_images
     from models.train.mapper import load_keyframes
     from models.views import to_camera
 
     make_drive(tmp_path)
     _variant_drive(tmp_path, "00", "00_rig")
-    ours = KITTI_00_INTRINSICS.scaled(416, 128)
-    fx = 416 / (2 * np.tan(np.radians(95) / 2))
-    wide = Intrinsics(fx, fx * ours.fy / ours.fx, ours.cx, ours.cy, 416, 128)
+    wide = CameraRig(fov_deg=95).intrinsics(KITTI_00_INTRINSICS.scaled(416, 128))
     write_calib(tmp_path / "sequences" / "00_rig" / "calib.txt", wide)
     conf = tiny_conf()
     data = load_keyframes(tmp_path, "00", conf, variants=["00_rig"])
