@@ -19,6 +19,7 @@ for every option).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +42,7 @@ class Option:
     # refinement (models.loops.pair_motion: MAGSAC from scratch, the road's scale with no
     # prior, else a second keyframe's direction, else the rotation alone)
     geometry: str = "vo"
+    fb_check: bool = True  # pairs: the flow both ways, or forward only (LoopConfig.fb_check)
 
 
 OPTIONS = [
@@ -49,6 +51,8 @@ OPTIONS = [
     Option("dis-fine, plain flow, no mirror", warp_refine=False, mirror_tta=False),
     Option("dis-medium, plain flow, mirror", flow="dis-medium", warp_refine=False),
     Option("pair geometry, two keyframes (the service now)", warp_refine=False, geometry="pairs"),
+    Option("pair geometry, forward flow only", warp_refine=False, geometry="pairs", fb_check=False),
+    Option("pair geometry, dis-medium both ways", flow="dis-medium", warp_refine=False, geometry="pairs"),
 ]
 
 
@@ -94,7 +98,7 @@ def main(argv: list[str] | None = None) -> None:
     index = BruteForceIndex(embed_images(encoder, kf_images))
     intr = base.intrinsics.scaled(*size)
 
-    from models.loops import pair_motion
+    from models.loops import RELOC_PAIR_CONFIG, pair_motion
     from models.reloc import KeyframeSet, LooseRelocConfig, relocalize_loose
 
     keyframes = KeyframeSet(poses=poses[kf], embeddings=index.embeddings, images=kf_images)
@@ -105,8 +109,10 @@ def main(argv: list[str] | None = None) -> None:
             flow = flow_from_key(o.flow)
             counts = methods.setdefault(o.label, {})
 
+            pair_conf = dataclasses.replace(RELOC_PAIR_CONFIG, fb_check=o.fb_check)
+
             def motion(kf_id: int, a: np.ndarray, b: np.ndarray) -> Any:
-                return pair_motion(flow, a, b, intr, 1.65)
+                return pair_motion(flow, a, b, intr, 1.65, conf=pair_conf)
 
             def refined(k: int, q_image: np.ndarray, q_embedding: np.ndarray) -> np.ndarray:
                 r = relocalize_loose(

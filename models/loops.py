@@ -65,6 +65,9 @@ class LoopConfig:
     # (BENCHMARKS §12b), but make demo's one-lane map went 0.37 -> 0.49 m with it, so the loop
     # closer keeps it off
     fallback_fb_px: float = 0.15
+    # the flow back as well, to keep only correspondences that close the round trip; without
+    # it only the forward flow is computed and MAGSAC and the robust fit alone reject outliers
+    fb_check: bool = True
     min_inlier_share: float = 0.6
     max_baseline_m: float = 8.0
     max_rotation_deg: float = 30.0
@@ -237,9 +240,12 @@ def verify_relative_pose(
 
     if image_a.shape != image_b.shape or image_a.ndim != 3:
         raise ShapeError(f"verify_relative_pose: images {image_a.shape} and {image_b.shape} must be one (H, W, 3)")
-    fwd, bwd = (f[0] for f in forward_backward(flow, image_a[None], image_b[None]))
+    if conf.fb_check:
+        fwd, bwd = (f[0] for f in forward_backward(flow, image_a[None], image_b[None]))
+    else:
+        fwd, bwd = flow(image_a[None], image_b[None])[0], None
     p1, p2 = consistent_points(fwd, bwd, step=4, max_fb_px=conf.max_fb_px)
-    if p1.shape[1] < conf.min_points and conf.fallback_fb_px > conf.max_fb_px:
+    if bwd is not None and p1.shape[1] < conf.min_points and conf.fallback_fb_px > conf.max_fb_px:
         p1, p2 = consistent_points(fwd, bwd, step=4, max_fb_px=conf.fallback_fb_px)
     if intrinsics_b is not None and intrinsics_b != intrinsics:
         H = intrinsics.K @ np.linalg.inv(intrinsics_b.K)

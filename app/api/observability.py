@@ -120,6 +120,13 @@ class _ServiceCollector:
         for lane in self.services.pipeline.lanes():
             queued.add_metric([lane.name], lane.waiting)
         yield queued
+        images = self.services.keyframe_images
+        reads = CounterMetricFamily(
+            "atdn_keyframe_image_reads", "Keyframe images asked of the decoded-image cache", labels=["outcome"]
+        )
+        reads.add_metric(["hit"], images.hits)
+        reads.add_metric(["miss"], images.misses)
+        yield reads
         sizes = GaugeMetricFamily("atdn_index_vectors", "Vectors in each loaded map index", labels=["map_id"])
         for map_id, n in sorted(self.services.index.sizes().items()):
             sizes.add_metric([str(map_id)], n)

@@ -43,6 +43,13 @@ class Settings(BaseSettings):
         "(an even stride past it), so a query's cost stays flat as the map grows.",
     )
 
+    keyframe_image_cache: int = Field(
+        default=256,
+        ge=0,
+        description="Keyframe images kept decoded in memory for relocalization's refinement and the loop "
+        "verification (about 160 kB each at 416x128; 0: none).",
+    )
+
     max_upload_mb: int = Field(default=64, ge=1, description="Largest request body accepted, in MiB.")
     max_batch_frames: int = Field(default=64, ge=1, description="Most frames in one ingest batch.")
     max_image_pixels: int = Field(

@@ -18,6 +18,7 @@ from app.db import migrate
 from app.db.engine import engine_from_settings, session_factory
 from app.index.manager import IndexManager
 from app.services.activity import UploadActivity
+from app.services.images import DecodedImages
 from app.services.pipeline import DEFAULT_WEIGHTS_DIR, Pipeline
 from models.keyframes import KeyframeConfig
 
@@ -56,6 +57,8 @@ class Services:
     counters: Counters = field(default_factory=Counters)
     # this process's uploads in flight: the in-process worker gives way to them
     activity: UploadActivity = field(default_factory=UploadActivity)
+    # keyframe images decoded, for relocalization's refinement and the loop verification
+    keyframe_images: DecodedImages = field(default_factory=lambda: DecodedImages(0))
     # maps whose index is due a save, for the saver thread (started on the first one)
     _save_due: set[int] = field(default_factory=set, repr=False)
     _save_wake: threading.Event = field(default_factory=threading.Event, repr=False)
@@ -137,4 +140,5 @@ def build_services(settings: Settings, pipeline: Pipeline | None = None) -> Serv
         sessions=factory,
         index=IndexManager.from_settings(settings, factory),
         pipeline=pipe,
+        keyframe_images=DecodedImages(settings.keyframe_image_cache),
     )

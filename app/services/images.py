@@ -7,6 +7,10 @@ is spent on it. Only PNG and JPEG are accepted.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+
 import numpy as np
 
 from app.core.errors import InvalidInput, PayloadTooLarge
@@ -93,3 +97,45 @@ def encode_png(image: np.ndarray) -> bytes:
 def check_total(size: int, limit: int, what: str) -> None:
     if size > limit:
         raise PayloadTooLarge(f"{what} is {size} bytes, more than the {limit} allowed")
+
+
+class DecodedImages:
+    """The last ``capacity`` keyframe images decoded, by keyframe id (least recently used out).
+
+    A keyframe's image never changes and its id is never reused (``app.db.models``), so an
+    entry can be stale only once its keyframe is deleted, and then nothing asks for it. The
+    arrays are read-only: a caller that changed one would change it for the next caller.
+    Relocalization's refinement reads the nearest keyframe's image on every query, and queries
+    from one vehicle come back to the same few keyframes (BENCHMARKS §11h).
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = max(0, int(capacity))
+        self._images: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, keyframe_id: int, load: Callable[[], np.ndarray]) -> np.ndarray:
+        """The image of ``keyframe_id``, from ``load()`` (outside the lock) if not held."""
+        key = int(keyframe_id)
+        with self._lock:
+            image = self._images.get(key)
+            if image is not None:
+                self._images.move_to_end(key)
+                self.hits += 1
+                return image
+            self.misses += 1
+        image = load()
+        image.setflags(write=False)
+        if self.capacity:
+            with self._lock:
+                self._images[key] = image
+                self._images.move_to_end(key)
+                while len(self._images) > self.capacity:
+                    self._images.popitem(last=False)
+        return image
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._images)

@@ -1,4 +1,4 @@
-"""First come, first served: the pipeline's inference lanes.
+"""First come, first served: the pipeline's inference lanes, and the queries' torch thread.
 
 An upload batch holds the cores for seconds. With Python's own lock, whoever asks at the moment
 of release wins, so under a fleet's load one vehicle's batch can wait behind many others' while
@@ -10,10 +10,16 @@ exports as ``atdn_stage_seconds_total`` and ``atdn_stage_frames_total`` (the cou
 
 from __future__ import annotations
 
+import ctypes
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 from types import TracebackType
+from typing import TypeVar
+
+T = TypeVar("T")
 
 
 class Lane:
@@ -86,4 +92,48 @@ class Lane:
         self.release()
 
 
-__all__ = ["Lane"]
+def _one_openmp_thread() -> int:
+    """Give the calling thread one OpenMP thread for torch, and no other thread; returns the
+    number torch now runs this thread's work on.
+
+    ``torch.set_num_threads`` cannot do it: it also sets the default that every thread started
+    later takes on its first parallel call, the upload batches' included. OpenMP's own
+    ``omp_set_num_threads`` sets the count of the calling thread alone; torch reads it back
+    (``torch.get_num_threads``) and so do its convolutions. So torch's lazy per-thread set-up
+    runs first (it would set the count back), and then libgomp, the OpenMP runtime that torch
+    ships with, is told. Where torch has no libgomp of its own nothing is changed."""
+    import torch
+
+    torch.get_num_threads()  # torch's per-thread set-up, which applies the process default
+    runtime = Path(torch.__file__).parent / "lib" / "libgomp.so.1"
+    if runtime.exists():
+        ctypes.CDLL(str(runtime)).omp_set_num_threads(1)
+    return int(torch.get_num_threads())
+
+
+class TorchThread:
+    """A thread of its own that runs small torch calls on one core.
+
+    A lone query's embedding is a batch of one. Handed to a server thread with torch's two
+    threads, it waited to wake the second one, which had gone to sleep between requests: 4.5
+    ms p50 against 2.1 ms on one thread (BENCHMARKS §11b). The uploads keep both threads.
+    """
+
+    def __init__(self, name: str) -> None:
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix=name)
+        self._threads: int | None = None
+
+    @property
+    def threads(self) -> int:
+        """The torch threads the calls run on (1 where the OpenMP runtime took the setting)."""
+        if self._threads is None:
+            self._threads = self._pool.submit(_one_openmp_thread).result()
+        return self._threads
+
+    def run(self, fn: Callable[[], T]) -> T:
+        """``fn()`` on the thread; its exceptions are raised here."""
+        self.threads  # noqa: B018 - the thread set up before its first call
+        return self._pool.submit(fn).result()
+
+
+__all__ = ["Lane", "TorchThread"]

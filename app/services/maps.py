@@ -265,8 +265,13 @@ def keyframe_image(services: Services, *, keyframe_id: int) -> bytes:
 
 
 def decoded_keyframe_image(services: Services, keyframe_id: int) -> np.ndarray:
-    """A keyframe's stored image, decoded: (H, W, 3) uint8 RGB at the pipeline's size (what
-    relocalization's refinement and loop verification compare a query with)."""
+    """A keyframe's stored image, decoded: (H, W, 3) uint8 RGB at the pipeline's size, read-only
+    (what relocalization's refinement and loop verification compare a query with); the last
+    ``Settings.keyframe_image_cache`` of them are kept decoded."""
     width, height = services.pipeline.image_size
-    jpeg = keyframe_image(services, keyframe_id=keyframe_id)
-    return decode_image(jpeg, name=f"keyframe {keyframe_id}", max_pixels=width * height)
+
+    def load() -> np.ndarray:
+        jpeg = keyframe_image(services, keyframe_id=keyframe_id)
+        return decode_image(jpeg, name=f"keyframe {keyframe_id}", max_pixels=width * height)
+
+    return services.keyframe_images.get(keyframe_id, load)

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import InvalidInput, NotFound
-from app.services.lanes import Lane
+from app.services.lanes import Lane, TorchThread
 from models.data.kitti import Intrinsics
 from models.flow import FlowEstimator, flow_from_key
 from models.keyframes import KeyframeConfig, KeyframeSelector
@@ -41,6 +41,8 @@ from models.speed import SpeedTrack
 from models.vo import VisualOdometry, VOMode, weights_version
 
 DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "models" / "weights"
+# Pipeline.embed runs batches of up to this many images on the queries' one-core torch thread
+QUERY_TORCH_MAX_IMAGES = 4
 
 
 @dataclass
@@ -149,6 +151,7 @@ class Pipeline:
         self._loading = threading.RLock()  # the models' lazy loading, never held for inference
         self._lock = Lane("uploads", self.times.add)  # the lane of uploads, the worker and merges
         self._query_lane = Lane("queries", self.times.add)  # the lane of relocalization queries
+        self._query_torch = TorchThread("query-torch")  # the queries' small embeddings, on one core
 
     # ------------------------------------------------------------------ models
 
@@ -230,9 +233,15 @@ class Pipeline:
         """Embeddings (N, D) of RGB images (N, H, W, 3) uint8 by the given encoder, in the
         query lane; ``camera``, their intrinsics where known (``models.mapper.embed_images``)."""
         encoder = self.encoders.get(encoder_version)
+
+        def run() -> np.ndarray:
+            return embed_images(encoder, images, self.device, camera=camera)
+
         with self._query_lane:
             t0 = time.perf_counter()
-            out = embed_images(encoder, images, self.device, camera=camera)
+            # a query's one image on a thread of its own with one torch thread; batches on both
+            small = len(images) <= QUERY_TORCH_MAX_IMAGES and self.device == "cpu"
+            out = self._query_torch.run(run) if small else run()
             self.times.add("encoder", time.perf_counter() - t0, len(images))
         return out
 

@@ -62,6 +62,24 @@ def test_verification_recovers_the_metric_pose_of_a_revisit(two_passes, flow) ->
     assert max(errors) < 1.0, errors
 
 
+def test_verification_without_the_flow_back_computes_one_direction_and_keeps_more_points(two_passes, flow) -> None:  # type: ignore[no-untyped-def]
+    first, second = two_passes
+    calls: list[int] = []
+
+    def forward_only(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        calls.append(len(a))
+        return flow(a, b)
+
+    a, b = _rgb(first, 40), _rgb(second, 42)
+    both = verify_relative_pose(flow, a, b, first.intrinsics, 1.65, LoopConfig())
+    one = verify_relative_pose(forward_only, a, b, first.intrinsics, 1.65, LoopConfig(fb_check=False))
+    assert calls == [1]  # the estimator has no forward_backward: one direction, asked once
+    assert one.accepted and both.accepted
+    assert one.stats["points"] > both.stats["points"]  # nothing is dropped for its round trip
+    truth = se3_inverse(first.require_poses()[40]) @ second.require_poses()[42]
+    assert np.linalg.norm(one.T_a_b[:3, 3] - truth[:3, 3]) < 0.5
+
+
 def test_verification_rejects_look_alike_places(two_passes, flow) -> None:  # type: ignore[no-untyped-def]
     first, second = two_passes
     gt = first.require_poses()

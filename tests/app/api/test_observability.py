@@ -29,13 +29,16 @@ def test_metrics_count_uploads_relocalizations_and_requests(client: TestClient, 
     files, data = frames_form(drive, 0, 8)
     body = client.post(f"/v1/sessions/{session_id}/frames", files=files, data=data).json()
     map_id = client.get(f"/v1/sessions/{session_id}").json()["map_id"]
-    r = client.post(f"/v1/maps/{map_id}/relocalize", files={"image": ("q.png", drive.pngs[3], "image/png")})
-    assert r.status_code == 200
+    for _ in range(2):  # the same query twice: its keyframe's image is read once, then remembered
+        r = client.post(f"/v1/maps/{map_id}/relocalize", files={"image": ("q.png", drive.pngs[3], "image/png")})
+        assert r.status_code == 200
     m = _samples(client.get("/metrics").text)
     assert m[("atdn_frames_ingested_total", ())] == 8
     assert m[("atdn_keyframes_added_total", ())] == body["keyframes_added"] > 0
     outcomes = {o: m[("atdn_relocalizations_total", (("outcome", o),))] for o in ("match", "outlier")}
-    assert sum(outcomes.values()) == 1
+    assert sum(outcomes.values()) == 2
+    reads = {o: m[("atdn_keyframe_image_reads_total", (("outcome", o),))] for o in ("hit", "miss")}
+    assert reads["miss"] >= 1 and reads["hit"] >= 1, reads
     route = (("method", "POST"), ("route", "/v1/sessions/{session_id}/frames"), ("status", "200"))
     assert m[("atdn_http_requests_total", route)] == 1  # the template, not the id
     assert m[("atdn_http_request_seconds_count", route[:2])] == 1
@@ -48,13 +51,13 @@ def test_metrics_count_uploads_relocalizations_and_requests(client: TestClient, 
     key = ("atdn_stage_frames_total", (("stage", "decode"),))
     assert m[key] - before.get(key, 0.0) == 8
     # each lane counts its callers' waits: the upload took its lane once, the query its own
-    # twice or more (the embedding, then each pair it refines against)
+    # twice or more a query (the embedding, then each pair it refines against)
     waits = {
         lane: m[("atdn_stage_frames_total", (("stage", f"{lane}_wait"),))]
         - before.get(("atdn_stage_frames_total", (("stage", f"{lane}_wait"),)), 0.0)
         for lane in ("uploads", "queries")
     }
-    assert waits["uploads"] == 1 and waits["queries"] >= 2, waits
+    assert waits["uploads"] == 1 and waits["queries"] >= 4, waits
     for lane in ("uploads", "queries"):
         assert m[("atdn_inference_waiting", (("lane", lane),))] == 0  # nothing queued now
 

@@ -43,6 +43,19 @@ def test_a_keyframe_finds_itself(client: TestClient, mapped: dict, drive: Drive)
     np.testing.assert_allclose(np.array(ans["pose"])[[3, 7, 11]], np.array(kf["pose"])[[3, 7, 11]], atol=0.15)
 
 
+def test_a_query_asked_again_reads_its_keyframes_image_from_memory_and_answers_the_same(
+    client: TestClient, mapped: dict, drive: Drive
+) -> None:
+    cache = client.app.state.services.keyframe_images
+    query = next(f["index"] for f in mapped["body"]["frames"][10:] if f["keyframe_id"] is None)
+    first = relocalize(client, mapped["map_id"], drive.pngs[query])
+    hits, misses = cache.hits, cache.misses
+    again = relocalize(client, mapped["map_id"], drive.pngs[query])
+    assert again["keyframe_id"] == first["keyframe_id"] and again["refinement"] == first["refinement"] == "pair"
+    assert cache.misses == misses and cache.hits > hits  # the decoded image, not the database's JPEG
+    np.testing.assert_allclose(again["pose"], first["pose"], atol=1e-9)
+
+
 def test_a_frame_between_keyframes_is_placed_near_its_true_pose(client: TestClient, mapped: dict, drive: Drive) -> None:
     frames = mapped["body"]["frames"]
     est = G.to_homogeneous(np.array([f["pose"] for f in frames]))

@@ -108,3 +108,43 @@ def test_a_caller_that_stops_waiting_does_not_hold_up_those_behind_it(monkeypatc
     behind.join(10)
     assert len(errors) == 1 and got == ["behind"]
     assert lane.waiting == 0
+
+
+def test_the_torch_thread_runs_on_one_core_and_leaves_every_other_thread_as_it_was() -> None:
+    import torch
+
+    from app.services.lanes import TorchThread
+
+    before = torch.get_num_threads()
+    lane = TorchThread("test-torch")
+    seen: list[tuple[str, int]] = []
+    lane.run(lambda: seen.append((threading.current_thread().name, torch.get_num_threads())))
+    name, inside = seen[0]
+    assert name.startswith("test-torch") and name != threading.current_thread().name
+    assert inside == lane.threads == 1  # torch ships libgomp here, so the setting takes
+    assert torch.get_num_threads() == before
+    later: list[int] = []
+    t = threading.Thread(target=lambda: later.append(torch.get_num_threads()))
+    t.start()
+    t.join()
+    assert later == [before]  # a thread started afterwards has the process default
+
+
+def test_the_torch_thread_gives_back_the_answer_and_raises_the_callers_errors() -> None:
+    import numpy as np
+
+    from app.services.lanes import TorchThread
+    from app.services.pipeline import DEFAULT_WEIGHTS_DIR
+    from models.mapper import embed_images, load_mapper
+
+    encoder = load_mapper(DEFAULT_WEIGHTS_DIR / "mapper.pt")
+    image = np.random.default_rng(3).integers(0, 256, (1, 128, 416, 3), dtype=np.uint8)
+    lane = TorchThread("test-torch")
+    there = lane.run(lambda: embed_images(encoder, image, "cpu"))
+    np.testing.assert_allclose(there, embed_images(encoder, image, "cpu"), atol=1e-5)
+
+    def fail() -> None:
+        raise ValueError("from the torch thread")
+
+    with pytest.raises(ValueError, match="from the torch thread"):
+        lane.run(fail)
