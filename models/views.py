@@ -3,7 +3,9 @@
 A camera that turns about its centre, or changes its focal length, sees the same rays: the
 pixel ``p`` of camera B (intrinsics ``K_b``, rotated by ``R`` from camera A) shows what A's
 pixel ``K_a R K_b⁻¹ p`` shows. Only what A never saw (beyond its border, where B is wider or
-turned) is missing, and is filled by reflection. A change of mounting *height* moves the
+turned) is missing, and is filled with A's border pixels, repeated outwards. Repeated, a
+border's local contrast is flat, where a reflection would make up a mirrored street; a
+narrow lens's queries scored 0.549 against 0.326 for it (BENCHMARKS §12e). A change of mounting *height* moves the
 camera, which no homography undoes; it is left to training.
 
 The mapper's encoder flattens its last feature map, so it is sensitive to where things lie in
@@ -53,7 +55,7 @@ def is_canonical(camera: Intrinsics) -> bool:
 
 def to_camera(images: np.ndarray, src: Intrinsics, dst: Intrinsics = CANONICAL_CAMERA) -> np.ndarray:
     """RGB uint8 images (N, H, W, 3) taken with ``src`` as ``dst`` would see them from the same
-    place and orientation (bilinear; what ``src`` did not see is reflected in from its border).
+    place and orientation (bilinear; what ``src`` did not see repeats its border pixels).
 
     ``src`` is rescaled to the images' size first (intrinsics describe a camera at one size);
     the output has ``dst``'s size. Images from ``dst`` itself come back unchanged.
@@ -71,4 +73,4 @@ def to_camera(images: np.ndarray, src: Intrinsics, dst: Intrinsics = CANONICAL_C
     m = homography(src, dst)
     size = (dst.width, dst.height)
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP  # m maps the output's pixels to the input's
-    return np.stack([cv2.warpPerspective(img, m, size, flags=flags, borderMode=cv2.BORDER_REFLECT_101) for img in arr])
+    return np.stack([cv2.warpPerspective(img, m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE) for img in arr])

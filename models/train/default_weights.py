@@ -59,6 +59,10 @@ class Recipe:
     # the share of the mapper's inputs turned and zoomed as another camera would see them
     # (models.train.mapper.ViewAugment): every vehicle's mounting differs
     mapper_view_prob: float = 0.25
+    # ... their focal lengths scaled by a log-uniform factor in this range (below 1: a wider
+    # view, with a margin the original did not see), and what fills that margin
+    mapper_view_focal: tuple[float, float] = (0.87, 1.15)
+    mapper_view_padding: str = "reflection"
     # what the mapper's encoder sees (MapperConfig.input_norm): the image and its local
     # contrast. Against the image alone: evening 0.36 -> 0.79, fog 0.72 -> 0.95, winter 0.77 ->
     # 0.90, the revisit held, dusk 0.44 -> 0.21. The local contrast alone lost the geometry
@@ -280,7 +284,9 @@ def build_weights(
             contrast_floor=recipe.mapper_contrast_floor,
         ),
         epochs=recipe.mapper_epochs,
-        view=ViewAugment(prob=recipe.mapper_view_prob),
+        view=ViewAugment(
+            prob=recipe.mapper_view_prob, focal_scale=recipe.mapper_view_focal, padding=recipe.mapper_view_padding
+        ),
         val_sequences=(val,),
         seed=recipe.seed,
     )

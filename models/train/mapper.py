@@ -124,12 +124,15 @@ class PhotometricAugment:
         return y
 
 
+PADDINGS = ("border", "reflection")  # ViewAugment.padding, as torch's grid_sample names them
+
+
 @dataclass(frozen=True)
 class ViewAugment:
     """Another vehicle's camera at the same place, as far as one image can show it: the camera
     turned by a yaw, pitch and roll drawn uniformly within the ranges, and its focal length
     scaled by a log-uniform factor, applied as the homography of :mod:`models.views` (what the
-    original did not see is reflected in from its border), in a share ``prob`` of the images.
+    original did not see is filled as ``padding`` says), in a share ``prob`` of the images.
     ``tan_half_fov`` is the training images' horizontal half field of view (KITTI's camera:
     the service's frames are resampled to it before they are embedded)."""
 
@@ -139,6 +142,9 @@ class ViewAugment:
     roll_deg: float = 1.5
     focal_scale: tuple[float, float] = (0.87, 1.15)
     tan_half_fov: float = CANONICAL_CAMERA.width / (2 * CANONICAL_CAMERA.fx)
+    # what fills the rays the original did not see: its border repeated ("border", as
+    # models.views.to_camera fills a narrow lens's frame) or mirrored ("reflection")
+    padding: str = "reflection"
 
     def __call__(self, x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         """Warp (B, 3, H, W) images; randomness only from ``generator`` (on CPU)."""
@@ -181,7 +187,7 @@ class ViewAugment:
         z = src[..., 2].clamp_min(1e-6)
         grid = torch.stack([src[..., 0] / z / tan_h, src[..., 1] / z / tan_v], -1).reshape(b, h, w, 2)
         return F.grid_sample(
-            x, grid.to(x.dtype).to(x.device), mode="bilinear", padding_mode="reflection", align_corners=False
+            x, grid.to(x.dtype).to(x.device), mode="bilinear", padding_mode=self.padding, align_corners=False
         )
 
 
@@ -290,8 +296,11 @@ class MapperTrainConfig:
         v = self.view
         if not 0.0 <= v.prob <= 1.0 or min(v.yaw_deg, v.pitch_deg, v.roll_deg) < 0:
             raise ConfigError(f"the view augmentation needs a probability and ranges >= 0, got {v}")
-        if not 0 < v.focal_scale[0] <= v.focal_scale[1] or v.tan_half_fov <= 0:
-            raise ConfigError(f"the view augmentation needs 0 < focal_scale[0] <= [1] and tan_half_fov > 0, got {v}")
+        if not 0 < v.focal_scale[0] <= v.focal_scale[1] or v.tan_half_fov <= 0 or v.padding not in PADDINGS:
+            raise ConfigError(
+                f"the view augmentation needs 0 < focal_scale[0] <= [1], tan_half_fov > 0 and padding in "
+                f"{PADDINGS}, got {v}"
+            )
         if self.lambda_place < 0 or self.place_temperature <= 0 or self.place_ignore_m < 0:
             raise ConfigError(
                 f"need lambda_place >= 0, place_temperature > 0 and place_ignore_m >= 0, got {self.lambda_place}, "

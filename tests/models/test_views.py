@@ -38,15 +38,26 @@ def test_a_wider_camera_is_resampled_to_what_the_canonical_one_sees():
     assert np.abs(seen.astype(np.float64) - truth).mean() > 20
 
 
-def test_a_narrower_camera_fills_the_centre_exactly_and_reflects_the_rest():
+def test_a_narrower_camera_fills_the_centre_exactly_and_repeats_its_border_in_the_rest():
     tele = wider(CANONICAL_CAMERA, 70.0)
-    out = to_camera(ray_scene(tele), tele).astype(np.float64)
+    seen = ray_scene(tele)
+    out = to_camera(seen, tele).astype(np.float64)
     truth = ray_scene(CANONICAL_CAMERA).astype(np.float64)
     # the tele camera saw the central 0.82 of the canonical frame's width
     h, w = truth.shape[1:3]
     inner = (slice(None), slice(h // 8, h - h // 8), slice(w // 8, w - w // 8))
     assert np.abs(out[inner] - truth[inner]).mean() < 1.5
     assert np.isfinite(out).all() and out.shape == truth.shape
+    # beyond what it saw, each row holds the colour of the tele frame's edge at that height: a
+    # focal change keeps rows as rows, so the whole margin of a row is one colour (a reflection
+    # would mirror the street into it)
+    margin = int(0.08 * w)
+    rows = slice(h // 4, h - h // 4)
+    left = out[0, rows, :margin]
+    assert np.ptp(left, axis=1).max() <= 1.0
+    y = tele.cy + (np.arange(h)[rows] - CANONICAL_CAMERA.cy) * tele.fy / CANONICAL_CAMERA.fy
+    edge = np.stack([np.interp(y, np.arange(h), seen[0, :, 0, c].astype(np.float64)) for c in range(3)], -1)
+    assert np.abs(left[:, 0] - edge).max() <= 2.0
 
 
 def test_the_same_camera_at_another_size_passes_unchanged():

@@ -374,6 +374,30 @@ def test_the_view_augment_shows_what_a_turned_and_zoomed_camera_would_see():
     torch.testing.assert_close(same, x, atol=1e-5, rtol=0)
 
 
+def test_a_zoomed_out_view_fills_its_margin_as_the_services_resampling_does():
+    from models.data.kitti import Intrinsics
+    from models.views import to_camera
+
+    w, h = 208, 64
+    tan_h = ViewAugment().tan_half_fov
+    fx = w / (2 * tan_h)
+    camera = Intrinsics(fx, fx, (w - 1) / 2, (h - 1) / 2, w, h)
+    x = to_tensor(ray_scene(camera))
+    scale = torch.tensor([0.7])  # a wider view: the original fills its central 0.7
+    zero = torch.tensor([0.0])
+    border = ViewAugment(padding="border").warp(x, zero, zero, zero, scale)
+    mirror = ViewAugment(padding="reflection").warp(x, zero, zero, zero, scale)
+    # what the service makes of a lens narrower than the encoder's by as much: the same rays in
+    # the middle, the same margin around them
+    wide = Intrinsics(fx * 0.7, fx * 0.7, camera.cx, camera.cy, w, h)
+    served = to_tensor(to_camera(ray_scene(camera), camera, wide))
+    margin = (..., slice(h // 4, h - h // 4), slice(0, int(0.1 * w)))
+    assert float((border[margin] - served[margin]).abs().mean()) < 0.02
+    assert float((mirror[margin] - served[margin]).abs().mean()) > 0.05  # the test tells them apart
+    with pytest.raises(ConfigError, match="padding"):
+        MapperTrainConfig(view=ViewAugment(padding="zeros")).validate()
+
+
 def test_the_view_augment_turns_its_share_of_the_images_and_no_more():
     x = torch.rand((200, 3, 16, 48), generator=torch.Generator().manual_seed(1))
     y = ViewAugment(prob=0.4)(x, torch.Generator().manual_seed(0))
