@@ -115,8 +115,10 @@ class TorchThread:
     """A thread of its own that runs small torch calls on one core.
 
     A lone query's embedding is a batch of one. Handed to a server thread with torch's two
-    threads, it waited to wake the second one, which had gone to sleep between requests: 4.5
-    ms p50 against 2.1 ms on one thread (BENCHMARKS §11b). The uploads keep both threads.
+    threads, it waits to wake the second one whenever it has gone to sleep between requests:
+    4.5 ms p50 against 2.1 ms on one thread from a pool of 40 (BENCHMARKS §11b). Alternated in
+    one service, 3.42 against 3.06 ms p50, and the p99 through HTTP halved (§11h). The uploads
+    keep both threads.
     """
 
     def __init__(self, name: str) -> None:
