@@ -42,6 +42,7 @@ bench: $(STAMP)
 	$(PY) -m bench.reloc --shared $(SHARED)
 	$(PY) -m bench.reloc_conditions --shared $(SHARED)
 	$(PY) -m bench.reloc_refine --shared $(SHARED)
+	$(PY) -m bench.index_places --shared $(SHARED)
 	$(PY) -m bench.speed
 	$(PY) -m bench.ingest
 	$(PY) -m bench.reloc_latency
