@@ -24,10 +24,12 @@ dim, kind, encoder version, high-water mark, ntotal, payload size and SHA-256), 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import struct
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -46,6 +48,8 @@ _MAX_HEADER_BYTES = 1 << 16
 
 Distances = npt.NDArray[np.float32]
 Ids = npt.NDArray[np.int64]
+# a search of at most this many queries runs on one OpenMP thread (see MapIndex.search)
+FEW_QUERIES = 4
 
 
 class IndexFileError(ValueError):
@@ -72,6 +76,22 @@ def _as_queries(query: npt.ArrayLike, dim: int) -> npt.NDArray[np.float32]:
     if q.ndim != 2 or q.shape[1] != dim:
         raise InvalidInput(f"query: expected shape (Q, {dim}) or ({dim},), got {np.shape(query)}")
     return np.ascontiguousarray(q)
+
+
+@contextlib.contextmanager
+def _openmp_threads(n: int | None) -> Iterator[None]:
+    """FAISS on ``n`` OpenMP threads in the calling thread for the block (None: as it is).
+
+    OpenMP's count is per thread: the setting reaches no other thread, and is put back after."""
+    before = faiss.omp_get_max_threads()
+    if n is None or n == before:
+        yield
+        return
+    faiss.omp_set_num_threads(n)
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(before)
 
 
 def empty_search(query: npt.ArrayLike, k: int) -> tuple[Distances, Ids]:
@@ -188,11 +208,16 @@ class MapIndex:
 
         Shape: ``query`` (Q, dim) or (dim,) -> both (Q, k), nearest first. Missing neighbours
         (k larger than the map) have id -1 and distance inf. Exact for flat, approximate for HNSW.
+
+        A few queries (a relocalization's one) are searched on one OpenMP thread. On two, FAISS
+        woke a second thread for each of them, and waited for it most where torch's own OpenMP
+        threads had just run: Flat at 20k keyframes, 64 neighbours, 0.78 against 0.13–0.20 ms,
+        at 100k 2.4–4.3 against 1.6 ms; HNSW the same either way (BENCHMARKS §11h).
         """
         if k <= 0:
             raise InvalidInput(f"k must be positive, got {k}")
         q = _as_queries(query, self.dim)
-        with self._lock:
+        with self._lock, _openmp_threads(1 if q.shape[0] <= FEW_QUERIES else None):
             distances, ids = self._index.search(q, k)
         distances = np.where(ids < 0, np.float32(np.inf), distances).astype(np.float32)
         return distances, ids.astype(np.int64)

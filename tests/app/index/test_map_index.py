@@ -176,3 +176,30 @@ def test_a_payload_that_faiss_cannot_read_is_reported_not_crashed() -> None:
     ).encode()
     with pytest.raises(IndexFileError, match="faiss cannot read"):
         MapIndex.from_bytes(MAGIC + struct.pack("<I", len(header)) + header + payload, params=PARAMS)
+
+
+def test_a_few_queries_search_on_one_openmp_thread_and_the_threads_count_is_put_back() -> None:
+    import faiss
+
+    index, vectors = _index(30)
+    inner, seen = index._index, []
+
+    class Spy:  # records the OpenMP count FAISS is called with, and searches as before
+        def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+            seen.append(faiss.omp_get_max_threads())
+            return inner.search(q, k)
+
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(2)
+    try:
+        index._index = Spy()
+        one = index.search(vectors[3], k=2)
+        many = index.search(_vectors(8, seed=2), k=2)
+        assert seen == [1, 2]  # a relocalization's query on one thread; a batch as configured
+        assert faiss.omp_get_max_threads() == 2
+        index._index = inner
+        np.testing.assert_array_equal(one[1], index.search(vectors[3], k=2)[1])
+        assert int(one[1][0, 0]) == 3 * 3 + 1 and many[1].shape == (8, 2)
+    finally:
+        index._index = inner
+        faiss.omp_set_num_threads(before)
