@@ -30,20 +30,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.distance import cdist
 
 from bench._common import REPO, command_line, heldout_arguments, machine, set_threads, write_json
+from bench.reloc import recall
 
 QUERY_DRIVES = ("revisit, photo seed 2001", "other lane (2.6 m left)")
-
-
-def place_recall(query_pos: np.ndarray, kf_pos: np.ndarray, ranked: np.ndarray, k: int, radius: float) -> float:
-    """Share of queries with one of their first ``k`` answers within ``radius`` metres of them.
-
-    Shape: query_pos (Q, 3), kf_pos (N, 3), ranked (Q, >=k) keyframe rows (-1: no answer).
-    """
-    rows = ranked[:, :k]
-    gap = np.linalg.norm(kf_pos[np.maximum(rows, 0)] - query_pos[:, None], axis=2)
-    return float(((gap <= radius) & (rows >= 0)).any(1).mean())
 
 
 def embed_pass(seq: Any, frames: np.ndarray, encoder: Any, chunk: int = 256) -> np.ndarray:
@@ -111,6 +103,8 @@ def main(argv: list[str] | None = None) -> None:
         q_pos.append(seq.require_poses()[frames, :3, 3])
         q_drive += [label] * len(frames)
     queries_emb, queries_pos, drive = np.concatenate(q_emb), np.concatenate(q_pos), np.array(q_drive)
+    # metres from each query to each keyframe, per query drive (bench.reloc.recall's input)
+    dist = {d: cdist(queries_pos[drive == d], kf_pos) for d in queries}
     print(f"queries: {len(queries_emb)} ({', '.join(f'{d}: {int((drive == d).sum())}' for d in queries)})", flush=True)
 
     configs: list[tuple[str, IndexParams, str]] = [("flat (exact)", IndexParams(flat_max=len(emb) + 1), "flat")]
@@ -125,7 +119,9 @@ def main(argv: list[str] | None = None) -> None:
         index.add(ids, emb)
         build_s = time.perf_counter() - t0
         _, found = index.search(queries_emb, 5)
-        ranked = np.where(found > 0, found - 1, -1)
+        if (found <= 0).any():
+            raise RuntimeError(f"{label}: the index left some of 5 neighbours out of {len(emb)} keyframes")
+        ranked = found - 1
         if exact_top is None:
             exact_top = ranked[:, 0]
         ms = []
@@ -141,9 +137,7 @@ def main(argv: list[str] | None = None) -> None:
         }
         for d in queries:
             sel = drive == d
-            row[d] = {
-                f"recall@{k}_5m": round(place_recall(queries_pos[sel], kf_pos, ranked[sel], k, 5.0), 4) for k in (1, 5)
-            }
+            row[d] = {f"recall@{k}_5m": round(recall(dist[d], ranked[sel], k, 5.0), 4) for k in (1, 5)}
         rows.append(row)
         print(
             f"{label:26s} build {build_s:6.2f} s  one query {row['query_ms_p50']:.3f} ms  top-1 exact "

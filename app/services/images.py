@@ -105,8 +105,9 @@ class DecodedImages:
     A keyframe's image never changes and its id is never reused (``app.db.models``), so an
     entry can be stale only once its keyframe is deleted, and then nothing asks for it. The
     arrays are read-only: a caller that changed one would change it for the next caller.
-    Relocalization's refinement reads the nearest keyframe's image on every query, and queries
-    from one vehicle come back to the same few keyframes (BENCHMARKS §11h).
+    Relocalization's refinement reads the nearest keyframe's image on every query; a query that
+    comes back to a keyframe read before skips its database read and decode, 1.2 ms (BENCHMARKS
+    §11h). How often a fleet's queries come back to one keyframe was not measured.
     """
 
     def __init__(self, capacity: int) -> None:
