@@ -1,6 +1,7 @@
 """``make demo``'s job on several streets: the map and relocalization against the truth, per world seed.
 
     python -m bench.demo_streets [--seeds 501,502,503,504,505,506] [--settle-road on|off|both]
+                                 [--reject-moving on|off|both]
 
 The held-out KITTI-00 route is one world. A change to VO or the loop closer that helps there
 can cost elsewhere (BENCHMARKS §3: the road plane settled everywhere was better on the route
@@ -8,7 +9,9 @@ and worse on all six of these streets), so this runs the whole demo (``app.demo`
 service on a loopback port, two vehicles through the vehicle client, the worker, a third pass
 relocalized) on procedural streets, one world seed each, and reports each street's figures
 and their mean. ``--settle-road both`` runs each street with the road plane settled and
-checked (the default) and picked once (``ATDN_VO_SETTLE_ROAD=false``), one after the other.
+checked (the default) and picked once (``ATDN_VO_SETTLE_ROAD=false``), one after the other;
+``--reject-moving both`` the same with the moving points rejected from VO's fit (the default)
+and kept (``ATDN_VO_REJECT_MOVING=false``).
 Each street takes about 75 s on 2 cores.
 """
 
@@ -28,6 +31,11 @@ import numpy as np
 from bench._common import REPO, command_line, machine, write_json
 
 MODES = {"on": "true", "off": "false"}
+# the settings a run can vary: its option, the environment variable, the word in a row's label
+SWITCHES = (
+    ("settle_road", "ATDN_VO_SETTLE_ROAD", "road settled"),
+    ("reject_moving", "ATDN_VO_REJECT_MOVING", "moving rejected"),
+)
 FIGURES = (
     ("odometry_a", "t_err_percent", "A's t_err %"),
     ("map_ate_m", "after", "map ATE m"),
@@ -46,17 +54,33 @@ def means(rows: list[dict[str, float]]) -> dict[str, float]:
     return {label: float(np.mean([r[label] for r in rows])) for _, _, label in FIGURES}
 
 
-def run_street(seed: int, mode: str, frames: int, out: Path) -> dict[str, Any]:
+def variants(choices: dict[str, str]) -> list[tuple[str, dict[str, str]]]:
+    """Each combination of the switches' ``choices`` (option -> on, off or both): its label and
+    its environment. A switch left ``on`` (the default) is not named in the label."""
+    out: list[tuple[list[str], dict[str, str]]] = [([], {})]
+    for option, variable, words in SWITCHES:
+        choice = choices[option]
+        modes = ["on", "off"] if choice == "both" else [choice]
+        out = [
+            (names if choice == "on" else [*names, f"{words} {m}"], {**env, variable: MODES[m]})
+            for names, env in out
+            for m in modes
+        ]
+    return [(", ".join(names) or "default", env) for names, env in out]
+
+
+def run_street(seed: int, env_changes: dict[str, str], frames: int, out: Path) -> dict[str, Any]:
     """One ``app.demo`` run; its summary, or a SystemExit naming the log when it failed."""
     out.mkdir(parents=True, exist_ok=True)
     log = out / "demo.log"
-    env = {**os.environ, "ATDN_VO_SETTLE_ROAD": MODES[mode]}
+    env = {**os.environ, **env_changes}
     cmd = [sys.executable, "-m", "app.demo", "--seed", str(seed), "--frames", str(frames), "--out", str(out / "demo")]
     with log.open("w") as f:
         rc = subprocess.run(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, cwd=REPO).returncode
     summary = out / "demo" / "summary.json"
     if rc or not summary.exists():
-        raise SystemExit(f"bench.demo_streets: the demo of seed {seed} ({mode}) failed (exit {rc}); see {log}")
+        settings = env_changes or "the defaults"
+        raise SystemExit(f"bench.demo_streets: the demo of seed {seed} ({settings}) failed (exit {rc}); see {log}")
     return dict(json.loads(summary.read_text()))
 
 
@@ -65,6 +89,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", default="501,502,503,504,505,506", help="world seeds, comma-separated")
     parser.add_argument("--frames", type=int, default=400, help="frames of each street")
     parser.add_argument("--settle-road", choices=("on", "off", "both"), default="on")
+    parser.add_argument("--reject-moving", choices=("on", "off", "both"), default="on")
     parser.add_argument("--work", type=Path, default=None, help="where the demos write (default: a temp folder)")
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "demo_streets.json")
     args = parser.parse_args(argv)
@@ -72,20 +97,21 @@ def main(argv: list[str] | None = None) -> None:
         seeds = [int(s) for s in args.seeds.split(",")]
     except ValueError:
         parser.error(f"--seeds: comma-separated integers, got {args.seeds!r}")
-    modes = ["on", "off"] if args.settle_road == "both" else [args.settle_road]
+    runs = variants({"settle_road": args.settle_road, "reject_moving": args.reject_moving})
+    modes = [label for label, _ in runs]
     work = args.work or Path(tempfile.mkdtemp(prefix="atdn-bench-streets-"))
 
     rows: dict[str, dict[int, dict[str, float]]] = {m: {} for m in modes}
     summaries: dict[str, dict[int, dict[str, Any]]] = {m: {} for m in modes}
     for seed in seeds:
-        for mode in modes:
-            s = run_street(seed, mode, args.frames, work / f"{seed}-{mode}")
+        for k, (mode, env) in enumerate(runs):
+            s = run_street(seed, env, args.frames, work / f"{seed}-{k}")
             summaries[mode][seed], rows[mode][seed] = s, figures(s)
             cells = "  ".join(f"{k} {v:.3f}" for k, v in rows[mode][seed].items())
-            print(f"seed {seed}, road settled {mode}: {cells}  ({s['seconds']:.0f} s)", flush=True)
+            print(f"seed {seed}, {mode}: {cells}  ({s['seconds']:.0f} s)", flush=True)
 
     labels = [label for _, _, label in FIGURES]
-    print("\n| seed | road settled | " + " | ".join(labels) + " |")
+    print("\n| seed | settings | " + " | ".join(labels) + " |")
     print("|---|---|" + "---:|" * len(labels))
     for seed in seeds:
         for mode in modes:

@@ -9,11 +9,12 @@ and scores each refined pose against the rendered truth.
 The map is the held-out route's keyframes (every 1.5 m / 5 degrees of true motion) with their
 true poses and images. The queries are an even spread of the revisit pass (another exposure and
 noise) and of the same route driven in another lane, 2.6 m to the left
-(``bench.reloc_conditions``' variant). Each query's keyframe is the encoder's top-1; queries
+(``bench.reloc_conditions``' variant), and with ``--traffic`` of the route driven in traffic.
+Each query's keyframe is the encoder's top-1; queries
 whose top-1 is more than 5 m from the truth are counted, not refined (the retrieval is the same
 for every option).
 
-    python -m bench.reloc_refine [--queries 300]
+    python -m bench.reloc_refine [--queries 300] [--pairs-only] [--traffic]
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ class Option:
     # prior, else a second keyframe's direction, else the rotation alone)
     geometry: str = "vo"
     fb_check: bool = True  # pairs: the flow both ways, or forward only (LoopConfig.fb_check)
+    reject_moving: bool = False  # pairs: LoopConfig.reject_moving
 
 
 OPTIONS = [
@@ -51,6 +53,7 @@ OPTIONS = [
     Option("dis-fine, plain flow, no mirror", warp_refine=False, mirror_tta=False),
     Option("dis-medium, plain flow, mirror", flow="dis-medium", warp_refine=False),
     Option("pair geometry, two keyframes (the service now)", warp_refine=False, geometry="pairs"),
+    Option("pair geometry, moving points rejected", warp_refine=False, geometry="pairs", reject_moving=True),
     Option("pair geometry, forward flow only", warp_refine=False, geometry="pairs", fb_check=False),
     Option("pair geometry, dis-medium both ways", flow="dis-medium", warp_refine=False, geometry="pairs"),
 ]
@@ -75,12 +78,17 @@ def main(argv: list[str] | None = None) -> None:
     heldout_arguments(parser)
     parser.add_argument("--queries", type=int, default=300, help="queries of each query drive (evenly spread)")
     parser.add_argument("--pairs-only", action="store_true", help="only the options of the service's pair geometry")
+    parser.add_argument(
+        "--traffic",
+        action="store_true",
+        help="also queries from the route driven in traffic (moving cars, parked ones moved)",
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "reloc_refine.json")
     args = parser.parse_args(argv)
     options = [o for o in OPTIONS if o.geometry == "pairs" or not args.pairs_only]
     set_threads(2)
 
-    from bench.reloc_conditions import VARIANTS, render_variant
+    from bench.reloc_conditions import VARIANTS, Variant, render_variant
     from models.data.kitti import KittiSequence, load_image
     from models.flow import flow_from_key
     from models.keyframes import select_keyframes
@@ -109,7 +117,7 @@ def main(argv: list[str] | None = None) -> None:
             flow = flow_from_key(o.flow)
             counts = methods.setdefault(o.label, {})
 
-            pair_conf = dataclasses.replace(RELOC_PAIR_CONFIG, fb_check=o.fb_check)
+            pair_conf = dataclasses.replace(RELOC_PAIR_CONFIG, fb_check=o.fb_check, reject_moving=o.reject_moving)
 
             def motion(kf_id: int, a: np.ndarray, b: np.ndarray) -> Any:
                 return pair_motion(flow, a, b, intr, 1.65, conf=pair_conf)
@@ -143,6 +151,8 @@ def main(argv: list[str] | None = None) -> None:
         "revisit (exposure and noise)": render_heldout(args.shared, args.work, photo_seed=2001),
         lane.label: render_variant(args.shared, args.work, lane),
     }
+    if args.traffic:
+        drives["traffic"] = render_variant(args.shared, args.work, Variant("traffic", {"condition": "traffic"}))
     results: dict[str, Any] = {}
     for drive, name in drives.items():
         seq = KittiSequence.open(args.work, name)

@@ -53,7 +53,13 @@ class Harness:
     """One service (database, index, pipeline) and the drives, for the experiments below."""
 
     def __init__(
-        self, work: Path, database_url: str | None, weights: Path, warp_refine: bool = True, settle_road: bool = True
+        self,
+        work: Path,
+        database_url: str | None,
+        weights: Path,
+        warp_refine: bool = True,
+        settle_road: bool = True,
+        reject_moving: bool = True,
     ) -> None:
         from app.core.config import Settings
         from app.services.container import build_services
@@ -67,6 +73,7 @@ class Harness:
             worker=False,
             vo_warp_refine=warp_refine,
             vo_settle_road=settle_road,
+            vo_reject_moving=reject_moving,
         )
         self.services = build_services(settings)
 
@@ -477,6 +484,11 @@ def main(argv: list[str] | None = None) -> None:
         help="VO's road plane picked once at the net's speed, not settled at its own scale (ATDN_VO_SETTLE_ROAD=false)",
     )
     parser.add_argument(
+        "--keep-moving",
+        action="store_true",
+        help="VO's fit keeps the points no static point could be (ATDN_VO_REJECT_MOVING=false)",
+    )
+    parser.add_argument(
         "--parts",
         default="one,choices,two,cost",
         help="which experiments, comma-separated, of one (drive), choices (needs one), two (vehicles), cost, "
@@ -498,7 +510,12 @@ def main(argv: list[str] | None = None) -> None:
     tmp = Path(tempfile.mkdtemp(prefix="atdn-bench-shared-"))
     try:
         h = Harness(
-            tmp, args.database_url, args.weights, warp_refine=not args.plain_flow, settle_road=not args.road_once
+            tmp,
+            args.database_url,
+            args.weights,
+            warp_refine=not args.plain_flow,
+            settle_road=not args.road_once,
+            reject_moving=not args.keep_moving,
         )
         parts = set(args.parts.split(","))
         if "choices" in parts and "one" not in parts:

@@ -1,7 +1,7 @@
 """Geometric VO on the held-out route under other conditions (issue 11 §5's goal).
 
     python -m bench.vo_conditions [--conditions overcast,dusk,traffic] [--lane] [--frames N]
-                                  [--settle-road on|off|both]
+                                  [--settle-road on|off|both] [--reject-moving on|off|both]
 
 The service's default VO (the bundled weights, ``geometric`` mode, ``dis-fine`` flow, the
 speed smoother) runs over the held-out KITTI-00 route as ``bench.vo_accuracy`` renders it (the
@@ -9,12 +9,14 @@ base condition), then over the same route rendered under each condition. Those r
 ``bench.reloc_conditions``' (``render_variant``), cached in the same folders. Each row gives
 t_err, r_err and ATE against the rendered truth, and the share of pairs whose length came from
 the road plane. Issue 11 asks for t_err ≤ 1.5 % and r_err ≤ 0.006 deg/m under the base
-condition and at least overcast and dusk. ``traffic`` is the test of moving objects: the VO
-has nothing against them beyond its robust fits. ``--lane`` adds the route driven in the lane
-2.6 m to the left (``bench.reloc_conditions``' render), about 1 m from the parked cars.
+condition and at least overcast and dusk. ``traffic`` is the test of moving objects. ``--lane``
+adds the route driven in the lane 2.6 m to the left (``bench.reloc_conditions``' render),
+about 1 m from the parked cars.
 ``--settle-road both`` runs each sequence twice, with the road plane's points picked once at
 the net's speed (``off``) and settled at the plane's own scale (``on``, the default;
-``models.epipolar.settled_scale``), side by side in one run.
+``models.epipolar.settled_scale``), side by side in one run. ``--reject-moving both`` does the
+same with the points no static point could be (``models.epipolar.moving_points``) left out of
+the epipolar fit (``on``, the default) and kept (``off``).
 """
 
 from __future__ import annotations
@@ -32,7 +34,9 @@ GOAL = {"t_err_percent": 1.5, "r_err_deg_per_m": 0.006}
 DEFAULT_CONDITIONS = "overcast,dusk,traffic"
 
 
-def run_vo(weights: Path, root: Path, name: str, frames: int | None, settle_road: bool = True) -> dict[str, Any]:
+def run_vo(
+    weights: Path, root: Path, name: str, frames: int | None, settle_road: bool = True, reject_moving: bool = True
+) -> dict[str, Any]:
     """The service's geometric VO over one rendered sequence, against its truth."""
     from models.data.kitti import KittiSequence
     from models.metrics import evaluate_odometry
@@ -42,7 +46,9 @@ def run_vo(weights: Path, root: Path, name: str, frames: int | None, settle_road
     seq = KittiSequence.open(root, name)
     n = min(frames or len(seq), len(seq))
     gt = seq.require_poses()[:n]
-    vo = VisualOdometry.from_checkpoint(weights / "vo.pt", mode="geometric", settle_road=4 if settle_road else 0)
+    vo = VisualOdometry.from_checkpoint(
+        weights / "vo.pt", mode="geometric", settle_road=4 if settle_road else 0, reject_moving=reject_moving
+    )
     images = load_grey_images(seq, vo.image_size)[:n]
     intr = seq.intrinsics.scaled(*vo.image_size)
     t0 = time.perf_counter()
@@ -75,6 +81,13 @@ def main(argv: list[str] | None = None) -> None:
         help="the road plane settled at its own scale (on, the default), picked once at the net's speed (off), "
         "or each sequence both ways",
     )
+    parser.add_argument(
+        "--reject-moving",
+        choices=("on", "off", "both"),
+        default="on",
+        help="the points no static point could be left out of the epipolar fit (on, the default), kept (off), "
+        "or each sequence both ways",
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "vo_conditions.json")
     args = parser.parse_args(argv)
     set_threads(2)
@@ -93,11 +106,20 @@ def main(argv: list[str] | None = None) -> None:
     if args.lane:
         lane = next(v for v in VARIANTS if v.label.startswith("other lane"))
         sequences.append(("other lane", render_variant(args.shared, args.work, lane)))
-    settles = {"on": [True], "off": [False], "both": [False, True]}[args.settle_road]
-    runs = [(label, name, s) for label, name in sequences for s in settles]
-    for seq_label, name, settle in runs:
-        label = seq_label if args.settle_road != "both" else f"{seq_label}, road {'settled' if settle else 'once'}"
-        rows[label] = run_vo(args.weights, args.work, name, args.frames, settle_road=settle)
+    ways = {"on": [True], "off": [False], "both": [False, True]}
+    runs = [
+        (label, name, s, m)
+        for label, name in sequences
+        for s in ways[args.settle_road]
+        for m in ways[args.reject_moving]
+    ]
+    for seq_label, name, settle, reject in runs:
+        label = seq_label
+        if args.settle_road == "both":
+            label += f", road {'settled' if settle else 'once'}"
+        if args.reject_moving == "both":
+            label += f", moving {'rejected' if reject else 'kept'}"
+        rows[label] = run_vo(args.weights, args.work, name, args.frames, settle_road=settle, reject_moving=reject)
         r = rows[label]
         print(
             f"{label:10s} t_err {r['t_err_percent']:.2f} %  r_err {r['r_err_deg_per_m']:.4f} deg/m  "

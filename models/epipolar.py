@@ -5,6 +5,8 @@ What geometric VO, loop verification and relocalization's refinement share:
 * :func:`consistent_points`: the grid points whose forward and backward flow agree;
 * :func:`refine_essential`: the robust (Cauchy) Sampson fit of the rotation and translation
   direction, started from a prior motion (the net's, or a MAGSAC++ solution);
+* :func:`front_share`: the cheirality test that gives the translation its sign;
+* :func:`moving_points`: the points no static point could be, left out of the fit;
 * :func:`essential_from_flow`: OpenCV's MAGSAC++ from scratch, the reference it is measured
   against;
 * :func:`road_points`: the correspondences on the road, triangulated;
@@ -101,14 +103,19 @@ def refine_essential(
     init: np.ndarray,
     scale_px: float = FIT_SCALE_PX,
     iterations: int = 10,
+    reject_moving: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, float] | None:
     """The essential matrix of dense correspondences, refined from the net's estimate.
 
     Minimises the robust (Cauchy, ``scale_px``, :data:`FIT_SCALE_PX`) Sampson distance over the
     rotation and the translation direction by iteratively reweighted Gauss-Newton. Started from the net's
     motion, it needs no RANSAC: the net is already in the basin, which is what makes a
-    per-frame fit affordable at ingest rates. Returns (R, t_unit, inlier share) of T_1_2,
+    per-frame fit affordable at ingest rates. The translation's sign is the one that puts the
+    points in front of the cameras (:func:`front_share`). Returns (R, t_unit, inlier share) of T_1_2,
     or None when there are too few points or no baseline.
+
+    ``reject_moving`` leaves out, after :data:`REJECT_AFTER` iterations, the points that no
+    static point could be (:func:`moving_points`) for the rest of the fit.
 
     Shape: p1, p2 (2, N) pixels at ``intrinsics``' resolution; init (6,) the net's vector.
     """
@@ -144,10 +151,19 @@ def refine_essential(
     p = np.concatenate([init[3:], [0.0, 0.0]])
     steps = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
     probes = np.vstack([np.zeros(5), np.diag(steps)])  # p, then p nudged along each parameter
-    for _ in range(iterations):
+    keep = np.ones(n_pts)
+    for k in range(iterations):
         R = residuals(p[None] + probes)  # one batched evaluation: the residual and its Jacobian
         r = R[0]
-        w = 1.0 / (1.0 + (r / scale_px) ** 2)
+        if reject_moving and k == REJECT_AFTER:
+            t = t0 + p[3] * u + p[4] * v
+            t, Rk = t / np.linalg.norm(t), so3_exp(p[:3])
+            if front_share(p1, p2, intrinsics, Rk, t) < 0.5:  # the start's sign is wrong (below)
+                t = -t
+            static = ~moving_points(p1, p2, intrinsics, Rk, t, r)
+            if static.sum() >= 30 and 1.0 - static.mean() <= REJECT_MAX_SHARE:
+                keep = static.astype(np.float64)
+        w = keep / (1.0 + (r / scale_px) ** 2)
         J = ((R[1:] - r) / steps[:, None]).T
         JtW = J.T * w
         H = JtW @ J
@@ -159,7 +175,103 @@ def refine_essential(
     t = t0 + p[3] * u + p[4] * v
     if not np.all(np.isfinite(p)):
         return None
-    return so3_exp(p[:3]), t / np.linalg.norm(t), float(np.mean(np.abs(r) < 1.0))
+    R, t = so3_exp(p[:3]), t / np.linalg.norm(t)
+    # the Sampson distance is the same for t and -t: the fit keeps its start's sign, and the
+    # net's is wrong where moving traffic fools it (18 of 1,499 pairs of the held-out route's
+    # traffic render, frames 0-1499, all at a stop). The points in front of both cameras decide.
+    if front_share(p1, p2, intrinsics, R, t) < 0.5:
+        t = -t
+    return R, t, float(np.mean(np.abs(r) < 1.0))
+
+
+# The motion field's residual: what a static point cannot do. A point more than this far off its
+# epipolar line moves across it; one whose rays meet behind the cameras (parting by at least
+# the parallax) moves along it faster than the camera. Rejecting both from the fit, on the
+# held-out route's traffic render (frames 0-1499), finds 37 % of the points on moving cars and
+# pedestrians with 54 % of the flagged points truly moving (the rest are half of a percent of
+# the static points); the other 63 % move along their epipolar lines, where two views cannot
+# tell them from a static point at another depth (BENCHMARKS §3).
+REJECT_SAMPSON_PX = 1.0
+REJECT_PARALLAX_PX = 0.5
+REJECT_AFTER = 3  # iterations of the fit from the net's start before the test: near enough to judge
+REJECT_MAX_SHARE = 1.0  # (no cap: measured against 3 % and 5 %, BENCHMARKS §3)
+
+
+def sampson_distances(
+    p1: np.ndarray, p2: np.ndarray, intrinsics: Intrinsics, R: np.ndarray, t_unit: np.ndarray
+) -> np.ndarray:
+    """Each correspondence's Sampson distance (N,) from the epipolar geometry of the motion
+    (R, t_unit) of T_1_2, in pixels (signed): the residual :func:`refine_essential` fits.
+
+    Shape: p1, p2 (2, N) pixels; R (3, 3), t_unit (3,).
+    """
+    Ki = np.linalg.inv(intrinsics.K)
+    x1 = Ki @ np.vstack([p1, np.ones(p1.shape[1])])
+    x2 = Ki @ np.vstack([p2, np.ones(p2.shape[1])])
+    E = hat(t_unit) @ R
+    Ex2, Etx1 = E @ x2, E.T @ x1
+    denom = Ex2[0] ** 2 + Ex2[1] ** 2 + Etx1[0] ** 2 + Etx1[1] ** 2
+    return np.einsum("in,in->n", x1, Ex2) / np.sqrt(denom + 1e-18) * float(intrinsics.fx)
+
+
+def moving_points(
+    p1: np.ndarray,
+    p2: np.ndarray,
+    intrinsics: Intrinsics,
+    R: np.ndarray,
+    t_unit: np.ndarray,
+    sampson_px: np.ndarray,
+    max_sampson_px: float = REJECT_SAMPSON_PX,
+    min_parallax_px: float = REJECT_PARALLAX_PX,
+) -> np.ndarray:
+    """Which correspondences (N,) bool no static point could have made under the motion
+    (R, t_unit) of T_1_2: off their epipolar line by more than ``max_sampson_px`` (their
+    ``sampson_px`` (N,) distances), or meeting behind camera 1 with rays that part by at least
+    ``min_parallax_px``.
+
+    Shape: p1, p2 (2, N) pixels; R (3, 3), t_unit (3,).
+    """
+    behind = _depth_signs(p1, p2, intrinsics, R, t_unit, min_parallax_px) < 0
+    return behind | (np.abs(sampson_px) > max_sampson_px)
+
+
+def _depth_signs(
+    p1: np.ndarray, p2: np.ndarray, intrinsics: Intrinsics, R: np.ndarray, t_unit: np.ndarray, min_parallax_px: float
+) -> np.ndarray:
+    """Per correspondence (N,): +1 where it triangulates in front of camera 1, -1 behind, 0
+    where its rays part by less than ``min_parallax_px`` (too near parallel to say)."""
+    Ki = np.linalg.inv(intrinsics.K)
+    d1 = Ki @ np.vstack([p1, np.ones(p1.shape[1])])
+    d2 = R @ (Ki @ np.vstack([p2, np.ones(p2.shape[1])]))
+    d1 /= np.linalg.norm(d1, axis=0)
+    d2 /= np.linalg.norm(d2, axis=0)
+    cos = np.clip((d1 * d2).sum(0), -1.0, 1.0)
+    parts = np.arccos(cos) * float(intrinsics.fx) >= min_parallax_px
+    # X1 = l1 d1 = l2 d2 + t with unit rays: the sign of l1 (midpoint triangulation)
+    b1, b2 = d1.T @ t_unit, -(d2.T @ t_unit)
+    l1 = (b1 + cos * b2) / np.where(parts, 1.0 - cos * cos, 1.0)
+    return np.where(parts, np.sign(l1), 0.0)
+
+
+def front_share(
+    p1: np.ndarray,
+    p2: np.ndarray,
+    intrinsics: Intrinsics,
+    R: np.ndarray,
+    t_unit: np.ndarray,
+    min_parallax_px: float = REJECT_PARALLAX_PX,
+) -> float:
+    """The share of correspondences that triangulate in front of camera 1 with the motion
+    (R, t_unit) of T_1_2, of those whose rays part by at least ``min_parallax_px`` (nearer
+    ones are as likely in front as behind): the cheirality test that tells t from -t. Measured
+    with the right sign on the held-out route's base and traffic renders (frames 0-1499), it
+    is at least 0.87 on every moving pair; 0.5 when no correspondence has the parallax.
+
+    Shape: p1, p2 (2, N) pixels; R (3, 3), t_unit (3,).
+    """
+    signs = _depth_signs(p1, p2, intrinsics, R, t_unit, min_parallax_px)
+    decided = signs != 0
+    return float(np.mean(signs[decided] > 0)) if decided.any() else 0.5
 
 
 def road_points(
@@ -369,14 +481,20 @@ def settled_scale(
 
 __all__ = [
     "FIT_SCALE_PX",
+    "REJECT_AFTER",
+    "REJECT_PARALLAX_PX",
+    "REJECT_SAMPSON_PX",
     "consistent_points",
     "essential_from_flow",
+    "front_share",
     "ground_scale",
+    "moving_points",
     "plane_scale",
     "plane_scales",
     "refine_essential",
     "road_mask",
     "road_points",
+    "sampson_distances",
     "select_road",
     "settled_scale",
     "triangulate",

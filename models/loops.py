@@ -77,6 +77,8 @@ class LoopConfig:
     # held-out route's revisit pairs the refined rotation was the same as from all of them, in
     # half the time (BENCHMARKS §12b); relocalization uses 500, the loop closer all of them
     essential_sample: int | None = None
+    # the points no static point could be (models.epipolar.moving_points) left out of the fit
+    reject_moving: bool = False
     # temporal consistency
     consistency: int = 3  # agreeing hypotheses of distinct query keyframes
     window: int = 4  # keyframes of the query drive within which hypotheses are compared
@@ -270,7 +272,9 @@ def verify_relative_pose(
         return Verification(False, "no essential matrix", None, stats)
     _, R21, t21, mask2 = cv2.recoverPose(E, s1, s2, K, mask=mask.copy())
     R12, t12 = R21.T, -R21.T @ t21.ravel()
-    refined = refine_essential(p1, p2, intrinsics, np.concatenate([t12, so3_log(R12)]))
+    refined = refine_essential(
+        p1, p2, intrinsics, np.concatenate([t12, so3_log(R12)]), reject_moving=conf.reject_moving
+    )
     if refined is None:
         return Verification(False, "essential refinement failed", None, stats)
     R, t_unit, share = refined

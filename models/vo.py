@@ -401,7 +401,7 @@ class EssentialGate:
     min_inlier_share: float = 0.3
     max_rotation_deg: float = 15.0
     max_disagreement_deg: float = 2.0  # with the net's rotation
-    min_direction_cos: float = 0.8  # with the net's translation direction
+    min_direction_cos: float = 0.8  # with the net's translation axis (either sign)
     min_net_translation_m: float = 0.05  # below this, no baseline: E is meaningless
     max_scale_ratio: float = 1.6  # the road plane's scale is believed within this factor of the net's
 
@@ -431,7 +431,9 @@ def fuse_with_essential(
         return T_net, False
     angle = float(np.degrees(np.linalg.norm(so3_log(R_geo))))
     disagreement = float(np.degrees(np.linalg.norm(so3_log(R_geo.T @ so3_exp(net_vec[3:])))))
-    cos_dir = float(dir_geo @ t_net / speed)
+    # the axis, not the sign: the fit takes its sign from the points in front of the cameras
+    # (models.epipolar.front_share), which is right where the net's is wrong
+    cos_dir = abs(float(dir_geo @ t_net / speed))
     if angle > gate.max_rotation_deg or disagreement > gate.max_disagreement_deg or cos_dir < gate.min_direction_cos:
         return T_net, False
     if mode == "hybrid":
@@ -486,6 +488,7 @@ class VisualOdometry:
         under_car: UnderCar | None = UnderCar(),
         warp_refine: bool = True,
         settle_road: int = 4,
+        reject_moving: bool = True,
     ) -> None:
         if mode not in VO_MODES:
             raise ConfigError(f"unknown VO mode {mode!r}; choose one of {', '.join(VO_MODES)}")
@@ -511,6 +514,8 @@ class VisualOdometry:
         # the road plane's points picked again at its own scale, up to this many rounds
         # (models.epipolar.settled_scale); 0: picked once, at the net's speed
         self.settle_road = settle_road
+        # the points no static point could be (models.epipolar.moving_points) left out of the fit
+        self.reject_moving = reject_moving
         self.stats = VOStats()
         self._rays: dict[tuple[float, ...], tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -673,7 +678,7 @@ class VisualOdometry:
             speed = float(np.linalg.norm(v[:3]))
             if back is not None and fit_back is not None:
                 p1, p2 = consistent_points(fit_flow[b], fit_back[b], step=4)
-                geo = refine_essential(p1, p2, intrinsics, v)
+                geo = refine_essential(p1, p2, intrinsics, v, reject_moving=self.reject_moving)
                 if geo is not None and self.mode == "geometric" and height and speed > 0:
                     if fit_flow is not flow:  # the road on the plain flow
                         p1, p2 = consistent_points(flow[b], back[b], step=4)

@@ -82,6 +82,12 @@ class Settings(BaseSettings):
         "the lower bodies of parked cars; where settling moves the first pick by under 5 %, the first pick stands "
         "(its narrower band's fit is the better one on a clean road); false: once.",
     )
+    vo_reject_moving: bool = Field(
+        default=True,
+        description="geometric/hybrid: leave out of the epipolar fit the points no static point could be "
+        "(models.epipolar.moving_points: over 1 px off their epipolar line, or meeting behind the cameras), "
+        "the moving cars and pedestrians that two views can tell; false: every consistent point, as before.",
+    )
     camera_height_m: float = Field(
         default=1.65,
         gt=0,

@@ -117,6 +117,7 @@ def build_pipeline(settings: Settings) -> Pipeline:
         vo_flow=settings.vo_flow,
         vo_warp_refine=settings.vo_warp_refine,
         vo_settle_road=settings.vo_settle_road,
+        vo_reject_moving=settings.vo_reject_moving,
         camera_height_m=settings.camera_height_m,
         keyframes=KeyframeConfig(
             min_translation_m=settings.keyframe_min_translation_m,

@@ -129,6 +129,7 @@ class Pipeline:
         vo_flow: str | None = None,
         vo_warp_refine: bool = True,
         vo_settle_road: bool = True,
+        vo_reject_moving: bool = True,
         camera_height_m: float | None = 1.65,
         keyframes: KeyframeConfig | None = None,
         device: str = "cpu",
@@ -139,6 +140,7 @@ class Pipeline:
         self.vo_flow = vo_flow
         self.vo_warp_refine = vo_warp_refine
         self.vo_settle_road = vo_settle_road
+        self.vo_reject_moving = vo_reject_moving
         self.camera_height_m = camera_height_m
         self.keyframe_config = keyframes or KeyframeConfig()
         self.device = device
@@ -170,6 +172,7 @@ class Pipeline:
                     camera_height_m=self.camera_height_m,
                     warp_refine=self.vo_warp_refine,
                     settle_road=4 if self.vo_settle_road else 0,
+                    reject_moving=self.vo_reject_moving,
                 )
             return self._vo
 
@@ -202,7 +205,8 @@ class Pipeline:
             self._versions = {
                 "vo": f"{weights_version(self.vo.model)}:{self.vo_mode}"
                 + (":warp-refine" if self.vo_warp_refine else "")
-                + (":settled-road-checked" if self.vo_settle_road and self.vo_mode == "geometric" else ""),
+                + (":settled-road-checked" if self.vo_settle_road and self.vo_mode == "geometric" else "")
+                + (":moving-rejected" if self.vo_reject_moving and self.vo_mode != "net" else ""),
                 "mapper": self.default_encoder_version,
                 "flow": self.vo.flow.key,
             }

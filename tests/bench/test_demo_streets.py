@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from bench.demo_streets import figures, means
+from bench.demo_streets import figures, means, variants
 
 
 def _summary(t_err: float, ate_after: float, median_after: float, within: float) -> dict[str, object]:
@@ -28,3 +28,15 @@ def test_the_mean_is_over_streets_per_figure() -> None:
     assert m["map ATE m"] == pytest.approx(0.40)
     assert m["reloc median m"] == pytest.approx(0.40)
     assert m["reloc within 5 m"] == pytest.approx(0.75)
+
+
+def test_each_combination_of_the_switches_runs_with_its_environment() -> None:
+    assert variants({"settle_road": "on", "reject_moving": "on"}) == [
+        ("default", {"ATDN_VO_SETTLE_ROAD": "true", "ATDN_VO_REJECT_MOVING": "true"})
+    ]
+    both = variants({"settle_road": "on", "reject_moving": "both"})
+    assert [label for label, _ in both] == ["moving rejected on", "moving rejected off"]
+    assert both[1][1] == {"ATDN_VO_SETTLE_ROAD": "true", "ATDN_VO_REJECT_MOVING": "false"}
+    four = variants({"settle_road": "both", "reject_moving": "both"})
+    assert len(four) == 4 and four[3][0] == "road settled off, moving rejected off"
+    assert four[3][1] == {"ATDN_VO_SETTLE_ROAD": "false", "ATDN_VO_REJECT_MOVING": "false"}

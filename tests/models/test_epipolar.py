@@ -6,11 +6,14 @@ from models.data.kitti import KITTI_00_INTRINSICS
 from models.epipolar import (
     consistent_points,
     essential_from_flow,
+    front_share,
     ground_scale,
+    moving_points,
     plane_scale,
     plane_scales,
     refine_essential,
     road_mask,
+    sampson_distances,
     select_road,
     settled_scale,
 )
@@ -130,6 +133,25 @@ def test_refine_essential_converges_from_a_perturbed_start():
     assert refine_essential(p1[:, :10], p2[:, :10], INTR, start) is None  # too few points
 
 
+@pytest.mark.parametrize("speed", [1.0, 0.1])
+def test_refine_essential_takes_the_sign_of_the_translation_from_the_points_not_the_start(speed):
+    # the Sampson distance cannot tell t from -t: a start pointing backwards (a net fooled by
+    # the traffic) must not drive the camera backwards
+    depth = street_depth(416, 128, INTR)
+    v = np.array([0.04 * speed, -0.01 * speed, speed, 0.002, 0.03, -0.001])
+    T = G.vec_to_pose(v)
+    p1, p2 = consistent_points(analytic_flow(depth, INTR, T), None, step=4)
+    forward = v[:3] / np.linalg.norm(v[:3])
+    backwards = np.concatenate([-v[:3], v[3:]])
+    for start in (v, backwards):
+        _, t_dir, _ = refine_essential(p1, p2, INTR, start)
+        np.testing.assert_allclose(t_dir, forward, atol=1e-3)
+    assert front_share(p1, p2, INTR, T[:3, :3], forward) > 0.99
+    assert front_share(p1, p2, INTR, T[:3, :3], -forward) < 0.01
+    # no parallax (a camera that only turns): no point decides
+    assert front_share(p1, p1, INTR, np.eye(3), forward) == 0.5
+
+
 def _plane_scale_reference(P: np.ndarray, camera_height_m: float, min_points: int = 15, max_tilt: float = 0.25):
     """The road plane's fit one choice at a time, as it was written before plane_scales: least
     squares by SVD, numpy's median."""
@@ -189,3 +211,61 @@ def test_a_degenerate_band_has_no_plane_and_breaks_no_other():
     out = plane_scales(X, masks, 1.65)
     assert out[0] == pytest.approx(1.0, rel=1e-6)
     assert out[1] == pytest.approx(_plane_scale_reference(X[:, 200:], 1.65) or np.nan, rel=1e-6, nan_ok=True)
+
+
+def _street_with_traffic(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The street's flow under the motion T (T_1_2) with two cars in it, and the cars' pixels:
+    one 12 m ahead on the left crossing the street (1.2 m to the right between the frames), one
+    14 m ahead on the right driving away at twice the camera's speed."""
+    depth = street_depth(416, 128, INTR)
+    flow = analytic_flow(depth, INTR, T)
+    moving = np.zeros(depth.shape, bool)
+    T_2_1 = G.se3_inverse(T)
+    for (c0, c1), z, shift in [((120, 190), 12.0, [1.2, 0.0, 0.0]), ((250, 330), 14.0, 2.0 * T[:3, 3])]:
+        box = (slice(40, 75), slice(c0, c1))
+        car_depth = np.full(depth.shape, z)
+        # the car's points move by ``shift`` (camera-1 axes) between the frames: as seen from
+        # camera 2, they are static points under the motion X2 = R (X1 + shift) + t
+        seen = T_2_1.copy()
+        seen[:3, 3] = T_2_1[:3, :3] @ np.asarray(shift) + T_2_1[:3, 3]
+        car_flow = analytic_flow(car_depth, INTR, G.se3_inverse(seen))
+        flow[:, box[0], box[1]] = car_flow[:, box[0], box[1]]
+        moving[box] = True
+    return flow, moving
+
+
+def test_the_motion_fields_residual_finds_the_cars_no_static_point_could_be():
+    v = np.array([0.03, -0.01, 1.0, 0.002, 0.02, -0.001])
+    T = G.vec_to_pose(v)
+    flow, moving = _street_with_traffic(T)
+    p1, p2 = consistent_points(flow, None, step=4)
+    on_car = moving[p1[1].astype(int), p1[0].astype(int)]
+    t_unit = T[:3, 3] / np.linalg.norm(T[:3, 3])
+    sampson = sampson_distances(p1, p2, INTR, T[:3, :3], t_unit)
+    # against the fundamental matrix's own Sampson distance, in pixels
+    x1, x2 = np.vstack([p1, np.ones(p1.shape[1])]), np.vstack([p2, np.ones(p2.shape[1])])
+    Ki = np.linalg.inv(INTR.K)
+    F = Ki.T @ G.hat(t_unit) @ T[:3, :3] @ Ki
+    Fx2, Ftx1 = F @ x2, F.T @ x1
+    reference = np.einsum("in,in->n", x1, Fx2) / np.sqrt(Fx2[0] ** 2 + Fx2[1] ** 2 + Ftx1[0] ** 2 + Ftx1[1] ** 2)
+    np.testing.assert_allclose(sampson, reference, rtol=0.02, atol=1e-6)  # fx and fy differ by under 1 %
+    flagged = moving_points(p1, p2, INTR, T[:3, :3], t_unit, sampson)
+    assert flagged[on_car].mean() > 0.9  # the crossing car off its epipolar lines, the other behind
+    assert flagged[~on_car].mean() < 0.005
+
+
+def test_rejecting_the_moving_points_takes_the_traffic_out_of_the_fit():
+    v = np.array([0.03, -0.01, 1.0, 0.002, 0.02, -0.001])
+    T = G.vec_to_pose(v)
+    flow, _ = _street_with_traffic(T)
+    p1, p2 = consistent_points(flow, None, step=4)
+    start = v + np.array([0.05, 0.02, 0.0, 0.002, -0.003, 0.001])
+    errors = {}
+    for reject in (False, True):
+        R, t_dir, _ = refine_essential(p1, p2, INTR, start, reject_moving=reject)
+        errors[reject] = (
+            np.degrees(G.rotation_angle(R.T @ T[:3, :3])),
+            np.degrees(np.arccos(np.clip(t_dir @ v[:3] / np.linalg.norm(v[:3]), -1, 1))),
+        )
+    assert errors[True][0] < 0.002 and errors[True][1] < 0.02
+    assert errors[True][0] < errors[False][0] and errors[True][1] < errors[False][1]

@@ -137,6 +137,14 @@ def test_fusion_modes_and_gate():
         T, used = fuse_with_essential(vec, geo, "hybrid", gate)
         assert not used
         np.testing.assert_allclose(T, G.vec_to_pose(vec))
+    # the geometry's axis must agree with the net's, its sign need not: the fit takes the sign
+    # from the points in front of the cameras, where the net is the one that can be fooled
+    T, used = fuse_with_essential(-v_net * np.array([1, 1, 1, -1, -1, -1]), (R_geo, d_geo, 0.9), "geometric", gate)
+    assert used
+    np.testing.assert_allclose(T[:3, 3], d_geo * 1.0)
+    side = np.array([1.0, 0.0, 0.3]) / np.linalg.norm([1.0, 0.0, 0.3])
+    _, used = fuse_with_essential(v_net, (R_geo, side, 0.9), "geometric", gate)
+    assert not used  # another axis altogether
 
 
 def test_visual_odometry_end_to_end_shapes():

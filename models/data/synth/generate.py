@@ -105,12 +105,66 @@ def generate_sequence(
     and ``fov_deg`` (horizontal) place the camera as ``CameraRig`` says; the route itself, and
     so the world, stay as they are.
     """
-    if width < 1 or height < 1:
-        raise ConfigError(f"image size must be positive, got {width}x{height}")
     if workers < 1:
         raise ConfigError(f"workers must be at least 1, got {workers}")
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", sequence) or sequence in (".", ".."):
         raise ConfigError(f"sequence name {sequence!r} must be a plain folder name such as 00")
+    renderer, poses = drive_renderer(
+        route=route,
+        frames=frames,
+        width=width,
+        height=height,
+        seed=seed,
+        vibration=vibration,
+        condition=condition,
+        lateral_offset_m=lateral_offset_m,
+        camera_yaw_deg=camera_yaw_deg,
+        camera_pitch_deg=camera_pitch_deg,
+        mount_height_m=mount_height_m,
+        fov_deg=fov_deg,
+    )
+    intr = renderer.intr
+    photo = (
+        PhotometricModel.for_sequence(seed if photo_seed is None else photo_seed, len(poses)) if photometric else None
+    )
+
+    out = Path(out)
+    seq_dir = out / "sequences" / sequence
+    image_dir = seq_dir / "image_2"
+    image_dir.mkdir(parents=True, exist_ok=True)
+    pose_file = out / "poses" / f"{sequence}.txt"
+    pose_file.unlink(missing_ok=True)
+    _remove_stale_frames(image_dir, len(poses))
+
+    job = RenderJob(renderer=renderer, poses=poses, image_dir=image_dir, photometric=photo)
+    render_frames(job, workers=workers, progress=progress, desc=f"synth {sequence}")
+
+    write_calib(seq_dir / "calib.txt", intr)
+    write_times(seq_dir / "times.txt", np.arange(len(poses)) * FRAME_DT_S)
+    write_kitti_poses(pose_file, poses)
+    return seq_dir
+
+
+def drive_renderer(
+    *,
+    route: Path | None = None,
+    frames: int | None = None,
+    width: int = 416,
+    height: int = 128,
+    seed: int = 0,
+    vibration: bool = False,
+    condition: str | Condition = "base",
+    lateral_offset_m: float = 0.0,
+    camera_yaw_deg: float = 0.0,
+    camera_pitch_deg: float = 0.0,
+    mount_height_m: float = CAMERA_HEIGHT_M,
+    fov_deg: float | None = None,
+) -> tuple[Renderer, np.ndarray]:
+    """The renderer of the drive :func:`generate_sequence` renders with the same arguments, and
+    its camera poses (N, 4, 4), frame ``i`` at ``i * FRAME_DT_S`` seconds: for a frame's other
+    truths (its depth, its moving objects) without writing the drive."""
+    if width < 1 or height < 1:
+        raise ConfigError(f"image size must be positive, got {width}x{height}")
     cond = get_condition(condition) if isinstance(condition, str) else condition
     rig = CameraRig(
         lateral_offset_m=lateral_offset_m,
@@ -127,25 +181,7 @@ def generate_sequence(
     if route is not None:
         poses = ride_on_ground(poses, world)
     poses = rig.apply(poses, world)
-    photo = (
-        PhotometricModel.for_sequence(seed if photo_seed is None else photo_seed, len(poses)) if photometric else None
-    )
-
-    out = Path(out)
-    seq_dir = out / "sequences" / sequence
-    image_dir = seq_dir / "image_2"
-    image_dir.mkdir(parents=True, exist_ok=True)
-    pose_file = out / "poses" / f"{sequence}.txt"
-    pose_file.unlink(missing_ok=True)
-    _remove_stale_frames(image_dir, len(poses))
-
-    job = RenderJob(renderer=Renderer(world, intr, rig=rig), poses=poses, image_dir=image_dir, photometric=photo)
-    render_frames(job, workers=workers, progress=progress, desc=f"synth {sequence}")
-
-    write_calib(seq_dir / "calib.txt", intr)
-    write_times(seq_dir / "times.txt", np.arange(len(poses)) * FRAME_DT_S)
-    write_kitti_poses(pose_file, poses)
-    return seq_dir
+    return Renderer(world, intr, rig=rig), poses
 
 
 def ride_on_ground(

@@ -67,13 +67,16 @@ class RenderResult:
 
     Shape: ``image`` (H, W, 3) uint8 RGB; ``depth`` (H, W) float32 metres along the camera z axis
     (inf for sky); ``material`` (H, W) uint8 ``Material`` ids; ``radiance`` (H, W, 3) float32,
-    the image before quantisation (the photometric model works on it).
+    the image before quantisation (the photometric model works on it); ``moving`` (H, W) bool,
+    the pixels of a condition's moving cars and pedestrians (the truth a moving-object test is
+    measured against; all False in a world without traffic).
     """
 
     image: Array
     depth: Array
     material: Array
     radiance: Array
+    moving: Array
 
 
 def _smoothstep(e0: float, e1: float, x: Array) -> Array:
@@ -530,7 +533,8 @@ class Renderer:
         image = cv2.convertScaleAbs(radiance, alpha=255.0)
         out_depth = depth.copy()
         out_depth.ravel()[sky_idx] = np.inf
-        return RenderResult(image=image, depth=out_depth, material=material, radiance=radiance)
+        moving = pid >= len(world.primitives)  # the traffic's primitives come after the world's
+        return RenderResult(image=image, depth=out_depth, material=material, radiance=radiance, moving=moving)
 
     def _condition_albedo(
         self,

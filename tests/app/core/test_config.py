@@ -103,11 +103,11 @@ def test_the_warp_pass_is_on_by_default_and_can_be_turned_off(monkeypatch: pytes
 
     default = build_pipeline(Settings.explicit(data_dir=tmp_path, vo_mode="geometric"))
     assert default.vo.warp_refine is True
-    assert default.versions()["vo"].endswith(":geometric:warp-refine:settled-road-checked")
+    assert default.versions()["vo"].endswith(":geometric:warp-refine:settled-road-checked:moving-rejected")
     monkeypatch.setenv("ATDN_VO_WARP_REFINE", "false")
     plain = build_pipeline(Settings(data_dir=tmp_path, vo_mode="geometric"))
     assert plain.vo.warp_refine is False
-    assert plain.versions()["vo"].endswith(":geometric:settled-road-checked")
+    assert plain.versions()["vo"].endswith(":geometric:settled-road-checked:moving-rejected")
     monkeypatch.setenv("ATDN_VO_WARP_REFINE", "sometimes")
     with pytest.raises(ValidationError, match="vo_warp_refine"):
         Settings()
@@ -123,3 +123,14 @@ def test_the_settled_road_is_on_by_default_and_can_be_turned_off(
     once = build_pipeline(Settings(data_dir=tmp_path, vo_mode="geometric"))
     assert once.vo.settle_road == 0
     assert "settled-road" not in once.versions()["vo"]
+
+
+def test_moving_points_are_rejected_by_default_and_can_be_kept(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from app.services.container import build_pipeline
+
+    default = build_pipeline(Settings.explicit(data_dir=tmp_path, vo_mode="geometric"))
+    assert default.vo.reject_moving and default.versions()["vo"].endswith(":moving-rejected")
+    monkeypatch.setenv("ATDN_VO_REJECT_MOVING", "false")
+    kept = build_pipeline(Settings(data_dir=tmp_path, vo_mode="geometric"))
+    assert not kept.vo.reject_moving
+    assert "moving-rejected" not in kept.versions()["vo"]

@@ -14,7 +14,7 @@ import pytest
 
 from models.data.kitti import KITTI_00_INTRINSICS, KittiSequence, load_image, read_calib, read_kitti_poses
 from models.data.synth.conditions import BASE, CONDITIONS, CameraRig, Condition, get_condition
-from models.data.synth.generate import generate_sequence
+from models.data.synth.generate import drive_renderer, generate_sequence
 from models.data.synth.ground import CAMERA_HEIGHT_M, ST_SUN
 from models.data.synth.render import Renderer, RenderResult
 from models.data.synth.routes import FRAME_DT_S, make_procedural_drive
@@ -299,6 +299,10 @@ def test_traffic_moves_parked_cars_and_drives_past(drive: tuple[np.ndarray, Worl
         static = (plain.material == Material.BUILDING) & (busy.material == Material.BUILDING)
         assert (~differs[static]).mean() > 0.95
         seen_person |= bool((busy.material == Material.PERSON).any())
+        # the truth of what moves: the pedestrians, cars where the base has none, nothing static
+        assert not plain.moving.any() and busy.moving.any()
+        assert busy.moving[busy.material == Material.PERSON].all()
+        assert not busy.moving[static].any() and not busy.moving[busy.material == Material.SKY].any()
         later = Renderer(world, INTR).render(route[frame], time_s=frame * FRAME_DT_S + 1.0)
         assert not np.array_equal(later.image, busy.image)  # same camera, a second later: traffic moved
     assert seen_person
@@ -318,6 +322,11 @@ def test_conditions_combine_and_every_worker_renders_the_same_frames(tmp_path: P
     two = generate_sequence(tmp_path / "two", workers=2, **kw)
     for i in range(4):
         assert (one / "image_2" / f"{i:06d}.png").read_bytes() == (two / "image_2" / f"{i:06d}.png").read_bytes()
+    # the drive's renderer and poses, for a frame's other truths, render the frames written
+    renderer, poses = drive_renderer(**{k: v for k, v in kw.items() if k not in ("progress",)})
+    np.testing.assert_allclose(poses[:, :3, :], read_kitti_poses(tmp_path / "one" / "poses" / "00.txt")[:, :3, :])
+    again = renderer.render(poses[2], time_s=2 * FRAME_DT_S)
+    assert np.array_equal(again.image, load_image(one / "image_2" / "000002.png"))
 
 
 # --------------------------------------------------------------------------- the camera rig

@@ -1,0 +1,164 @@
+"""Moving-object rejection against the rendered truth (issue 11 §5).
+
+    python -m bench.vo_moving [--condition traffic] [--frames 1500] [--every 3]
+
+Geometric VO leaves out of its epipolar fit the points that no static point could be
+(``models.epipolar.moving_points``: off their epipolar line by more than 1 px, or meeting behind
+the cameras). This benchmark scores that test against the truth: the held-out route is rendered
+under ``--condition`` (``bench.reloc_conditions``' render, cached), and the renderer gives each
+frame's pixels of moving cars and pedestrians (``RenderResult.moving``). For every ``--every``-th
+pair of the first ``--frames``, with the service's flow and the bundled net's start:
+
+* per consistent point, how many of the points on moving objects the test finds (recall), and how
+  many of the points it flags truly move (precision), and the share of static points it flags;
+* per pair, the fit's rotation error and translation-direction error against the rendered truth,
+  with the moving points kept, rejected (the default), and taken out by the truth (the ceiling),
+  over all pairs and over those where moving objects hold at least 5 % of the points.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench._common import REPO, command_line, heldout_arguments, machine, set_threads, write_json
+
+BUSY_SHARE = 0.05  # a pair whose consistent points are at least this much on moving objects
+
+
+def truth_masks(shared: Path, condition: str, frames: np.ndarray) -> np.ndarray:
+    """The moving objects' pixels (F, H, W) of ``frames`` of the held-out route under ``condition``,
+    rendered from the same world, route and time as ``bench.reloc_conditions`` renders it."""
+    from models.data.synth.generate import drive_renderer
+    from models.data.synth.routes import FRAME_DT_S
+    from models.train.default_weights import HELDOUT_WORLD_SEED
+
+    renderer, poses = drive_renderer(
+        route=shared / "data" / "kitti00" / "KITTI_00_gt.txt", seed=HELDOUT_WORLD_SEED, condition=condition
+    )
+    return np.stack([renderer.render(poses[int(i)], time_s=int(i) * FRAME_DT_S).moving for i in frames])
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
+
+
+def measure(args: argparse.Namespace) -> dict[str, Any]:
+    from bench.reloc_conditions import Variant, render_variant
+    from models.data.kitti import KittiSequence
+    from models.epipolar import REJECT_AFTER, consistent_points, moving_points, refine_essential, sampson_distances
+    from models.flow import downsample_flow, forward_backward, warp_refine
+    from models.geometry import rotation_angle
+    from models.train.vo import load_grey_images
+    from models.vo import VisualOdometry
+
+    name = render_variant(args.shared, args.work, Variant(args.condition, {"condition": args.condition}))
+    seq = KittiSequence.open(args.work, name)
+    gt = seq.require_poses()
+    vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric")
+    images = load_grey_images(seq, vo.image_size)
+    intr = seq.intrinsics.scaled(*vo.image_size)
+    pairs = np.arange(0, min(args.frames, len(seq)) - 1, args.every)
+    masks = truth_masks(args.shared, args.condition, pairs)
+    counts = {"moving": 0, "points": 0, "found": 0, "flagged": 0, "static_flagged": 0}
+    errors: dict[str, list[tuple[float, float, float]]] = {"kept": [], "rejected": [], "truth": []}
+    for s in range(0, len(pairs), 16):
+        idx = pairs[s : s + 16]
+        a = np.stack([images[i] for i in idx])
+        b = np.stack([images[i + 1] for i in idx])
+        flow, back = forward_backward(vo.flow, a, b)
+        fit_flow, fit_back = warp_refine(vo.flow, a, b, flow, back)
+        vecs = vo.predict_vec(downsample_flow(flow, vo.config.downsample), intr)
+        for k, i in enumerate(idx):
+            T = np.linalg.inv(gt[i]) @ gt[i + 1]
+            length = float(np.linalg.norm(T[:3, 3]))
+            p1, p2 = consistent_points(fit_flow[k], fit_back[k], step=4)
+            on_car = masks[s + k][p1[1].astype(int), p1[0].astype(int)]
+            # the test as the fit makes it: after REJECT_AFTER iterations from the net's start
+            early = refine_essential(p1, p2, intr, vecs[k], iterations=REJECT_AFTER)
+            if early is None or length < 0.05:
+                continue
+            R, t, _ = early
+            flagged = moving_points(p1, p2, intr, R, t, sampson_distances(p1, p2, intr, R, t))
+            counts["points"] += len(on_car)
+            counts["moving"] += int(on_car.sum())
+            counts["found"] += int((flagged & on_car).sum())
+            counts["flagged"] += int(flagged.sum())
+            counts["static_flagged"] += int((flagged & ~on_car).sum())
+            share = float(on_car.mean())
+            for label, keep, reject in [
+                ("kept", np.ones(len(on_car), bool), False),
+                ("rejected", np.ones(len(on_car), bool), True),
+                ("truth", ~on_car, False),
+            ]:
+                geo = refine_essential(p1[:, keep], p2[:, keep], intr, vecs[k], reject_moving=reject)
+                if geo is None:
+                    continue
+                rot = float(np.degrees(rotation_angle(geo[0].T @ T[:3, :3])))
+                errors[label].append((share, 1000 * rot, angle_deg(geo[1], T[:3, 3] / length)))
+    static = counts["points"] - counts["moving"]
+    detection = {
+        "pairs": len(errors["kept"]),
+        "moving_point_share": counts["moving"] / max(counts["points"], 1),
+        "recall": counts["found"] / max(counts["moving"], 1),
+        "precision": counts["found"] / max(counts["flagged"], 1),
+        "static_flagged_share": counts["static_flagged"] / max(static, 1),
+    }
+    fits: dict[str, dict[str, float]] = {}
+    for label, rows in errors.items():
+        e = np.asarray(rows)
+        busy = e[:, 0] >= BUSY_SHARE
+        fits[label] = {
+            "rotation_mdeg_median": float(np.median(e[:, 1])),
+            "rotation_mdeg_mean": float(np.mean(e[:, 1])),
+            "direction_deg_median": float(np.median(e[:, 2])),
+            "busy_pairs": int(busy.sum()),
+            "busy_rotation_mdeg_median": float(np.median(e[busy, 1])) if busy.any() else float("nan"),
+            "busy_rotation_mdeg_mean": float(np.mean(e[busy, 1])) if busy.any() else float("nan"),
+            "busy_direction_deg_median": float(np.median(e[busy, 2])) if busy.any() else float("nan"),
+        }
+    return {"detection": detection, "fits": fits}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    heldout_arguments(parser)
+    parser.add_argument("--condition", default="traffic", help="a condition with moving objects (default traffic)")
+    parser.add_argument("--frames", type=int, default=1500, help="the first N frames of the route (default 1500)")
+    parser.add_argument("--every", type=int, default=3, help="every k-th pair (default 3)")
+    parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "vo_moving.json")
+    args = parser.parse_args(argv)
+    if args.frames < 2 or args.every < 1:
+        parser.error("--frames must be at least 2 and --every at least 1")
+    set_threads(2)
+    from models.data.synth.conditions import CONDITIONS
+
+    if args.condition not in CONDITIONS:
+        parser.error(f"unknown condition {args.condition!r}; choose from {', '.join(sorted(CONDITIONS))}")
+    result = measure(args)
+    write_json(args.json, {"command": command_line("bench.vo_moving", argv), "machine": machine(), **result})
+    d = result["detection"]
+    print(
+        f"{d['pairs']} pairs; {100 * d['moving_point_share']:.1f} % of the consistent points on moving objects; "
+        f"the test finds {100 * d['recall']:.1f} % of them, {100 * d['precision']:.1f} % of what it flags moves, "
+        f"and it flags {100 * d['static_flagged_share']:.2f} % of the static points"
+    )
+    print(
+        "\n| fit | rotation error, median / mean, mdeg | direction error, median, deg "
+        "| busy pairs: rotation median / mean | busy: direction |"
+    )
+    print("|---|---:|---:|---:|---:|")
+    for label, f in result["fits"].items():
+        print(
+            f"| {label} | {f['rotation_mdeg_median']:.2f} / {f['rotation_mdeg_mean']:.2f} | "
+            f"{f['direction_deg_median']:.3f} | {f['busy_rotation_mdeg_median']:.2f} / "
+            f"{f['busy_rotation_mdeg_mean']:.2f} ({f['busy_pairs']}) | {f['busy_direction_deg_median']:.3f} |"
+        )
+    print(f"\njson: {args.json}")
+
+
+if __name__ == "__main__":
+    main()
