@@ -37,7 +37,8 @@ bench: $(STAMP)
 	$(PY) -m bench.synth_speed
 	$(PY) -m bench.vo_accuracy --shared $(SHARED)
 	$(PY) -m bench.vo_scale --shared $(SHARED)
-	$(PY) -m bench.vo_conditions --shared $(SHARED) --conditions overcast,dusk,traffic --lane --settle-road both
+	$(PY) -m bench.vo_conditions --shared $(SHARED) --conditions overcast,dusk,traffic --lane --reject-moving both
+	$(PY) -m bench.vo_moving --shared $(SHARED)
 	$(PY) -m bench.vo_drift --shared $(SHARED)
 	$(PY) -m bench.reloc --shared $(SHARED)
 	$(PY) -m bench.reloc_conditions --shared $(SHARED)
@@ -49,7 +50,7 @@ bench: $(STAMP)
 	$(PY) -m bench.cost_curves
 	$(PY) -m bench.shared_map --shared $(SHARED)
 	$(PY) -m bench.shared_map --shared $(SHARED) --parts lane --json runs/bench/shared_map_lane.json
-	$(PY) -m bench.demo_streets --settle-road both
+	$(PY) -m bench.demo_streets --reject-moving both
 	$(PY) -m bench.drift_sources --shared $(SHARED)
 	$(PY) -m bench.speed_smoothing
 	$(PY) -m bench.load
