@@ -1,6 +1,6 @@
 """Moving-object rejection against the rendered truth (issue 11 §5).
 
-    python -m bench.vo_moving [--condition traffic] [--frames 1500] [--every 3]
+    python -m bench.vo_moving [--condition traffic] [--frames 1500] [--every 3] [--sheet PNG]
 
 Geometric VO leaves out of its epipolar fit the points that no static point could be
 (``models.epipolar.moving_points``: off their epipolar line by more than 1 px, or meeting behind
@@ -123,6 +123,47 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     return {"detection": detection, "fits": fits}
 
 
+def draw_sheet(args: argparse.Namespace, frames: list[int], out: Path) -> Path:
+    """A picture of the test on ``frames``' pairs: the truth's moving pixels tinted red, each
+    consistent point green where the fit keeps it and yellow where the test leaves it out."""
+    import cv2
+
+    from bench.reloc_conditions import Variant, render_variant
+    from models.data.kitti import KittiSequence
+    from models.epipolar import REJECT_AFTER, consistent_points, moving_points, refine_essential, sampson_distances
+    from models.flow import downsample_flow, forward_backward, warp_refine
+    from models.train.vo import load_grey_images
+    from models.vo import VisualOdometry
+
+    name = render_variant(args.shared, args.work, Variant(args.condition, {"condition": args.condition}))
+    seq = KittiSequence.open(args.work, name)
+    vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric")
+    images = load_grey_images(seq, vo.image_size)
+    intr = seq.intrinsics.scaled(*vo.image_size)
+    masks = truth_masks(args.shared, args.condition, np.asarray(frames))
+    rows = []
+    for i, mask in zip(frames, masks, strict=True):
+        a, b = images[i][None], images[i + 1][None]
+        flow, back = forward_backward(vo.flow, a, b)
+        fit_flow, fit_back = warp_refine(vo.flow, a, b, flow, back)
+        v = vo.predict_vec(downsample_flow(flow, vo.config.downsample), intr)[0]
+        p1, p2 = consistent_points(fit_flow[0], fit_back[0], step=4)
+        early = refine_essential(p1, p2, intr, v, iterations=REJECT_AFTER)
+        if early is None:
+            continue
+        R, t, _ = early
+        flagged = moving_points(p1, p2, intr, R, t, sampson_distances(p1, p2, intr, R, t))
+        picture = cv2.imread(str(seq.image_paths[i]))
+        picture[mask] = (0.6 * picture[mask] + [0, 0, 100]).astype(np.uint8)
+        for (x, y), f in zip(p1.T.astype(int), flagged, strict=True):
+            cv2.circle(picture, (int(x), int(y)), 1, (0, 255, 255) if f else (0, 140, 0), -1)
+        h, w = picture.shape[:2]
+        rows.append(cv2.resize(picture, (2 * w, 2 * h), interpolation=cv2.INTER_NEAREST))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), np.vstack(rows), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     heldout_arguments(parser)
@@ -130,6 +171,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames", type=int, default=1500, help="the first N frames of the route (default 1500)")
     parser.add_argument("--every", type=int, default=3, help="every k-th pair (default 3)")
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "vo_moving.json")
+    parser.add_argument("--sheet", type=Path, default=None, help="also draw the test on --sheet-frames' pairs here")
+    parser.add_argument("--sheet-frames", default="530,800,1350", help="frames of the picture (default 530,800,1350)")
     args = parser.parse_args(argv)
     if args.frames < 2 or args.every < 1:
         parser.error("--frames must be at least 2 and --every at least 1")
@@ -158,6 +201,9 @@ def main(argv: list[str] | None = None) -> None:
             f"{f['busy_rotation_mdeg_mean']:.2f} ({f['busy_pairs']}) | {f['busy_direction_deg_median']:.3f} |"
         )
     print(f"\njson: {args.json}")
+    if args.sheet is not None:
+        frames = [int(f) for f in args.sheet_frames.split(",") if f.strip()]
+        print(f"sheet: {draw_sheet(args, frames, args.sheet)}")
 
 
 if __name__ == "__main__":
