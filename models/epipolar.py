@@ -157,11 +157,8 @@ def refine_essential(
         r = R[0]
         if reject_moving and k == REJECT_AFTER:
             t = t0 + p[3] * u + p[4] * v
-            t, Rk = t / np.linalg.norm(t), so3_exp(p[:3])
-            if front_share(p1, p2, intrinsics, Rk, t) < 0.5:  # the start's sign is wrong (below)
-                t = -t
-            static = ~moving_points(p1, p2, intrinsics, Rk, t, r)
-            if static.sum() >= 30 and 1.0 - static.mean() <= REJECT_MAX_SHARE:
+            static = ~moving_points(p1, p2, intrinsics, so3_exp(p[:3]), t / np.linalg.norm(t), r)
+            if static.sum() >= 30:
                 keep = static.astype(np.float64)
         w = keep / (1.0 + (r / scale_px) ** 2)
         J = ((R[1:] - r) / steps[:, None]).T
@@ -194,7 +191,6 @@ def refine_essential(
 REJECT_SAMPSON_PX = 1.0
 REJECT_PARALLAX_PX = 0.5
 REJECT_AFTER = 3  # iterations of the fit from the net's start before the test: near enough to judge
-REJECT_MAX_SHARE = 1.0  # (no cap: measured against 3 % and 5 %, BENCHMARKS §3)
 
 
 def sampson_distances(
@@ -227,12 +223,16 @@ def moving_points(
     """Which correspondences (N,) bool no static point could have made under the motion
     (R, t_unit) of T_1_2: off their epipolar line by more than ``max_sampson_px`` (their
     ``sampson_px`` (N,) distances), or meeting behind camera 1 with rays that part by at least
-    ``min_parallax_px``.
+    ``min_parallax_px``. The translation's sign is the one most of the points put in front (as
+    :func:`front_share` decides it), whatever ``t_unit``'s: a fit still on its start's sign
+    would find every point behind.
 
     Shape: p1, p2 (2, N) pixels; R (3, 3), t_unit (3,).
     """
-    behind = _depth_signs(p1, p2, intrinsics, R, t_unit, min_parallax_px) < 0
-    return behind | (np.abs(sampson_px) > max_sampson_px)
+    signs = _depth_signs(p1, p2, intrinsics, R, t_unit, min_parallax_px)
+    if np.sum(signs > 0) < np.sum(signs < 0):
+        signs = -signs
+    return (signs < 0) | (np.abs(sampson_px) > max_sampson_px)
 
 
 def _depth_signs(

@@ -77,7 +77,8 @@ class LoopConfig:
     # held-out route's revisit pairs the refined rotation was the same as from all of them, in
     # half the time (BENCHMARKS §12b); relocalization uses 500, the loop closer all of them
     essential_sample: int | None = None
-    # the points no static point could be (models.epipolar.moving_points) left out of the fit
+    # the points no static point could be (models.epipolar.moving_points) left out of the fit;
+    # off: on relocalization's pairs, which start from MAGSAC, it changed nothing (BENCHMARKS §3)
     reject_moving: bool = False
     # temporal consistency
     consistency: int = 3  # agreeing hypotheses of distinct query keyframes

@@ -252,6 +252,8 @@ def test_the_motion_fields_residual_finds_the_cars_no_static_point_could_be():
     flagged = moving_points(p1, p2, INTR, T[:3, :3], t_unit, sampson)
     assert flagged[on_car].mean() > 0.9  # the crossing car off its epipolar lines, the other behind
     assert flagged[~on_car].mean() < 0.005
+    # the points, not the fit's start, say which way the camera went
+    np.testing.assert_array_equal(moving_points(p1, p2, INTR, T[:3, :3], -t_unit, sampson), flagged)
 
 
 def test_rejecting_the_moving_points_takes_the_traffic_out_of_the_fit():
