@@ -19,6 +19,8 @@ pair of the first ``--frames``, with the service's flow and the bundled net's st
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,76 +31,123 @@ from bench._common import REPO, command_line, heldout_arguments, machine, set_th
 BUSY_SHARE = 0.05  # a pair whose consistent points are at least this much on moving objects
 
 
-def truth_masks(shared: Path, condition: str, frames: np.ndarray) -> np.ndarray:
-    """The moving objects' pixels (F, H, W) of ``frames`` of the held-out route under ``condition``,
-    rendered from the same world, route and time as ``bench.reloc_conditions`` renders it."""
-    from models.data.synth.generate import drive_renderer
-    from models.data.synth.routes import FRAME_DT_S
-    from models.train.default_weights import HELDOUT_WORLD_SEED
+@dataclass
+class Drive:
+    """The held-out route under one condition: its frames and truth, the service's VO, and the
+    renderer of the same world, route and time for the truth of what moves."""
 
-    renderer, poses = drive_renderer(
-        route=shared / "data" / "kitti00" / "KITTI_00_gt.txt", seed=HELDOUT_WORLD_SEED, condition=condition
-    )
-    return np.stack([renderer.render(poses[int(i)], time_s=int(i) * FRAME_DT_S).moving for i in frames])
+    seq: Any
+    poses: np.ndarray  # (N, 4, 4) the rendered truth
+    vo: Any
+    images: np.ndarray
+    intrinsics: Any
+    renderer: Any
+    render_poses: np.ndarray
+
+    @classmethod
+    def open(cls, args: argparse.Namespace) -> Drive:
+        from bench.reloc_conditions import Variant, render_variant
+        from models.data.kitti import KittiSequence
+        from models.data.synth.generate import drive_renderer
+        from models.train.default_weights import HELDOUT_WORLD_SEED
+        from models.train.vo import load_grey_images
+        from models.vo import VisualOdometry
+
+        name = render_variant(args.shared, args.work, Variant(args.condition, {"condition": args.condition}))
+        seq = KittiSequence.open(args.work, name)
+        vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric")
+        renderer, render_poses = drive_renderer(
+            route=args.shared / "data" / "kitti00" / "KITTI_00_gt.txt",
+            seed=HELDOUT_WORLD_SEED,
+            condition=args.condition,
+        )
+        return cls(
+            seq=seq,
+            poses=seq.require_poses(),
+            vo=vo,
+            images=load_grey_images(seq, vo.image_size),
+            intrinsics=seq.intrinsics.scaled(*vo.image_size),
+            renderer=renderer,
+            render_poses=render_poses,
+        )
+
+    def moving(self, i: int) -> np.ndarray:
+        """Frame ``i``'s pixels (H, W) of moving cars and pedestrians, rendered again."""
+        from models.data.synth.routes import FRAME_DT_S
+
+        return np.asarray(self.renderer.render(self.render_poses[i], time_s=i * FRAME_DT_S).moving)
+
+
+@dataclass
+class PairTest:
+    """One pair's consistent points, the net's start, and the test as the fit makes it: after
+    ``REJECT_AFTER`` iterations from that start (``flagged`` None where that fit failed)."""
+
+    frame: int
+    p1: np.ndarray
+    p2: np.ndarray
+    start: np.ndarray
+    flagged: np.ndarray | None
+
+
+def pair_tests(drive: Drive, pairs: np.ndarray, batch: int = 16) -> Iterator[PairTest]:
+    """The test on the pairs (frame i, i + 1) of ``pairs``, with the service's flow, warp pass and net."""
+    from models.epipolar import REJECT_AFTER, consistent_points, moving_points, refine_essential, sampson_distances
+    from models.flow import downsample_flow, forward_backward, warp_refine
+
+    vo, intr = drive.vo, drive.intrinsics
+    for s in range(0, len(pairs), batch):
+        idx = pairs[s : s + batch]
+        a = np.stack([drive.images[i] for i in idx])
+        b = np.stack([drive.images[i + 1] for i in idx])
+        flow, back = forward_backward(vo.flow, a, b)
+        fit_flow, fit_back = warp_refine(vo.flow, a, b, flow, back)
+        vecs = vo.predict_vec(downsample_flow(flow, vo.config.downsample), intr)
+        for k, i in enumerate(idx):
+            p1, p2 = consistent_points(fit_flow[k], fit_back[k], step=4)
+            early = refine_essential(p1, p2, intr, vecs[k], iterations=REJECT_AFTER)
+            flagged = None
+            if early is not None:
+                R, t, _ = early
+                flagged = moving_points(p1, p2, intr, R, t, sampson_distances(p1, p2, intr, R, t))
+            yield PairTest(int(i), p1, p2, vecs[k], flagged)
 
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
 
 
-def measure(args: argparse.Namespace) -> dict[str, Any]:
-    from bench.reloc_conditions import Variant, render_variant
-    from models.data.kitti import KittiSequence
-    from models.epipolar import REJECT_AFTER, consistent_points, moving_points, refine_essential, sampson_distances
-    from models.flow import downsample_flow, forward_backward, warp_refine
+def measure(drive: Drive, frames: int, every: int) -> dict[str, Any]:
+    from models.epipolar import refine_essential
     from models.geometry import rotation_angle
-    from models.train.vo import load_grey_images
-    from models.vo import VisualOdometry
 
-    name = render_variant(args.shared, args.work, Variant(args.condition, {"condition": args.condition}))
-    seq = KittiSequence.open(args.work, name)
-    gt = seq.require_poses()
-    vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric")
-    images = load_grey_images(seq, vo.image_size)
-    intr = seq.intrinsics.scaled(*vo.image_size)
-    pairs = np.arange(0, min(args.frames, len(seq)) - 1, args.every)
-    masks = truth_masks(args.shared, args.condition, pairs)
+    intr, gt = drive.intrinsics, drive.poses
+    pairs = np.arange(0, min(frames, len(drive.seq)) - 1, every)
     counts = {"moving": 0, "points": 0, "found": 0, "flagged": 0, "static_flagged": 0}
     errors: dict[str, list[tuple[float, float, float]]] = {"kept": [], "rejected": [], "truth": []}
-    for s in range(0, len(pairs), 16):
-        idx = pairs[s : s + 16]
-        a = np.stack([images[i] for i in idx])
-        b = np.stack([images[i + 1] for i in idx])
-        flow, back = forward_backward(vo.flow, a, b)
-        fit_flow, fit_back = warp_refine(vo.flow, a, b, flow, back)
-        vecs = vo.predict_vec(downsample_flow(flow, vo.config.downsample), intr)
-        for k, i in enumerate(idx):
-            T = np.linalg.inv(gt[i]) @ gt[i + 1]
-            length = float(np.linalg.norm(T[:3, 3]))
-            p1, p2 = consistent_points(fit_flow[k], fit_back[k], step=4)
-            on_car = masks[s + k][p1[1].astype(int), p1[0].astype(int)]
-            # the test as the fit makes it: after REJECT_AFTER iterations from the net's start
-            early = refine_essential(p1, p2, intr, vecs[k], iterations=REJECT_AFTER)
-            if early is None or length < 0.05:
+    for pair in pair_tests(drive, pairs):
+        i, p1, p2, flagged = pair.frame, pair.p1, pair.p2, pair.flagged
+        T = np.linalg.inv(gt[i]) @ gt[i + 1]
+        length = float(np.linalg.norm(T[:3, 3]))
+        if flagged is None or length < 0.05:
+            continue
+        on_car = drive.moving(i)[p1[1].astype(int), p1[0].astype(int)]
+        counts["points"] += len(on_car)
+        counts["moving"] += int(on_car.sum())
+        counts["found"] += int((flagged & on_car).sum())
+        counts["flagged"] += int(flagged.sum())
+        counts["static_flagged"] += int((flagged & ~on_car).sum())
+        share = float(on_car.mean())
+        for label, keep, reject in [
+            ("kept", np.ones(len(on_car), bool), False),
+            ("rejected", np.ones(len(on_car), bool), True),
+            ("truth", ~on_car, False),
+        ]:
+            geo = refine_essential(p1[:, keep], p2[:, keep], intr, pair.start, reject_moving=reject)
+            if geo is None:
                 continue
-            R, t, _ = early
-            flagged = moving_points(p1, p2, intr, R, t, sampson_distances(p1, p2, intr, R, t))
-            counts["points"] += len(on_car)
-            counts["moving"] += int(on_car.sum())
-            counts["found"] += int((flagged & on_car).sum())
-            counts["flagged"] += int(flagged.sum())
-            counts["static_flagged"] += int((flagged & ~on_car).sum())
-            share = float(on_car.mean())
-            for label, keep, reject in [
-                ("kept", np.ones(len(on_car), bool), False),
-                ("rejected", np.ones(len(on_car), bool), True),
-                ("truth", ~on_car, False),
-            ]:
-                geo = refine_essential(p1[:, keep], p2[:, keep], intr, vecs[k], reject_moving=reject)
-                if geo is None:
-                    continue
-                rot = float(np.degrees(rotation_angle(geo[0].T @ T[:3, :3])))
-                errors[label].append((share, 1000 * rot, angle_deg(geo[1], T[:3, 3] / length)))
+            rot = float(np.degrees(rotation_angle(geo[0].T @ T[:3, :3])))
+            errors[label].append((share, 1000 * rot, angle_deg(geo[1], T[:3, 3] / length)))
     static = counts["points"] - counts["moving"]
     detection = {
         "pairs": len(errors["kept"]),
@@ -123,39 +172,19 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     return {"detection": detection, "fits": fits}
 
 
-def draw_sheet(args: argparse.Namespace, frames: list[int], out: Path) -> Path:
+def draw_sheet(drive: Drive, frames: list[int], out: Path) -> Path:
     """A picture of the test on ``frames``' pairs: the truth's moving pixels tinted red, each
     consistent point green where the fit keeps it and yellow where the test leaves it out."""
     import cv2
 
-    from bench.reloc_conditions import Variant, render_variant
-    from models.data.kitti import KittiSequence
-    from models.epipolar import REJECT_AFTER, consistent_points, moving_points, refine_essential, sampson_distances
-    from models.flow import downsample_flow, forward_backward, warp_refine
-    from models.train.vo import load_grey_images
-    from models.vo import VisualOdometry
-
-    name = render_variant(args.shared, args.work, Variant(args.condition, {"condition": args.condition}))
-    seq = KittiSequence.open(args.work, name)
-    vo = VisualOdometry.from_checkpoint(args.weights / "vo.pt", mode="geometric")
-    images = load_grey_images(seq, vo.image_size)
-    intr = seq.intrinsics.scaled(*vo.image_size)
-    masks = truth_masks(args.shared, args.condition, np.asarray(frames))
     rows = []
-    for i, mask in zip(frames, masks, strict=True):
-        a, b = images[i][None], images[i + 1][None]
-        flow, back = forward_backward(vo.flow, a, b)
-        fit_flow, fit_back = warp_refine(vo.flow, a, b, flow, back)
-        v = vo.predict_vec(downsample_flow(flow, vo.config.downsample), intr)[0]
-        p1, p2 = consistent_points(fit_flow[0], fit_back[0], step=4)
-        early = refine_essential(p1, p2, intr, v, iterations=REJECT_AFTER)
-        if early is None:
+    for pair in pair_tests(drive, np.asarray(frames)):
+        if pair.flagged is None:
             continue
-        R, t, _ = early
-        flagged = moving_points(p1, p2, intr, R, t, sampson_distances(p1, p2, intr, R, t))
-        picture = cv2.imread(str(seq.image_paths[i]))
+        mask = drive.moving(pair.frame)
+        picture = cv2.imread(str(drive.seq.image_paths[pair.frame]))
         picture[mask] = (0.6 * picture[mask] + [0, 0, 100]).astype(np.uint8)
-        for (x, y), f in zip(p1.T.astype(int), flagged, strict=True):
+        for (x, y), f in zip(pair.p1.T.astype(int), pair.flagged, strict=True):
             cv2.circle(picture, (int(x), int(y)), 1, (0, 255, 255) if f else (0, 140, 0), -1)
         h, w = picture.shape[:2]
         rows.append(cv2.resize(picture, (2 * w, 2 * h), interpolation=cv2.INTER_NEAREST))
@@ -181,7 +210,8 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.condition not in CONDITIONS:
         parser.error(f"unknown condition {args.condition!r}; choose from {', '.join(sorted(CONDITIONS))}")
-    result = measure(args)
+    drive = Drive.open(args)
+    result = measure(drive, args.frames, args.every)
     write_json(args.json, {"command": command_line("bench.vo_moving", argv), "machine": machine(), **result})
     d = result["detection"]
     print(
@@ -203,7 +233,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"\njson: {args.json}")
     if args.sheet is not None:
         frames = [int(f) for f in args.sheet_frames.split(",") if f.strip()]
-        print(f"sheet: {draw_sheet(args, frames, args.sheet)}")
+        print(f"sheet: {draw_sheet(drive, frames, args.sheet)}")
 
 
 if __name__ == "__main__":
