@@ -7,6 +7,7 @@ What geometric VO, loop verification and relocalization's refinement share:
   direction, started from a prior motion (the net's, or a MAGSAC++ solution);
 * :func:`front_share`: the cheirality test that gives the translation its sign;
 * :func:`moving_points`: the points no static point could be, left out of the fit;
+* :func:`motion_from_essential`: the motion an essential matrix stands for, by the same test;
 * :func:`essential_from_flow`: OpenCV's MAGSAC++ from scratch, the reference it is measured
   against;
 * :func:`road_points`: the correspondences on the road, triangulated;
@@ -235,22 +236,73 @@ def moving_points(
     return (signs < 0) | (np.abs(sampson_px) > max_sampson_px)
 
 
+def _unit_rays(p: np.ndarray, intrinsics: Intrinsics, R: np.ndarray | None = None) -> np.ndarray:
+    """The unit viewing rays (3, N) of pixels (2, N), turned by ``R`` where given."""
+    d = np.linalg.inv(intrinsics.K) @ np.vstack([p, np.ones(p.shape[1])])
+    if R is not None:
+        d = R @ d
+    return d / np.linalg.norm(d, axis=0)
+
+
+def _ray_depths(
+    d1: np.ndarray, d2: np.ndarray, t_unit: np.ndarray, fx: float, min_parallax_px: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Midpoint triangulation of unit rays d1 of camera 1 and d2 of camera 2, both (3, N) in
+    camera 1's axes, with camera 2 at ``t_unit``: the depths (l1, l2) along each ray, where
+    X1 = l1 d1 = l2 d2 + t, and whether the rays part by at least ``min_parallax_px`` (the
+    depths of nearer-parallel rays are 0: too near parallel to say)."""
+    cos = np.clip((d1 * d2).sum(0), -1.0, 1.0)
+    parts = np.arccos(cos) * fx >= min_parallax_px
+    b1, b2 = d1.T @ t_unit, -(d2.T @ t_unit)
+    denom = np.where(parts, 1.0 - cos * cos, 1.0)
+    l1 = np.where(parts, (b1 + cos * b2) / denom, 0.0)
+    l2 = np.where(parts, (cos * b1 + b2) / denom, 0.0)
+    return l1, l2, parts
+
+
 def _depth_signs(
     p1: np.ndarray, p2: np.ndarray, intrinsics: Intrinsics, R: np.ndarray, t_unit: np.ndarray, min_parallax_px: float
 ) -> np.ndarray:
     """Per correspondence (N,): +1 where it triangulates in front of camera 1, -1 behind, 0
     where its rays part by less than ``min_parallax_px`` (too near parallel to say)."""
-    Ki = np.linalg.inv(intrinsics.K)
-    d1 = Ki @ np.vstack([p1, np.ones(p1.shape[1])])
-    d2 = R @ (Ki @ np.vstack([p2, np.ones(p2.shape[1])]))
-    d1 /= np.linalg.norm(d1, axis=0)
-    d2 /= np.linalg.norm(d2, axis=0)
-    cos = np.clip((d1 * d2).sum(0), -1.0, 1.0)
-    parts = np.arccos(cos) * float(intrinsics.fx) >= min_parallax_px
-    # X1 = l1 d1 = l2 d2 + t with unit rays: the sign of l1 (midpoint triangulation)
-    b1, b2 = d1.T @ t_unit, -(d2.T @ t_unit)
-    l1 = (b1 + cos * b2) / np.where(parts, 1.0 - cos * cos, 1.0)
-    return np.where(parts, np.sign(l1), 0.0)
+    l1, _, _ = _ray_depths(
+        _unit_rays(p1, intrinsics), _unit_rays(p2, intrinsics, R), t_unit, float(intrinsics.fx), min_parallax_px
+    )
+    return np.sign(l1)
+
+
+def motion_from_essential(
+    E: np.ndarray,
+    p1: np.ndarray,
+    p2: np.ndarray,
+    intrinsics: Intrinsics,
+    min_parallax_px: float = REJECT_PARALLAX_PX,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The motion (R, t_unit) of T_1_2 an essential matrix stands for, and which points (N,)
+    bool it puts in front of both cameras: of E's four decompositions, the one that puts the
+    most there (the cheirality test of OpenCV's ``recoverPose``, on the midpoint depths of
+    :func:`front_share`, 0.1 ms for 500 points against its 1 ms).
+
+    Shape: E (3, 3) in OpenCV's convention (x2^T E x1 = 0 for the pixels p1 of image 1);
+    p1, p2 (2, N) pixels.
+    """
+    import cv2
+
+    Ra, Rb, t = cv2.decomposeEssentialMat(E)  # x2 = R x1 + t, so T_1_2 is (R^T, -R^T t)
+    d1 = _unit_rays(p1, intrinsics)
+    best: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
+    for R21 in (Ra, Rb):
+        R12 = R21.T
+        d2_in_1 = _unit_rays(p2, intrinsics, R12)
+        for sign in (1.0, -1.0):
+            t12 = -sign * (R12 @ t.ravel())
+            l1, l2, parts = _ray_depths(d1, d2_in_1, t12, float(intrinsics.fx), min_parallax_px)
+            front = parts & (l1 > 0) & (l2 > 0)
+            count = int(front.sum())
+            if best is None or count > best[0]:
+                best = (count, R12, t12 / np.linalg.norm(t12), front)
+    assert best is not None
+    return best[1], best[2], best[3]
 
 
 def front_share(
@@ -488,6 +540,7 @@ __all__ = [
     "essential_from_flow",
     "front_share",
     "ground_scale",
+    "motion_from_essential",
     "moving_points",
     "plane_scale",
     "plane_scales",

@@ -33,6 +33,7 @@ import numpy as np
 from models.data.kitti import Intrinsics
 from models.epipolar import (
     consistent_points,
+    motion_from_essential,
     plane_scale,
     plane_scales,
     refine_essential,
@@ -271,8 +272,8 @@ def verify_relative_pose(
     E, mask = cv2.findEssentialMat(s1, s2, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=conf.essential_threshold_px)
     if E is None or E.shape != (3, 3):
         return Verification(False, "no essential matrix", None, stats)
-    _, R21, t21, mask2 = cv2.recoverPose(E, s1, s2, K, mask=mask.copy())
-    R12, t12 = R21.T, -R21.T @ t21.ravel()
+    inliers = mask.ravel() > 0
+    R12, t12, front = motion_from_essential(E, s1[inliers].T, s2[inliers].T, intrinsics)
     refined = refine_essential(
         p1, p2, intrinsics, np.concatenate([t12, so3_log(R12)]), reject_moving=conf.reject_moving
     )
@@ -280,7 +281,7 @@ def verify_relative_pose(
         return Verification(False, "essential refinement failed", None, stats)
     R, t_unit, share = refined
     stats["inlier_share"] = share
-    stats["magsac_inlier_share"] = float((mask2 > 0).mean())
+    stats["magsac_inlier_share"] = float(front.sum() / len(s1))  # MAGSAC's inliers in front of both cameras
     if share < conf.min_inlier_share:
         return Verification(False, "too few inliers", None, stats)
     rot = float(np.degrees(rotation_angle(R)))

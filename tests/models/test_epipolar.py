@@ -8,6 +8,7 @@ from models.epipolar import (
     essential_from_flow,
     front_share,
     ground_scale,
+    motion_from_essential,
     moving_points,
     plane_scale,
     plane_scales,
@@ -150,6 +151,34 @@ def test_refine_essential_takes_the_sign_of_the_translation_from_the_points_not_
     assert front_share(p1, p2, INTR, T[:3, :3], -forward) < 0.01
     # no parallax (a camera that only turns): no point decides
     assert front_share(p1, p1, INTR, np.eye(3), forward) == 0.5
+
+
+@pytest.mark.parametrize(
+    "v",
+    [
+        [0.04, -0.01, 1.0, 0.002, 0.03, -0.001],  # ahead, turning
+        [-1.3, 0.02, 0.4, 0.001, -0.05, 0.002],  # mostly sideways: a query from the next lane
+        [0.02, 0.0, -0.8, -0.003, 0.01, 0.0],  # backwards
+    ],
+)
+def test_the_motion_of_an_essential_matrix_is_the_decomposition_that_puts_the_points_in_front(v):
+    import cv2
+
+    v = np.asarray(v)
+    T = G.vec_to_pose(v)
+    depth = street_depth(416, 128, INTR)
+    p1, p2 = consistent_points(analytic_flow(depth, INTR, T), None, step=8)
+    # E of x2 = R21 x1 + t21 (OpenCV's convention), in either of its signs
+    R21, t21 = T[:3, :3].T, -T[:3, :3].T @ T[:3, 3]
+    E = G.hat(t21 / np.linalg.norm(t21)) @ R21
+    for e in (E, -E):
+        R, t_dir, front = motion_from_essential(e, p1, p2, INTR)
+        assert np.degrees(G.rotation_angle(R.T @ T[:3, :3])) < 1e-6
+        np.testing.assert_allclose(t_dir, v[:3] / np.linalg.norm(v[:3]), atol=1e-9)
+        assert front.mean() > 0.9  # the rest, near the epipole, too near parallel to say
+        _, R_cv, t_cv, _ = cv2.recoverPose(e, p1.T.copy(), p2.T.copy(), INTR.K)
+        np.testing.assert_allclose(R, R_cv.T, atol=1e-9)  # OpenCV's choice, as T_1_2
+        np.testing.assert_allclose(t_dir, -R_cv.T @ t_cv.ravel(), atol=1e-9)
 
 
 def _plane_scale_reference(P: np.ndarray, camera_height_m: float, min_points: int = 15, max_tilt: float = 0.25):
