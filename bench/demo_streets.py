@@ -1,7 +1,7 @@
 """``make demo``'s job on several streets: the map and relocalization against the truth, per world seed.
 
     python -m bench.demo_streets [--seeds 501,502,503,504,505,506] [--settle-road on|off|both]
-                                 [--reject-moving on|off|both]
+                                 [--reject-moving on|off|both] [--warp-refine on|off|both]
 
 The held-out KITTI-00 route is one world. A change to VO or the loop closer that helps there
 can cost elsewhere (BENCHMARKS §3: the road plane settled everywhere was better on the route
@@ -11,7 +11,8 @@ relocalized) on procedural streets, one world seed each, and reports each street
 and their mean. ``--settle-road both`` runs each street with the road plane settled and
 checked (the default) and picked once (``ATDN_VO_SETTLE_ROAD=false``), one after the other;
 ``--reject-moving both`` the same with the moving points rejected from VO's fit (the default)
-and kept (``ATDN_VO_REJECT_MOVING=false``).
+and kept (``ATDN_VO_REJECT_MOVING=false``), and ``--warp-refine both`` with VO's epipolar fit
+on the flow after the warp pass and on the plain flow (``ATDN_VO_WARP_REFINE``).
 Each street takes about 75 s on 2 cores.
 """
 
@@ -35,6 +36,7 @@ MODES = {"on": "true", "off": "false"}
 SWITCHES = (
     ("settle_road", "ATDN_VO_SETTLE_ROAD", "road settled"),
     ("reject_moving", "ATDN_VO_REJECT_MOVING", "moving rejected"),
+    ("warp_refine", "ATDN_VO_WARP_REFINE", "warp pass"),
 )
 FIGURES = (
     ("odometry_a", "t_err_percent", "A's t_err %"),
@@ -56,10 +58,10 @@ def means(rows: list[dict[str, float]]) -> dict[str, float]:
 
 def variants(choices: dict[str, str]) -> list[tuple[str, dict[str, str]]]:
     """Each combination of the switches' ``choices`` (option -> on, off or both): its label and
-    its environment. A switch left ``on`` (the default) is not named in the label."""
+    its environment. A switch left ``on`` (each one's default), or not given, is not named in the label."""
     out: list[tuple[list[str], dict[str, str]]] = [([], {})]
     for option, variable, words in SWITCHES:
-        choice = choices[option]
+        choice = choices.get(option, "on")
         modes = ["on", "off"] if choice == "both" else [choice]
         out = [
             (names if choice == "on" else [*names, f"{words} {m}"], {**env, variable: MODES[m]})
@@ -90,6 +92,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames", type=int, default=400, help="frames of each street")
     parser.add_argument("--settle-road", choices=("on", "off", "both"), default="on")
     parser.add_argument("--reject-moving", choices=("on", "off", "both"), default="on")
+    parser.add_argument("--warp-refine", choices=("on", "off", "both"), default="on")
     parser.add_argument("--work", type=Path, default=None, help="where the demos write (default: a temp folder)")
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "demo_streets.json")
     args = parser.parse_args(argv)
@@ -97,7 +100,9 @@ def main(argv: list[str] | None = None) -> None:
         seeds = [int(s) for s in args.seeds.split(",")]
     except ValueError:
         parser.error(f"--seeds: comma-separated integers, got {args.seeds!r}")
-    runs = variants({"settle_road": args.settle_road, "reject_moving": args.reject_moving})
+    runs = variants(
+        {"settle_road": args.settle_road, "reject_moving": args.reject_moving, "warp_refine": args.warp_refine}
+    )
     modes = [label for label, _ in runs]
     work = args.work or Path(tempfile.mkdtemp(prefix="atdn-bench-streets-"))
 

@@ -303,6 +303,13 @@ def warp_refine(
     a second flow both ways. At a focal length of 241 px, 0.004 px of uniform flow is a
     millidegree of rotation, which is what geometric VO's rotation drifts by per step
     (BENCHMARKS §3, "Where the drift comes from").
+
+    Where the flow leaves image 2's frame (the edges, driving ahead), image 2 has no pixel to
+    show. A mirrored border there made up content that DIS's patches and its smoothing carried
+    a pixel or more inward, to the points the fit reads, so the warped image shows image 1's
+    own pixels instead: the residual there is zero. On frames 0-1499 of two passes of the
+    held-out route that took r_err from 0.00161 to 0.00153 and from 0.00151 to 0.00146 deg/m,
+    and each axis's spread down (BENCHMARKS §3).
     """
     import cv2
 
@@ -310,12 +317,16 @@ def warp_refine(
     _, H, W = g1.shape
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
 
-    def warp(img: np.ndarray, f: np.ndarray) -> np.ndarray:
-        """``img`` sampled at x + f(x): image 2 seen from image 1's pixels."""
-        return cv2.remap(img, xs + f[0], ys + f[1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    def warp(img: np.ndarray, f: np.ndarray, own: np.ndarray) -> np.ndarray:
+        """``img`` sampled at x + f(x): image 2 seen from image 1's pixels; where x + f(x)
+        falls outside ``img``, the pixel of ``own`` (image 1 itself), so that the residual
+        there is zero and the first pass's flow stands."""
+        mx, my = xs + f[0], ys + f[1]
+        out = cv2.remap(img, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        return np.where((mx < 0) | (mx > W - 1) | (my < 0) | (my > H - 1), own, out)
 
-    w2 = np.stack([warp(b, f) for b, f in zip(g2, fwd, strict=True)])
-    w1 = np.stack([warp(a, f) for a, f in zip(g1, bwd, strict=True)])
+    w2 = np.stack([warp(b, f, a) for a, b, f in zip(g1, g2, fwd, strict=True)])
+    w1 = np.stack([warp(a, f, b) for a, b, f in zip(g1, g2, bwd, strict=True)])
     residual = flow(np.concatenate([g1, g2]), np.concatenate([w2, w1]))
     b = len(g1)
     return fwd + residual[:b], bwd + residual[b:]

@@ -32,11 +32,18 @@ def test_the_mean_is_over_streets_per_figure() -> None:
 
 def test_each_combination_of_the_switches_runs_with_its_environment() -> None:
     assert variants({"settle_road": "on", "reject_moving": "on"}) == [
-        ("default", {"ATDN_VO_SETTLE_ROAD": "true", "ATDN_VO_REJECT_MOVING": "true"})
+        ("default", {"ATDN_VO_SETTLE_ROAD": "true", "ATDN_VO_REJECT_MOVING": "true", "ATDN_VO_WARP_REFINE": "true"})
     ]
     both = variants({"settle_road": "on", "reject_moving": "both"})
     assert [label for label, _ in both] == ["moving rejected on", "moving rejected off"]
-    assert both[1][1] == {"ATDN_VO_SETTLE_ROAD": "true", "ATDN_VO_REJECT_MOVING": "false"}
+    assert both[1][1] == {
+        "ATDN_VO_SETTLE_ROAD": "true",
+        "ATDN_VO_REJECT_MOVING": "false",
+        "ATDN_VO_WARP_REFINE": "true",
+    }
     four = variants({"settle_road": "both", "reject_moving": "both"})
     assert len(four) == 4 and four[3][0] == "road settled off, moving rejected off"
-    assert four[3][1] == {"ATDN_VO_SETTLE_ROAD": "false", "ATDN_VO_REJECT_MOVING": "false"}
+    assert four[3][1]["ATDN_VO_SETTLE_ROAD"] == four[3][1]["ATDN_VO_REJECT_MOVING"] == "false"
+    plain = variants({"settle_road": "on", "reject_moving": "on", "warp_refine": "both"})
+    assert [label for label, _ in plain] == ["warp pass on", "warp pass off"]
+    assert plain[1][1]["ATDN_VO_WARP_REFINE"] == "false"

@@ -238,6 +238,41 @@ def test_a_warp_pass_takes_out_most_of_dis_sub_pixel_bias(dx, dy):
     assert rf.shape == fwd.shape and rf.dtype == np.float32
 
 
+def test_where_the_flow_leaves_image_2_the_warp_pass_leaves_the_first_pass_alone():
+    """Driving ahead, the flow near the left and right edges leaves the frame: image 2 has no
+    pixel there. A mirrored border makes up content, and DIS carries its residual inward, to
+    the points the fit reads. With image 1's own pixels there instead, the refined flow near
+    the edges is closer to the truth than with the mirror, and than the first pass."""
+    rng = np.random.default_rng(0)
+    H, W, s = 128, 416, 1.03
+    base = cv2.normalize(
+        cv2.GaussianBlur(rng.integers(0, 255, (H, W), np.uint8), (0, 0), 1.5), None, 0, 255, cv2.NORM_MINMAX
+    )
+    cx, cy = (W - 1) / 2, (H - 1) / 2
+    zoom = np.float32([[s, 0, (1 - s) * cx], [0, s, (1 - s) * cy]])  # x2 = s (x1 - c) + c
+    a = base[None]
+    moved = cv2.warpAffine(base.astype(np.float32), zoom, (W, H), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    b = np.clip(np.rint(moved), 0, 255).astype(np.uint8)[None]
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    truth = np.stack([(s - 1) * (xs - cx), (s - 1) * (ys - cy)])
+    flow = make_flow("dis", preset="fine")
+    fwd, bwd = forward_backward(flow, a, b)
+    rf, _ = warp_refine(flow, a, b, fwd, bwd)
+    # the warp pass as it was, with a mirrored border
+    w2 = cv2.remap(b[0], xs + fwd[0, 0], ys + fwd[0, 1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    w1 = cv2.remap(a[0], xs + bwd[0, 0], ys + bwd[0, 1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    mirrored = fwd[0] + flow(np.concatenate([a, b]), np.stack([w2, w1]))[0]
+    # near the left and right edges, where the true flow still lands inside image 2
+    lands = (xs + truth[0] >= 0) & (xs + truth[0] <= W - 1)
+    band = lands & ((xs < 24) | (xs > W - 25)) & (ys > 20) & (ys < H - 20)
+
+    def error(f):
+        return float(np.linalg.norm(f - truth, axis=0)[band].mean())
+
+    assert error(rf[0]) < 0.85 * error(mirrored), (error(rf[0]), error(mirrored))
+    assert error(rf[0]) < 0.85 * error(fwd[0]), (error(rf[0]), error(fwd[0]))
+
+
 def test_a_fork_computes_the_same_flow_on_threads_of_its_own():
     """The service's relocalization queries run on a fork of VO's flow, so that they do not
     queue behind an upload batch's pairs: the same settings, the same flow, another pool."""
