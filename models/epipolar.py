@@ -281,7 +281,7 @@ def motion_from_essential(
     """The motion (R, t_unit) of T_1_2 an essential matrix stands for, and which points (N,)
     bool it puts in front of both cameras: of E's four decompositions, the one that puts the
     most there (the cheirality test of OpenCV's ``recoverPose``, on the midpoint depths of
-    :func:`front_share`, 0.1 ms for 500 points against its 1 ms).
+    :func:`front_share`: 0.2 ms for 500 points against its 1 ms, BENCHMARKS §11i).
 
     Shape: E (3, 3) in OpenCV's convention (x2^T E x1 = 0 for the pixels p1 of image 1);
     p1, p2 (2, N) pixels.

@@ -318,9 +318,9 @@ def warp_refine(
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
 
     def warp(img: np.ndarray, f: np.ndarray, own: np.ndarray) -> np.ndarray:
-        """``img`` sampled at x + f(x): image 2 seen from image 1's pixels; where x + f(x)
-        falls outside ``img``, the pixel of ``own`` (image 1 itself), so that the residual
-        there is zero and the first pass's flow stands."""
+        """``img`` sampled at x + f(x), seen from the pixels of ``own`` (image 2 from image
+        1's, and back); where x + f(x) falls outside ``img``, ``own``'s own pixel, so that the
+        residual there is zero and the first pass's flow stands."""
         mx, my = xs + f[0], ys + f[1]
         out = cv2.remap(img, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
         return np.where((mx < 0) | (mx > W - 1) | (my < 0) | (my > H - 1), own, out)
