@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
@@ -430,6 +431,11 @@ def test_concurrent_ingests_never_hide_a_keyframe_below_a_seen_high_water_mark(
                     after = int(page.ids[-1])
                 elif finished:
                     return
+                else:
+                    # a replica's sync polls; a reader spinning on an empty page with no pause
+                    # kept SQLite's writers from their lock past the busy timeout on a slow
+                    # machine (2 runs of 5 ended in "database is locked", 24 December)
+                    time.sleep(0.001)
 
     reader = threading.Thread(target=read)
     writers = [threading.Thread(target=write, args=(sid,)) for sid in sessions]
