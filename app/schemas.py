@@ -160,6 +160,11 @@ class RelocResponse(BaseModel):
         "centre where two keyframes' directions meet (two-keyframes); the rotation alone, the keyframe's "
         "position kept (rotation); nothing (none: tight, or the pair told nothing)"
     )
+    view: Literal["encoder", "query", "pending"] = Field(
+        description="where the query was matched: through the encoder's camera (encoder); a lens narrower than "
+        "it, in the query's own view of the map (query); or through the encoder's camera while that view is "
+        "being built in the background (pending)"
+    )
     session_id: int | None = Field(description="the session of the matched keyframe")
     aligned: bool = Field(description="false: the pose is in that session's own frame, not the map's")
     candidates: list[RelocCandidate]

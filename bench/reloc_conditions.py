@@ -11,7 +11,11 @@ condition of ``models.data.synth.conditions`` (light, weather, season, traffic),
 and another vehicle's camera (yaw, pitch, mounting height and field of view). Every ``stride``-th
 frame of a variant is a query. The encoder sees each query through the map's camera
 (``models.views.to_camera`` with its drive's calibration), as the service does with a query
-sent with its intrinsics and with every upload; ``--no-intrinsics`` measures without. The
+sent with its intrinsics and with every upload; ``--no-intrinsics`` measures without. A lens
+narrower than the map's is matched as the service matches it: in its own view of the map, each
+keyframe cropped to what the lens sees (``models.views.narrower_view``, the service's
+``app.services.lens_views``), the query as taken; the row's ``encoder_encoder_camera`` is the
+same query through the map's camera, as before 24 December (a thirteenth session). The
 baselines are scored on the frames as taken, and where a variant's camera differs from the
 map's, on the resampled frames too (``thumbnails_resampled``, ``hog_resampled``): which suits
 them better depends on the camera (BENCHMARKS §12d).
@@ -147,6 +151,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="take every query as from the map's camera, as a client that sends no intrinsics (before 24 December)",
     )
+    parser.add_argument(
+        "--no-lens-views",
+        action="store_true",
+        help="match a narrower lens through the map's camera too, as before the lens views (24 December)",
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "reloc_conditions.json")
     args = parser.parse_args(argv)
     set_threads(2)
@@ -154,10 +163,10 @@ def main(argv: list[str] | None = None) -> None:
     from models.baselines import hog_descriptors, thumbnail_descriptors
     from models.data.kitti import KittiSequence
     from models.keyframes import select_keyframes
-    from models.mapper import SERVICE_IMAGE_SIZE, load_mapper
+    from models.mapper import SERVICE_IMAGE_SIZE, embed_images, load_mapper
     from models.reloc import BruteForceIndex, KeyframeSet
     from models.train.default_weights import render_heldout
-    from models.views import is_canonical, to_camera
+    from models.views import CANONICAL_CAMERA, is_canonical, narrower_view, to_camera
 
     chosen = VARIANTS
     if args.variants:
@@ -169,7 +178,8 @@ def main(argv: list[str] | None = None) -> None:
     kf_pos = poses[kf, :3, 3]
     encoder = load_mapper(args.weights / "mapper.pt")
     t0 = time.perf_counter()
-    map_desc = descriptors(load_frames(base, kf), encoder)
+    map_images = load_frames(base, kf)
+    map_desc = descriptors(map_images, encoder)
     print(f"map: {len(kf)} keyframes of the base drive ({time.perf_counter() - t0:.0f} s)", flush=True)
     indexes = {name: BruteForceIndex(d) for name, d in map_desc.items()}
     keyframes = KeyframeSet(poses=poses[kf], ids=np.arange(len(kf)), embeddings=map_desc["encoder"])
@@ -185,6 +195,27 @@ def main(argv: list[str] | None = None) -> None:
         camera = None if args.no_intrinsics else seq.intrinsics.scaled(*SERVICE_IMAGE_SIZE)
         q_images = load_frames(seq, q)
         q_desc = descriptors(q_images, encoder, camera)
+        view = None if camera is None or args.no_lens_views else narrower_view(camera)
+        view_index, view_indexes, view_build_s = indexes["encoder"], {}, 0.0
+        if view is not None and camera is not None:
+            # as the service: the map's keyframes seen through the lens, and the query as taken
+            t_view = time.perf_counter()
+            in_view = np.concatenate(
+                [embed_images(encoder, map_images[s : s + 256], view=view) for s in range(0, len(kf), 256)]
+            )
+            view_build_s = time.perf_counter() - t_view
+            view_index = BruteForceIndex(in_view)
+            q_desc["encoder_encoder_camera"] = q_desc["encoder"]
+            q_desc["encoder"] = embed_images(encoder, q_images, camera=camera, view=view)
+            # the baselines given the same view, for a fair comparison: the map's keyframes
+            # cropped to the lens, the queries as taken
+            cropped = to_camera(map_images, CANONICAL_CAMERA, view)
+            view_indexes = {
+                "thumbnails_view": BruteForceIndex(thumbnail_descriptors(cropped)),
+                "hog_view": BruteForceIndex(hog_descriptors(cropped)),
+            }
+            q_desc["thumbnails_view"] = thumbnail_descriptors(to_camera(q_images, camera, view))
+            q_desc["hog_view"] = hog_descriptors(to_camera(q_images, camera, view))
         if camera is not None and not is_canonical(camera):
             # the baselines given the encoder's input too, where it differs: each keeps its better
             resampled = to_camera(q_images, camera)
@@ -193,11 +224,21 @@ def main(argv: list[str] | None = None) -> None:
         dist = np.linalg.norm(q_pos[:, None] - kf_pos[None], axis=2)
         row: dict[str, Any] = {"queries": len(q), "render_s": round(t_render, 1)}
         for name, d in q_desc.items():
-            _, ranked = indexes[name.removesuffix("_resampled")].search(d, 5)
+            if view is not None and name == "encoder":
+                index = view_index
+            elif name.endswith("_view"):
+                index = view_indexes[name]
+            else:
+                index = indexes[name.removesuffix("_resampled").removesuffix("_encoder_camera")]
+            _, ranked = index.search(d, 5)
             row[name] = {
                 f"recall@{k}_{r:g}m": round(recall(dist, ranked, k, r), 3) for k in (1, 5) for r in (5.0, 10.0)
             }
-        row["outlier_test"] = outlier_rates(keyframes, indexes["encoder"], q_desc["encoder"], q_pos)
+        if view is not None:
+            row["lens_view"] = {"camera": view.as_dict(), "build_s": round(view_build_s, 1), "keyframes": len(kf)}
+        row["outlier_test"] = outlier_rates(
+            keyframes, view_index if view is not None else indexes["encoder"], q_desc["encoder"], q_pos
+        )
         results[variant.label] = row
         e, t, h = (row[n]["recall@1_5m"] for n in ("encoder", "thumbnails", "hog"))
         o = row["outlier_test"]
@@ -205,6 +246,10 @@ def main(argv: list[str] | None = None) -> None:
         if "hog_resampled" in row:
             rt, rh = (row[f"{n}_resampled"]["recall@1_5m"] for n in ("thumbnails", "hog"))
             also = f" (resampled {rt:.3f}, {rh:.3f})"
+        if "encoder_encoder_camera" in row:
+            also += f" (encoder through the map's camera {row['encoder_encoder_camera']['recall@1_5m']:.3f}"
+            also += f"; in the view: thumbnails {row['thumbnails_view']['recall@1_5m']:.3f}"
+            also += f", hog {row['hog_view']['recall@1_5m']:.3f})"
         print(
             f"{variant.label:55s} R@1 5m: encoder {e:.3f}  thumbnails {t:.3f}  hog {h:.3f}{also}  "
             f"flags: wrong {o['wrong_flagged']} of {o['wrong_answers']}, right {o['right_flagged']}",
@@ -218,6 +263,7 @@ def main(argv: list[str] | None = None) -> None:
             "map_keyframes": len(kf),
             "query_photo_seed": QUERY_PHOTO_SEED,
             "query_intrinsics": not args.no_intrinsics,
+            "lens_views": not args.no_lens_views,
             "results": results,
         },
     )

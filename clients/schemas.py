@@ -457,6 +457,9 @@ class RelocResult:
     refinement: str | None = None
     session_id: int | None = None
     aligned: bool | None = None
+    # where the query was matched: "encoder", "query" (a narrow lens, in its own view of the
+    # map) or "pending" (that view still being built); None from an older service
+    view: str | None = None
 
     @classmethod
     def from_json(cls, data: object, what: str = "relocalize") -> RelocResult:
@@ -473,6 +476,7 @@ class RelocResult:
             refinement=f.text("refinement", None),
             session_id=f.opt_integer("session_id"),
             aligned=f.flag("aligned", None),
+            view=f.text("view", None),
         )
 
 

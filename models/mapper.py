@@ -49,7 +49,7 @@ from torch import nn
 from models.checkpoint import read_checkpoint
 from models.data.kitti import Intrinsics
 from models.errors import ConfigError, ShapeError, WeightsError
-from models.views import to_camera
+from models.views import CANONICAL_CAMERA, to_camera
 
 # The image size every network of the service sees (W, H); the mapper downsamples from it.
 SERVICE_IMAGE_SIZE = (416, 128)
@@ -371,13 +371,16 @@ def embed_images(
     device: str | torch.device = "cpu",
     batch_size: int = 64,
     camera: Intrinsics | None = None,
+    view: Intrinsics | None = None,
 ) -> np.ndarray:
     """Embeddings of RGB uint8 images (any size), in eval mode, batch by batch.
 
     ``camera``, the images' intrinsics where known, has them resampled first to the camera the
     encoder was trained with (:func:`models.views.to_camera`), so that another vehicle's field
     of view or principal point does not move the scene in the frame. Without it the images are
-    taken as they come, as from that camera.
+    taken as they come, as from that camera. ``view`` resamples them to another camera instead
+    (a narrow query's own, :func:`models.views.narrower_view`); ``camera`` defaults to the
+    encoder's then.
 
     Shape:
         - images: (B, H, W, 3) uint8
@@ -386,7 +389,9 @@ def embed_images(
     arr = np.asarray(images)
     if arr.ndim != 4 or arr.shape[-1] != 3:
         raise ShapeError(f"embed_images: expected (B, H, W, 3) RGB images, got {arr.shape}")
-    if camera is not None and len(arr):
+    if view is not None and len(arr):
+        arr = to_camera(arr, camera or CANONICAL_CAMERA, view)
+    elif camera is not None and len(arr):
         arr = to_camera(arr, camera)
     was_training = model.training
     model.eval()

@@ -13,6 +13,11 @@ the frame: another vehicle's field of view (95 degrees against KITTI's 81) moves
 towards the centre by a fifth. :func:`to_camera` undoes that exactly when the query's
 intrinsics are known, by resampling every image to :data:`CANONICAL_CAMERA` (the camera the
 encoder was trained with) before it is embedded.
+
+That leaves a narrower lens's frame with a margin it never saw, which the encoder matches
+poorly (a 60° lens: 0.549 recall@1 within 5 m, BENCHMARKS §12e). :func:`common_view` is the
+other way round: the field of view that both of two cameras see, so that the map's keyframes
+can be seen through a narrow query's own lens, and the query as it was taken (0.953, §12f).
 """
 
 from __future__ import annotations
@@ -29,6 +34,11 @@ CANONICAL_CAMERA = KITTI_00_INTRINSICS.scaled(416, 128)
 # the same camera: no resampling
 _SAME_FOCAL = 0.005
 _SAME_CENTRE_PX = 0.5
+
+
+# a query's view of the map is worth its own embeddings only where it leaves out more than
+# this share of the encoder camera's frame (a 70° lens leaves out 30 %, a 60° one 48 %)
+_VIEW_MIN_LOST_AREA = 0.05
 
 
 def homography(src: Intrinsics, dst: Intrinsics, rotation: np.ndarray | None = None) -> np.ndarray:
@@ -74,3 +84,44 @@ def to_camera(images: np.ndarray, src: Intrinsics, dst: Intrinsics = CANONICAL_C
     size = (dst.width, dst.height)
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP  # m maps the output's pixels to the input's
     return np.stack([cv2.warpPerspective(img, m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE) for img in arr])
+
+
+def _extent(camera: Intrinsics) -> np.ndarray:
+    """The tangents of a camera's field of view to its left, right, top and bottom edges."""
+    w, h = camera.width, camera.height
+    # the frame's edges lie half a pixel outside its outermost pixel centres
+    return np.array(
+        [
+            (camera.cx + 0.5) / camera.fx,
+            (w - 0.5 - camera.cx) / camera.fx,
+            (camera.cy + 0.5) / camera.fy,
+            (h - 0.5 - camera.cy) / camera.fy,
+        ]
+    )
+
+
+def common_view(a: Intrinsics, b: Intrinsics) -> Intrinsics:
+    """The camera, at ``a``'s image size, that sees what both ``a`` and ``b`` see from the same
+    place and orientation: each edge of its frame is the nearer-in of the two's.
+
+    Where ``b``'s field of view holds ``a``'s, it is ``a``; where ``a``'s holds ``b``'s, it is ``b``
+    at ``a``'s size. A view narrower on one axis only has another aspect (fx != fy).
+    """
+    ea, eb = _extent(a), _extent(b)
+    if np.any(ea <= 0) or np.any(eb <= 0):
+        raise ShapeError(f"common_view: a camera whose principal point lies outside its frame: {a}, {b}")
+    left, right, top, bottom = np.minimum(ea, eb)
+    fx, fy = a.width / (left + right), a.height / (top + bottom)
+    return Intrinsics(
+        fx=float(fx), fy=float(fy), cx=float(left * fx - 0.5), cy=float(top * fy - 0.5), width=a.width, height=a.height
+    )
+
+
+def narrower_view(camera: Intrinsics, of: Intrinsics = CANONICAL_CAMERA) -> Intrinsics | None:
+    """The view that ``camera`` (a query's lens) and ``of`` (the encoder's) both see, at ``of``'s
+    size, where it leaves out enough of ``of``'s frame to be matched in it
+    (:data:`_VIEW_MIN_LOST_AREA`); else None, and the query is matched through ``of``."""
+    view = common_view(of, camera.scaled(of.width, of.height))
+    ev, eo = _extent(view), _extent(of)
+    seen = (ev[0] + ev[1]) * (ev[2] + ev[3]) / ((eo[0] + eo[1]) * (eo[2] + eo[3]))
+    return view if 1.0 - seen > _VIEW_MIN_LOST_AREA else None

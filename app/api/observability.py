@@ -127,6 +127,25 @@ class _ServiceCollector:
         reads.add_metric(["hit"], images.hits)
         reads.add_metric(["miss"], images.misses)
         yield reads
+        views = self.services.lens_views
+        yield CounterMetricFamily(
+            "atdn_lens_view_builds",
+            "Background builds and catch-ups of maps' views through narrow query lenses",
+            value=views.stats.builds,
+        )
+        yield CounterMetricFamily(
+            "atdn_lens_view_keyframes_embedded",
+            "Keyframes embedded into lens views, builds and catch-ups",
+            value=views.stats.keyframes_embedded,
+        )
+        served = CounterMetricFamily(
+            "atdn_lens_view_queries",
+            "Narrow-lens queries, by whether their view was ready (view) or still being built (pending)",
+            labels=["outcome"],
+        )
+        for outcome in ("view", "pending"):
+            served.add_metric([outcome], views.stats.queries.get(outcome, 0))
+        yield served
         sizes = GaugeMetricFamily("atdn_index_vectors", "Vectors in each loaded map index", labels=["map_id"])
         for map_id, n in sorted(self.services.index.sizes().items()):
             sizes.add_metric([str(map_id)], n)

@@ -50,6 +50,13 @@ class Settings(BaseSettings):
         "verification (about 160 kB each at 416x128; 0: none).",
     )
 
+    lens_views: int = Field(
+        default=4,
+        ge=0,
+        description="Maps-and-lenses kept with every keyframe embedded through a narrower query lens's own view "
+        "(one float32 embedding a keyframe each; 0: none, narrow lenses matched through the encoder's camera).",
+    )
+
     max_upload_mb: int = Field(default=64, ge=1, description="Largest request body accepted, in MiB.")
     max_batch_frames: int = Field(default=64, ge=1, description="Most frames in one ingest batch.")
     max_image_pixels: int = Field(

@@ -19,6 +19,7 @@ from app.db.engine import engine_from_settings, session_factory
 from app.index.manager import IndexManager
 from app.services.activity import UploadActivity
 from app.services.images import DecodedImages
+from app.services.lens_views import LensViews
 from app.services.pipeline import DEFAULT_WEIGHTS_DIR, Pipeline
 from models.keyframes import KeyframeConfig
 
@@ -59,6 +60,8 @@ class Services:
     activity: UploadActivity = field(default_factory=UploadActivity)
     # keyframe images decoded, for relocalization's refinement and the loop verification
     keyframe_images: DecodedImages = field(default_factory=lambda: DecodedImages(0))
+    # the maps' keyframes embedded through narrow query lenses' views, built in the background
+    lens_views: LensViews = field(default_factory=lambda: LensViews(capacity=0))
     # maps whose index is due a save, for the saver thread (started on the first one)
     _save_due: set[int] = field(default_factory=set, repr=False)
     _save_wake: threading.Event = field(default_factory=threading.Event, repr=False)
@@ -104,6 +107,7 @@ class Services:
         if saver is not None:
             self._save_wake.set()
             saver.join()
+        self.lens_views.close()
         self.index.save_all()
         self.engine.dispose()
 
@@ -142,4 +146,5 @@ def build_services(settings: Settings, pipeline: Pipeline | None = None) -> Serv
         index=IndexManager.from_settings(settings, factory),
         pipeline=pipe,
         keyframe_images=DecodedImages(settings.keyframe_image_cache),
+        lens_views=LensViews(capacity=settings.lens_views),
     )

@@ -233,13 +233,20 @@ class Pipeline:
         """The lanes of uploads and of queries, for ``/metrics`` to read their queues."""
         return self._lock, self._query_lane
 
-    def embed(self, images: np.ndarray, encoder_version: str, camera: Intrinsics | None = None) -> np.ndarray:
+    def embed(
+        self,
+        images: np.ndarray,
+        encoder_version: str,
+        camera: Intrinsics | None = None,
+        view: Intrinsics | None = None,
+    ) -> np.ndarray:
         """Embeddings (N, D) of RGB images (N, H, W, 3) uint8 by the given encoder, in the
-        query lane; ``camera``, their intrinsics where known (``models.mapper.embed_images``)."""
+        query lane; ``camera``, their intrinsics where known, and ``view``, the camera to see
+        them through if not the encoder's (``models.mapper.embed_images``)."""
         encoder = self.encoders.get(encoder_version)
 
         def run() -> np.ndarray:
-            return embed_images(encoder, images, self.device, camera=camera)
+            return embed_images(encoder, images, self.device, camera=camera, view=view)
 
         with self._query_lane:
             t0 = time.perf_counter()

@@ -31,6 +31,7 @@ from app.core.errors import HeadNotReady, InvalidInput, NotFound
 from app.db import repositories as repo
 from app.services.container import Services
 from app.services.images import decode_image
+from app.services.lens_views import ViewIndex, ViewSnapshot
 from app.services.maps import decoded_keyframe_image, pose12
 from app.services.pipeline import resize_for_network
 from models.data.kitti import Intrinsics
@@ -47,7 +48,7 @@ from models.reloc import (
     relocalize_tight,
     save_reloc_head,
 )
-from models.views import is_canonical
+from models.views import is_canonical, narrower_view
 
 HEAD_RETRAIN_GROWTH = 0.1
 MAX_K = 100
@@ -400,6 +401,26 @@ def relocalize(
             t_embed += time.perf_counter() - t0
     else:
         query_camera = camera.scaled(*net_size)
+    # a lens narrower than the encoder's is matched in its own view of the map, once built
+    # (not for the tight head, which regresses from the encoder camera's embeddings)
+    view_state = "encoder"
+    in_view: ViewIndex | None = None
+    view = narrower_view(query_camera) if method == "loose" and services.lens_views.enabled else None
+    if view is not None:
+        view_state = "pending"
+        in_view = services.lens_views.index(
+            services,
+            map_id=map_id,
+            encoder_version=version,
+            view=view,
+            snapshot=ViewSnapshot(kf.ids, kf.sessions, kf.cameras),
+            known=keyframes,
+        )
+        if in_view is not None:
+            t0 = time.perf_counter()
+            embedding = pipeline.embed(query[None], version, camera=query_camera, view=view)[0]
+            t_embed += time.perf_counter() - t0
+            view_state = "query"
 
     def pair(keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
         t0 = time.perf_counter()
@@ -414,7 +435,7 @@ def relocalize(
         keyframes,
         query_embedding=embedding,
         query_image=query,
-        index=index,
+        index=index if in_view is None else in_view,
         pair_motion_fn=pair if method == "loose" else None,
         conf=LooseRelocConfig(k=k),
     )
@@ -424,7 +445,7 @@ def relocalize(
     timings = {
         "decode": (t_decoded - t_start) * 1000,
         "embed": t_embed * 1000,
-        "faiss": index.seconds * 1000,
+        "faiss": (index.seconds + (0.0 if in_view is None else in_view.seconds)) * 1000,
         "vo": vo_seconds[0] * 1000,
         "total": (time.perf_counter() - t_start) * 1000,
     }
@@ -444,5 +465,6 @@ def relocalize(
         "method": method,
         "refined": result.method in ("loose+vo", "loose+two-view"),
         "refinement": REFINEMENTS[result.method],
+        "view": view_state,
         "candidates": [{"keyframe_id": i, "distance": d, "pose": pose12(p)} for i, d, p in result.candidates],
     }, timings

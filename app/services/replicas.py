@@ -203,6 +203,7 @@ class ReplicaSync:
     def forget(self, map_id: int) -> None:
         """Drop everything this process holds of a map that no longer exists."""
         self.services.index.drop(map_id)
+        self.services.lens_views.drop(map_id)
         self._verified.pop(map_id, None)
         if self.pose_cache is not None:
             self.pose_cache.drop(map_id)

@@ -6,7 +6,15 @@ import pytest
 from models.data.kitti import Intrinsics
 from models.data.synth.conditions import CameraRig
 from models.errors import ShapeError
-from models.views import CANONICAL_CAMERA, homography, is_canonical, same_camera, to_camera
+from models.views import (
+    CANONICAL_CAMERA,
+    common_view,
+    homography,
+    is_canonical,
+    narrower_view,
+    same_camera,
+    to_camera,
+)
 
 
 def ray_scene(camera: Intrinsics, rotation: np.ndarray | None = None) -> np.ndarray:
@@ -87,3 +95,28 @@ def test_to_camera_refuses_what_is_not_rgb_uint8():
         to_camera(np.zeros((1, 8, 8, 3), np.float32), CANONICAL_CAMERA)
     with pytest.raises(ShapeError, match="uint8 RGB"):
         to_camera(np.zeros((8, 8, 3), np.uint8), CANONICAL_CAMERA)
+
+
+def test_the_common_view_of_two_cameras_is_what_both_of_them_see():
+    tele, wide = wider(CANONICAL_CAMERA, 60.0), wider(CANONICAL_CAMERA, 95.0)
+    # one inside the other: the inner one, at the first one's size
+    assert same_camera(common_view(CANONICAL_CAMERA, tele), tele)
+    assert same_camera(common_view(CANONICAL_CAMERA, wide), CANONICAL_CAMERA)
+    assert same_camera(common_view(CANONICAL_CAMERA, tele.scaled(832, 256)), tele)
+    # one turned sideways (its centre moved): each edge the nearer-in of the two
+    shifted = dataclasses.replace(CANONICAL_CAMERA, cx=CANONICAL_CAMERA.cx + 30.0)
+    view = common_view(CANONICAL_CAMERA, shifted)
+    truth = ray_scene(view).astype(np.float64)
+    for camera in (CANONICAL_CAMERA, shifted):
+        # both see all of the view: resampled from either, the whole frame agrees
+        assert np.abs(to_camera(ray_scene(camera), camera, view).astype(np.float64) - truth).mean() < 1.5
+    assert view.fx > CANONICAL_CAMERA.fx and abs(view.fy - CANONICAL_CAMERA.fy) < 1e-6  # narrower across only
+
+
+def test_only_a_lens_that_leaves_out_enough_of_the_encoders_frame_has_a_view_of_its_own():
+    assert narrower_view(CANONICAL_CAMERA) is None
+    assert narrower_view(wider(CANONICAL_CAMERA, 95.0)) is None
+    assert narrower_view(dataclasses.replace(CANONICAL_CAMERA, cx=CANONICAL_CAMERA.cx + 2.0)) is None  # 1 %
+    tele = wider(CANONICAL_CAMERA, 60.0).scaled(1241, 376)  # as a client sends it, at its own size
+    view = narrower_view(tele)
+    assert view is not None and same_camera(view, tele.scaled(416, 128))

@@ -62,6 +62,7 @@ def delete_map(
     maps.delete_map(services, map_id=map_id)
     pose_cache.drop(map_id)
     heads.drop(map_id)
+    services.lens_views.drop(map_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

@@ -142,6 +142,22 @@ def keyframe_images(session: Session, *, map_id: int, page: int = 500) -> Iterat
         after = int(rows[-1][0])
 
 
+def keyframe_images_of(
+    session: Session, *, map_id: int, ids: Sequence[int], page: int = 256
+) -> Iterator[tuple[int, bytes]]:
+    """(id, JPEG bytes) of the given keyframes of a map, by id, read a page of ids at a time;
+    ids that are not the map's (or no longer exist) are left out."""
+    wanted = sorted({int(i) for i in ids})
+    for start in range(0, len(wanted), page):
+        rows = session.execute(
+            select(Keyframe.id, Keyframe.image_jpeg)
+            .where(Keyframe.map_id == map_id, Keyframe.id.in_(wanted[start : start + page]))
+            .order_by(Keyframe.id)
+        ).all()
+        for kid, jpeg in rows:
+            yield int(kid), bytes(jpeg)
+
+
 def keyframe_page(session: Session, *, map_id: int, offset: int = 0, limit: int = 100) -> list[Keyframe]:
     """A page of a map's keyframes by id (images are not loaded until accessed)."""
     return list(

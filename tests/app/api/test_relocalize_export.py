@@ -170,6 +170,82 @@ def test_another_vehicles_wider_camera_is_seen_through_the_maps_when_it_sends_it
     assert told["distance"] < 0.05 < untold["distance"]
 
 
+def test_a_narrow_lens_is_matched_in_its_own_view_of_the_map_once_that_view_is_built(
+    client: TestClient, mapped: dict, drive: Drive
+) -> None:
+    import cv2
+
+    from models.data.kitti import Intrinsics
+    from models.data.synth.conditions import CameraRig
+    from models.views import to_camera
+
+    services = client.app.state.services  # type: ignore[attr-defined]
+    views = services.lens_views
+    frames = mapped["body"]["frames"]
+    kf = next(f for f in frames[8:] if f["keyframe_id"] is not None)
+    ours = Intrinsics(**drive.camera)
+    tele = CameraRig(fov_deg=60).intrinsics(ours)
+
+    def as_tele(index: int) -> bytes:
+        rgb = cv2.cvtColor(
+            cv2.imdecode(np.frombuffer(drive.pngs[index], np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB
+        )
+        return cv2.imencode(".png", cv2.cvtColor(to_camera(rgb[None], ours, tele)[0], cv2.COLOR_RGB2BGR))[1].tobytes()
+
+    # the first query queues the map's view and is answered through the encoder's camera
+    tele_form = {"camera": json.dumps(tele.as_dict())}
+    first = relocalize(client, mapped["map_id"], as_tele(kf["index"]), **tele_form)
+    assert first["view"] == "pending"
+    assert relocalize(client, mapped["map_id"], drive.pngs[kf["index"]])["view"] == "encoder"
+    assert views.wait_idle(120)
+    (view,) = views.held()
+    keyframe_ids = [f["keyframe_id"] for f in frames if f["keyframe_id"] is not None]
+    assert view.ready and view.ids.tolist() == keyframe_ids
+    # then in the view: the keyframe cropped to the lens is the query again, to its JPEG
+    told = relocalize(client, mapped["map_id"], as_tele(kf["index"]), **tele_form)
+    assert told["view"] == "query" and told["keyframe_id"] == kf["keyframe_id"]
+    # (0.10 against 0.47 through the encoder's camera, and the next keyframe's 0.23)
+    assert told["distance"] < 0.25 * first["distance"]
+    # keyframes committed later (a second vehicle) are caught up by the next query itself
+    other = client.post(f"/v1/maps/{mapped['map_id']}/sessions", json={"vehicle_id": "car-2", "camera": drive.camera})
+    files, data = frames_form(drive, 0, 16)
+    added = client.post(f"/v1/sessions/{other.json()['id']}/frames", files=files, data=data).json()
+    new_ids = [f["keyframe_id"] for f in added["frames"] if f["keyframe_id"] is not None]
+    assert new_ids
+    again = relocalize(client, mapped["map_id"], as_tele(kf["index"]), **tele_form)
+    assert again["view"] == "query" and set(new_ids) <= set(views.held()[0].ids.tolist())
+    # more of them than a query catches up goes back to the builder, and the query meanwhile
+    # through the encoder's camera
+    views.catch_up_max = 0
+    third = client.post(f"/v1/maps/{mapped['map_id']}/sessions", json={"vehicle_id": "car-3", "camera": drive.camera})
+    added = client.post(f"/v1/sessions/{third.json()['id']}/frames", files=files, data=data).json()
+    later_ids = [f["keyframe_id"] for f in added["frames"] if f["keyframe_id"] is not None]
+    assert relocalize(client, mapped["map_id"], as_tele(kf["index"]), **tele_form)["view"] == "pending"
+    assert views.wait_idle(120) and set(later_ids) <= set(views.held()[0].ids.tolist())
+    assert relocalize(client, mapped["map_id"], as_tele(kf["index"]), **tele_form)["view"] == "query"
+    metrics = client.get("/metrics").text
+    assert "atdn_lens_view_builds_total 2.0" in metrics  # the build and the catch-up behind it
+    assert 'atdn_lens_view_queries_total{outcome="view"} 3.0' in metrics
+    assert 'atdn_lens_view_queries_total{outcome="pending"} 2.0' in metrics
+    # a deleted map's views go with it
+    assert client.delete(f"/v1/maps/{mapped['map_id']}").status_code == 204
+    assert views.held() == []
+
+
+def test_without_lens_views_a_narrow_lens_is_matched_through_the_encoders_camera(make_client, drive: Drive) -> None:  # type: ignore[no-untyped-def]
+    from models.data.kitti import Intrinsics
+    from models.data.synth.conditions import CameraRig
+
+    client = make_client(lens_views=0)
+    m = client.post("/v1/maps", json={"name": "street"}).json()
+    s = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "car-1", "camera": drive.camera}).json()
+    files, data = frames_form(drive, 0, 12)
+    assert client.post(f"/v1/sessions/{s['id']}/frames", files=files, data=data).status_code == 200
+    tele = CameraRig(fov_deg=60).intrinsics(Intrinsics(**drive.camera))
+    ans = relocalize(client, m["id"], drive.pngs[6], camera=json.dumps(tele.as_dict()))
+    assert ans["view"] == "encoder" and client.app.state.services.lens_views.held() == []  # type: ignore[attr-defined]
+
+
 def test_relocalize_errors(client: TestClient, mapped: dict, drive: Drive) -> None:
     url = f"/v1/maps/{mapped['map_id']}/relocalize"
     png = {"image": ("q.png", drive.pngs[3], "image/png")}

@@ -1,0 +1,324 @@
+"""A map seen through a narrower lens: every keyframe embedded in a query's own view.
+
+A query from a lens narrower than the encoder's camera reaches the encoder resampled to that
+camera, with a margin of repeated border pixels it never saw (``models.views.to_camera``), and
+the encoder, which flattens its last feature map, matches it poorly: a 60° lens against
+KITTI's 81° scored 0.549 recall@1 within 5 m (BENCHMARKS §12e). Matched the other way round,
+each keyframe cropped to what the query's lens sees (``models.views.narrower_view``) and the
+query as it was taken, it scores 0.953 (§12f). A :class:`LensView` is that second set of a
+map's embeddings, for one encoder version and one view.
+
+What happens, in order:
+
+1. A query whose lens needs a view asks :meth:`LensViews.index` for it. If the map has no such
+   view yet, one is queued for the builder thread, and the query is answered from the map's
+   own index, as before the views, and says so (``view.ready`` false).
+2. The builder reads the map's keyframes from the database a page at a time, resamples each
+   from its session's camera into the view, embeds them in batches in the query lane
+   (``Pipeline.embed``, so that queries interleave with it), and publishes the view when every
+   keyframe of the snapshot it was given is in it. Views are built one at a time.
+3. A later query catches the view up with the keyframes committed since, itself, where they
+   are at most ``catch_up_max``; a longer gap goes back to the builder and the query is
+   answered from the map's index. Keyframes are never changed after they are written and their
+   ids are never reused (``app.db.models``), so an embedding once made stays right; a deleted
+   keyframe drops out because only the query's pose snapshot's keyframes are answered.
+4. Views live in this process's memory, the least recently used out beyond ``capacity``; a
+   restart or a map's deletion drops them, and they are built again on demand. The database
+   holds nothing of them.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from app.db import repositories as repo
+from app.services.images import decode_image
+from models.data.kitti import Intrinsics
+from models.reloc import BruteForceIndex, KeyframeSet
+
+if TYPE_CHECKING:
+    from app.services.container import Services
+
+log = logging.getLogger(__name__)
+
+# keyframes embedded at a time by the builder: each batch holds the query lane this long
+# (about 30 ms for 64 on two cores), so queries wait at most one batch
+BUILD_BATCH = 64
+
+ViewKey = tuple[int, str, tuple[float, ...]]
+
+
+def view_key(map_id: int, encoder_version: str, view: Intrinsics) -> ViewKey:
+    """Views within a hundredth of a pixel of each other are one view."""
+    shape = (view.fx, view.fy, view.cx, view.cy, float(view.width), float(view.height))
+    return int(map_id), str(encoder_version), tuple(round(v, 2) for v in shape)
+
+
+@dataclass(frozen=True)
+class ViewSnapshot:
+    """The keyframes a view is to hold: ids ascending, each keyframe's session, and each
+    session's camera at its own size (what ``KeyframePoseCache`` holds of a map)."""
+
+    ids: np.ndarray
+    sessions: np.ndarray
+    cameras: Mapping[int, tuple[Intrinsics, float | None]]
+
+
+@dataclass
+class LensView:
+    """One map's keyframes embedded through one view (ids ascending, rows alike)."""
+
+    key: ViewKey
+    camera: Intrinsics
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    embeddings: np.ndarray | None = None
+    ready: bool = False
+    built_s: float = 0.0
+
+    def missing(self, ids: np.ndarray) -> np.ndarray:
+        """Those of ``ids`` that the view does not hold yet."""
+        return ids[~np.isin(ids, self.ids, assume_unique=True)]
+
+    def add(self, ids: np.ndarray, embeddings: np.ndarray) -> None:
+        ids = np.asarray(ids, np.int64)
+        keep = ~np.isin(ids, self.ids)
+        if not keep.any():
+            return
+        merged_ids = np.concatenate([self.ids, ids[keep]])
+        stack = embeddings[keep] if self.embeddings is None else np.concatenate([self.embeddings, embeddings[keep]])
+        order = np.argsort(merged_ids, kind="stable")
+        self.ids, self.embeddings = merged_ids[order], np.ascontiguousarray(stack[order], dtype=np.float32)
+
+
+class ViewIndex:
+    """A :class:`LensView` as ``models.reloc.EmbeddingIndex``, answering only the keyframes of
+    the query's pose snapshot (``known``), as the map's FAISS adapter does."""
+
+    def __init__(self, view: LensView, known: KeyframeSet, distribution_rows: int) -> None:
+        assert view.embeddings is not None
+        keep = known.has(view.ids)
+        ids, emb = view.ids[keep], view.embeddings[keep]
+        self.view = view
+        self._search = BruteForceIndex(emb, ids)
+        # the outlier test's distribution over an even stride, as the map's index gives it
+        rows = np.linspace(0, len(ids) - 1, min(len(ids), distribution_rows)).round().astype(np.int64)
+        self._distribution = BruteForceIndex(emb[rows], ids[rows]) if len(ids) else self._search
+        self.seconds = 0.0
+
+    def __len__(self) -> int:
+        return len(self._search)
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        t0 = time.perf_counter()
+        try:
+            return self._search.search(queries, k)
+        finally:
+            self.seconds += time.perf_counter() - t0
+
+    def distances_to_all(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t0 = time.perf_counter()
+        try:
+            return self._distribution.distances_to_all(query)
+        finally:
+            self.seconds += time.perf_counter() - t0
+
+
+@dataclass
+class ViewStats:
+    """What the views have done since start, for /metrics."""
+
+    builds: int = 0
+    keyframes_embedded: int = 0
+    build_seconds: float = 0.0
+    queries: dict[str, int] = field(default_factory=dict)  # "view" / "pending" -> count
+
+
+class LensViews:
+    """The views of this process's maps (the module's docstring says what happens when)."""
+
+    def __init__(self, *, capacity: int, catch_up_max: int = 64) -> None:
+        self.capacity = max(0, int(capacity))
+        self.catch_up_max = int(catch_up_max)
+        self.stats = ViewStats()
+        self._views: OrderedDict[ViewKey, LensView] = OrderedDict()
+        self._lock = threading.Lock()
+        self._queue: OrderedDict[ViewKey, tuple[Services, ViewSnapshot]] = OrderedDict()
+        self._wake = threading.Condition(self._lock)
+        self._builder: threading.Thread | None = None
+        self._building = False
+        self._closing = False
+
+    @property
+    def enabled(self) -> bool:
+        return self.capacity > 0
+
+    def index(
+        self,
+        services: Services,
+        *,
+        map_id: int,
+        encoder_version: str,
+        view: Intrinsics,
+        snapshot: ViewSnapshot,
+        known: KeyframeSet,
+    ) -> ViewIndex | None:
+        """The map's keyframes in ``view`` as an index over ``known``, or None while the view is
+        being built (or caught up past ``catch_up_max``); a None queues the work."""
+        if not self.enabled:
+            return None
+        key = view_key(map_id, encoder_version, view)
+        with self._lock:
+            held = self._views.get(key)
+            if held is not None:
+                self._views.move_to_end(key)
+            ready = held is not None and held.ready
+        if held is None or not ready:
+            self._enqueue(key, services, snapshot, view)
+            self._count("pending")
+            return None
+        missing = held.missing(snapshot.ids)
+        if len(missing) > self.catch_up_max:
+            self._enqueue(key, services, snapshot, view)
+            self._count("pending")
+            return None
+        if len(missing):
+            ids, emb = self._embed(services, map_id, encoder_version, view, snapshot, missing)
+            with self._lock:
+                held.add(ids, emb)
+        self._count("view")
+        return ViewIndex(held, known, services.settings.reloc_distribution_rows)
+
+    def drop(self, map_id: int) -> None:
+        """Forget a map's views (its deletion)."""
+        with self._lock:
+            for key in [k for k in self._views if k[0] == map_id]:
+                del self._views[key]
+            for key in [k for k in self._queue if k[0] == map_id]:
+                del self._queue[key]
+
+    def held(self) -> list[LensView]:
+        with self._lock:
+            return list(self._views.values())
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Wait until no view is queued or being built (tests and benchmarks); False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while self._queue or self._building:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._wake.wait(min(left, 0.05))
+        return True
+
+    def close(self) -> None:
+        with self._lock:
+            self._closing = True
+            self._queue.clear()
+            self._wake.notify_all()
+            builder = self._builder
+        if builder is not None:
+            builder.join(timeout=30)
+
+    # ------------------------------------------------------------------ building
+
+    def _count(self, outcome: str) -> None:
+        with self._lock:
+            self.stats.queries[outcome] = self.stats.queries.get(outcome, 0) + 1
+
+    def _enqueue(self, key: ViewKey, services: Services, snapshot: ViewSnapshot, view: Intrinsics) -> None:
+        with self._lock:
+            if self._closing:
+                return
+            if key not in self._views:
+                self._views[key] = LensView(key=key, camera=view)
+                while len(self._views) > self.capacity:
+                    gone, _ = self._views.popitem(last=False)
+                    self._queue.pop(gone, None)
+            self._queue[key] = (services, snapshot)  # the newest snapshot wins
+            if self._builder is None or not self._builder.is_alive():
+                self._builder = threading.Thread(target=self._run, name="atdn-lens-views", daemon=True)
+                self._builder.start()
+            self._wake.notify_all()
+
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                while not self._queue and not self._closing:
+                    self._wake.wait()
+                if self._closing:
+                    return
+                key, (services, snapshot) = self._queue.popitem(last=False)
+                view = self._views.get(key)
+                self._building = view is not None
+            if view is None:  # pushed out by newer views before its turn
+                continue
+            try:
+                self._build(services, view, snapshot)
+            except Exception:  # the view stays unready; the next query queues it again
+                log.exception("building lens view %s failed", key)
+            finally:
+                with self._lock:
+                    self._building = False
+                    self._wake.notify_all()
+
+    def _build(self, services: Services, view: LensView, snapshot: ViewSnapshot) -> None:
+        t0 = time.perf_counter()
+        map_id, version, _ = view.key
+        missing = view.missing(snapshot.ids)
+        for start in range(0, len(missing), BUILD_BATCH * 4):
+            with self._lock:
+                if self._closing or self._views.get(view.key) is not view:
+                    return
+            part = missing[start : start + BUILD_BATCH * 4]
+            ids, emb = self._embed(services, map_id, version, view.camera, snapshot, part)
+            with self._lock:
+                view.add(ids, emb)
+        with self._lock:
+            view.ready = True
+            view.built_s += time.perf_counter() - t0
+            self.stats.builds += 1
+            self.stats.build_seconds += time.perf_counter() - t0
+        log.info("lens view of map %d built: %d keyframes in %.1f s", map_id, len(view.ids), time.perf_counter() - t0)
+
+    def _embed(
+        self, services: Services, map_id: int, version: str, view: Intrinsics, snapshot: ViewSnapshot, ids: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Read, resample and embed the given keyframes: (ids found, embeddings)."""
+        width, height = services.pipeline.image_size
+        with services.sessions() as db:
+            rows = list(repo.keyframe_images_of(db, map_id=map_id, ids=ids.tolist()))
+        if not rows:
+            return np.zeros(0, np.int64), np.zeros((0, 0), np.float32)
+        found = np.array([kid for kid, _ in rows], np.int64)
+        images = np.stack([decode_image(jpeg, name=f"keyframe {kid}", max_pixels=width * height) for kid, jpeg in rows])
+        session_of = snapshot.sessions[np.searchsorted(snapshot.ids, found)]
+        out: list[np.ndarray] = []
+        order: list[np.ndarray] = []
+        # each session's keyframes through their own camera into the view
+        for session_id in np.unique(session_of):
+            rows_of = np.flatnonzero(session_of == session_id)
+            camera = _session_camera(snapshot.cameras, int(session_id), width, height)
+            for s in range(0, len(rows_of), BUILD_BATCH):
+                part = rows_of[s : s + BUILD_BATCH]
+                out.append(services.pipeline.embed(images[part], version, camera=camera, view=view))
+                order.append(part)
+        emb = np.concatenate(out)[np.argsort(np.concatenate(order))]
+        with self._lock:
+            self.stats.keyframes_embedded += len(found)
+        return found, emb
+
+
+def _session_camera(
+    cameras: Mapping[int, tuple[Intrinsics, float | None]], session_id: int, width: int, height: int
+) -> Intrinsics | None:
+    known = cameras.get(session_id)
+    return None if known is None else known[0].scaled(width, height)
