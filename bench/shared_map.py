@@ -82,13 +82,18 @@ class Harness:
 
         return int(maps.create_map(self.services, name=name)["id"])
 
-    def upload(self, map_id: int, seq: Any, start: int, stop: int, vehicle: str) -> tuple[int, float]:
-        """A session of frames start..stop-1 of ``seq`` (indices from 0); returns (id, seconds)."""
+    def upload(
+        self, map_id: int, seq: Any, start: int, stop: int, vehicle: str, mount_height_m: float | None = None
+    ) -> tuple[int, float]:
+        """A session of frames start..stop-1 of ``seq`` (indices from 0), from a camera
+        ``mount_height_m`` above the road (None: the service's default); returns (id, seconds)."""
         from app.services import maps
         from app.services.ingest import Upload, ingest_frames
 
         k = seq.intrinsics
-        camera = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height}
+        camera: dict[str, Any] = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height}
+        if mount_height_m is not None:
+            camera["mount_height_m"] = mount_height_m
         sid = int(maps.create_session(self.services, map_id=map_id, vehicle_id=vehicle, camera=camera)["id"])
         t0 = time.perf_counter()
         for i in range(start, stop, FRAME_BATCH):
@@ -293,7 +298,13 @@ def one_drive(h: Harness, base: Any, revisit: Any, query_stride: int) -> tuple[d
 
 
 def two_vehicles(
-    h: Harness, base: Any, second: Any, third: Any, query_stride: int, name: str = "two-vehicles"
+    h: Harness,
+    base: Any,
+    second: Any,
+    third: Any,
+    query_stride: int,
+    name: str = "two-vehicles",
+    second_height_m: float | None = None,
 ) -> dict[str, Any]:
     from app.db import repositories as repo
     from app.services.mapbuilder import MapBuilder
@@ -303,7 +314,7 @@ def two_vehicles(
     builder.start()  # as `atdn serve` runs it: during the uploads
     try:
         a, _ = h.upload(map_id, base, 0, 900, "A")
-        b, _ = h.upload(map_id, second, 600, 1500, "B")
+        b, _ = h.upload(map_id, second, 600, 1500, "B", second_height_m)
         t_last = time.perf_counter()
         aligned_after = None
         while time.perf_counter() - t_last < 600:
@@ -492,7 +503,9 @@ def main(argv: list[str] | None = None) -> None:
         "--parts",
         default="one,choices,two,cost",
         help="which experiments, comma-separated, of one (drive), choices (needs one), two (vehicles), cost, "
-        "lane (two vehicles, B 2.6 m to the left: bench.reloc_conditions' other-lane render; not in the default)",
+        "lane (two vehicles, B 2.6 m to the left: bench.reloc_conditions' other-lane render; not in the default), "
+        "vehicle and narrow (two vehicles, B with bench.reloc_conditions' other vehicle's camera, 95 degrees "
+        "wide, or its narrow vehicle's, 60 degrees, each with its mount height; not in the default)",
     )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "shared_map.json")
     parser.add_argument("--plot", type=Path, default=REPO / "runs" / "bench" / "shared_map.png")
@@ -541,6 +554,25 @@ def main(argv: list[str] | None = None) -> None:
             print("2b. two vehicles, B in the lane to the left", flush=True)
             lane = two_vehicles(h, base, lane_seq, third, args.query_stride // 2 or 1, name="two-lanes")
             print(json.dumps(lane, indent=1), flush=True)
+        rigs = {}
+        for part, first_word in (("vehicle", "other vehicle"), ("narrow", "narrow vehicle")):
+            if part not in parts:
+                continue
+            from bench.reloc_conditions import VARIANTS, render_variant
+
+            rig = next(v for v in VARIANTS if v.label.startswith(first_word))
+            rig_seq = KittiSequence.open(args.work, render_variant(args.shared, args.work, rig))
+            print(f"2c. two vehicles, B the {rig.label}", flush=True)
+            rigs[part] = two_vehicles(
+                h,
+                base,
+                rig_seq,
+                third,
+                args.query_stride // 2 or 1,
+                name=f"two-{part}",
+                second_height_m=rig.options["mount_height_m"],
+            )
+            print(json.dumps(rigs[part], indent=1), flush=True)
         if "cost" in parts:
             print("3. ingest with the worker on and off", flush=True)
             cost = ingest_cost(h, base)
@@ -560,6 +592,8 @@ def main(argv: list[str] | None = None) -> None:
             "one_drive": drive,
             "two_vehicles": pair,
             "two_lanes": lane,
+            "two_vehicles_other_camera": rigs.get("vehicle"),
+            "two_vehicles_narrow_camera": rigs.get("narrow"),
             "ingest_cost": cost,
             "graph_choices": choices,
         },

@@ -531,6 +531,30 @@ def settled_scale(
     return scale, road
 
 
+# the step lengths prior_free_scale tries: 0.1-10 m on a log grid, 21 % apart
+FREE_PRIORS_M = np.geomspace(0.1, 10.0, 25)
+
+
+def prior_free_scale(X: np.ndarray, camera_height_m: float) -> float | None:
+    """The road-plane scale of the triangulated points ``X`` (3, N) with no prior step length.
+
+    :func:`settled_scale` picks the road by where points land at a prior length and answers only
+    near the truth; a loop or a relocalization has no prior, and a drive's net may be far off
+    (another vehicle's camera). So the priors of :data:`FREE_PRIORS_M` are tried, all fitted at
+    once (:func:`plane_scales`); those whose answer comes back within 20 % of the prior are fixed
+    points, and their median, polished by one more pick, is the scale. None when no prior
+    settles.
+    """
+    scales = plane_scales(X, road_mask(X, FREE_PRIORS_M, camera_height_m), camera_height_m)
+    with np.errstate(invalid="ignore"):
+        settled = scales[np.abs(scales - FREE_PRIORS_M) < 0.2 * FREE_PRIORS_M]
+    if not len(settled):
+        return None
+    s0 = float(np.median(settled))
+    s1 = plane_scale(select_road(X, s0, camera_height_m), camera_height_m)
+    return s0 if s1 is None else float(s1)
+
+
 __all__ = [
     "FIT_SCALE_PX",
     "REJECT_AFTER",
@@ -544,6 +568,7 @@ __all__ = [
     "moving_points",
     "plane_scale",
     "plane_scales",
+    "prior_free_scale",
     "refine_essential",
     "road_mask",
     "road_points",

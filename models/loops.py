@@ -34,11 +34,8 @@ from models.data.kitti import Intrinsics
 from models.epipolar import (
     consistent_points,
     motion_from_essential,
-    plane_scale,
-    plane_scales,
+    prior_free_scale,
     refine_essential,
-    road_mask,
-    select_road,
     triangulate,
 )
 from models.errors import ConfigError, ShapeError
@@ -46,6 +43,7 @@ from models.flow import forward_backward
 from models.geometry import make_pose, rotation_angle, se3_inverse, so3_log
 from models.reloc import LooseRelocConfig, PairMotion, match_statistics, two_view_pose
 from models.unionfind import UnionFind
+from models.views import common_view, same_camera, to_camera
 
 FlowFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -234,9 +232,14 @@ def verify_relative_pose(
     """The metric relative pose T_a_b between two keyframe images, or why there is none.
 
     ``intrinsics`` and ``camera_height_m`` are camera a's (the road plane is fitted in its
-    frame); ``intrinsics_b`` is camera b's when another vehicle's camera took image b: its
-    pixels are then re-expressed in camera a's intrinsics (``K_a K_b⁻¹``, exact for pinhole
-    cameras), so one calibrated geometry serves both.
+    frame); ``intrinsics_b`` is camera b's when another vehicle's camera took image b. Both
+    images are then resampled to the field of view both cameras see
+    (:func:`models.views.common_view`) before the flow, and the geometry runs in that one
+    camera: the pose does not change with the intrinsics. DIS does not follow a change of
+    focal length: between a 60-degree lens and KITTI's 81 degrees (a zoom of 1.35) it found
+    too few consistent correspondences on 30 pairs of 30 (BENCHMARKS §8, a thirteenth session).
+    Cameras that differ by less than :func:`models.views.same_camera`'s tolerance have image
+    b's pixels re-expressed in camera a's intrinsics (``K_a K_b⁻¹``, exact for pinhole cameras).
 
     Shape: images (H, W, 3) uint8 at the flow's resolution; intrinsics at that size.
     """
@@ -244,6 +247,11 @@ def verify_relative_pose(
 
     if image_a.shape != image_b.shape or image_a.ndim != 3:
         raise ShapeError(f"verify_relative_pose: images {image_a.shape} and {image_b.shape} must be one (H, W, 3)")
+    if intrinsics_b is not None and not same_camera(intrinsics_b, intrinsics):
+        view = common_view(intrinsics, intrinsics_b)
+        image_a = to_camera(image_a[None], intrinsics, view)[0]
+        image_b = to_camera(image_b[None], intrinsics_b, view)[0]
+        intrinsics, intrinsics_b = view, None
     if conf.fb_check:
         fwd, bwd = (f[0] for f in forward_backward(flow, image_a[None], image_b[None]))
     else:
@@ -383,24 +391,9 @@ def pair_motion(
 def _metric_scale(
     p1: np.ndarray, p2: np.ndarray, intrinsics: Intrinsics, R: np.ndarray, t_unit: np.ndarray, height: float
 ) -> float | None:
-    """The road-plane scale with no prior step length: the fixed points of ``ground_scale``.
-
-    ``ground_scale`` picks road points by where they land at a prior step length, and answers
-    only near the truth; a loop has no prior. So priors on a log grid (0.1-10 m, 21 % apart)
-    are tried, those whose answer comes back within 20 % of the prior are fixed points, and
-    their median, polished by one more round, is the scale. None when no prior settles.
-    """
-    X = triangulate(p1, p2, intrinsics, R, t_unit)  # once: only the choice of road points depends on the prior
-    priors = np.geomspace(0.1, 10.0, 25)
-    # the 25 bands' planes fitted at once (plane_scales): the same fits as one at a time
-    scales = plane_scales(X, road_mask(X, priors, height), height)
-    with np.errstate(invalid="ignore"):
-        settled = scales[np.abs(scales - priors) < 0.2 * priors]
-    if not len(settled):
-        return None
-    s0 = float(np.median(settled))
-    s1 = plane_scale(select_road(X, s0, height), height)
-    return s0 if s1 is None else float(s1)
+    """The road-plane scale of a pair with no prior step length (a loop has none):
+    :func:`models.epipolar.prior_free_scale` of its triangulated correspondences."""
+    return prior_free_scale(triangulate(p1, p2, intrinsics, R, t_unit), height)
 
 
 # --------------------------------------------------------------------------- 3. temporal consistency

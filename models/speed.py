@@ -30,6 +30,7 @@ from models.errors import ConfigError, ShapeError
 from models.road import RoadMemory
 
 _TRACK_MAGIC = b"ATDNTRK2"  # a track that carries a road memory; an older track is bare floats
+_GAIN_MAGIC = b"ATDNTRK3"  # ... and the drive's net gain
 
 
 @dataclass(frozen=True)
@@ -39,7 +40,9 @@ class SpeedTrack:
     ``last_time`` is the timestamp of the drive's last frame (None before the first); ``times``
     (K,) the mid-times of its recent steps, ``speeds`` (K,) their measured speeds in m/s and
     ``weights`` (K,) their weights in the fit; ``road`` the drive's recent steps for the road
-    under the car (``models.road``).
+    under the car (``models.road``); ``net_gain`` the factor that brings the net's speeds to the
+    road's on this drive's camera, where it is far from 1 (``models.vo.VisualOdometry._net_gain``;
+    None: the net's speeds are taken as they come).
     """
 
     last_time: float | None
@@ -47,6 +50,7 @@ class SpeedTrack:
     speeds: np.ndarray
     weights: np.ndarray
     road: RoadMemory = field(default_factory=RoadMemory.empty)
+    net_gain: float | None = None
 
     @classmethod
     def empty(cls, last_time: float | None = None) -> SpeedTrack:
@@ -62,11 +66,16 @@ class SpeedTrack:
         """little-endian float64: last_time (NaN for none), then (time, speed, weight) per entry.
 
         With a road memory: ``_TRACK_MAGIC``, the length of those floats' bytes (int64), the
-        floats, then the memory's own bytes.
+        floats, then the memory's own bytes. With a net gain: ``_GAIN_MAGIC``, the gain (float64),
+        then the rest as with a road memory (the memory may be empty).
         """
         head = np.array([np.nan if self.last_time is None else self.last_time])
         body = np.stack([self.times, self.speeds, self.weights], 1).ravel()
         floats = np.concatenate([head, body]).astype("<f8").tobytes()
+        if self.net_gain is not None:
+            gain = np.array([self.net_gain], dtype="<f8").tobytes()
+            rest = np.array([len(floats)], dtype="<i8").tobytes() + floats + self.road.to_bytes()
+            return _GAIN_MAGIC + gain + rest
         if not len(self.road):
             return floats
         return _TRACK_MAGIC + np.array([len(floats)], dtype="<i8").tobytes() + floats + self.road.to_bytes()
@@ -76,6 +85,15 @@ class SpeedTrack:
         """The track :meth:`to_bytes` wrote; an empty track for None (a session before any)."""
         if not data:
             return cls.empty()
+        if data.startswith(_GAIN_MAGIC):
+            cut = len(_GAIN_MAGIC) + 8
+            if len(data) < cut:
+                raise ShapeError(f"a speed track with a net gain is cut short ({len(data)} bytes)")
+            gain = float(np.frombuffer(data[len(_GAIN_MAGIC) : cut], dtype="<f8")[0])
+            if not (np.isfinite(gain) and gain > 0):
+                raise ShapeError(f"a speed track's net gain must be positive, got {gain}")
+            rest = cls.from_bytes(_TRACK_MAGIC + data[cut:])
+            return dataclasses.replace(rest, net_gain=gain)
         if data.startswith(_TRACK_MAGIC):
             cut = len(_TRACK_MAGIC) + 8
             n = int(np.frombuffer(data[len(_TRACK_MAGIC) : cut], dtype="<i8")[0]) if len(data) >= cut else -1

@@ -51,7 +51,7 @@ from torch import nn
 
 from models.checkpoint import read_checkpoint
 from models.data.kitti import KITTI_FRAME_S, Intrinsics
-from models.epipolar import consistent_points, refine_essential, settled_scale, triangulate
+from models.epipolar import consistent_points, prior_free_scale, refine_essential, settled_scale, triangulate
 from models.errors import ConfigError, ShapeError, WeightsError
 from models.flow import FlowEstimator, downsample_flow, flow_from_key, forward_backward, warp_refine
 from models.geometry import make_pose, so3_exp, so3_log, vec_to_pose
@@ -446,10 +446,20 @@ def fuse_with_essential(
 # --------------------------------------------------------------------------- inference
 
 
+# VisualOdometry._net_gain: a batch's net speeds are scaled to its road's where the road told
+# nothing or was refused on this share of its pairs (and on this many at least), and the gain
+# is beyond this factor either way (within it, the road's settled scale and the speed
+# smoother's admission of refused lengths cope: on KITTI's camera the net runs 10-19 % long)
+NET_GAIN_FAILED_SHARE = 0.5
+NET_GAIN_MIN_PAIRS = 4
+NET_GAIN_BEYOND = 1.3
+
+
 @dataclass
 class VOStats:
     pairs: int = 0
     geometric: int = 0
+    calibrated: int = 0  # batches whose net speeds were scaled to the road's (VisualOdometry._net_gain)
     seconds: dict[str, float] = field(default_factory=lambda: {"flow": 0.0, "net": 0.0, "essential": 0.0, "road": 0.0})
 
 
@@ -489,6 +499,7 @@ class VisualOdometry:
         warp_refine: bool = True,
         settle_road: int = 4,
         reject_moving: bool = True,
+        calibrate_speed: bool = True,
     ) -> None:
         if mode not in VO_MODES:
             raise ConfigError(f"unknown VO mode {mode!r}; choose one of {', '.join(VO_MODES)}")
@@ -516,6 +527,8 @@ class VisualOdometry:
         self.settle_road = settle_road
         # the points no static point could be (models.epipolar.moving_points) left out of the fit
         self.reject_moving = reject_moving
+        # a batch's net speeds scaled to the road's where the net is far off this camera (_net_gain)
+        self.calibrate_speed = calibrate_speed
         self.stats = VOStats()
         self._rays: dict[tuple[float, ...], tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -582,10 +595,12 @@ class VisualOdometry:
         last = float(times[-1]) if len(times) and np.isfinite(times[-1]) else None
         if len(images1) == 0:  # one frame: no step, but the track learns its time
             return np.zeros((0, 4, 4)), dataclasses.replace(track or SpeedTrack.empty(), last_time=last)
-        rel, from_road, roads, refused = self._estimate(images1, images2, intrinsics, camera_height_m)
+        start = SpeedTrack.empty() if track is None else track
+        rel, from_road, roads, refused, gain = self._estimate(
+            images1, images2, intrinsics, camera_height_m, start.net_gain
+        )
         if self.mode != "geometric" or self.smoother is None:
             return rel, SpeedTrack.empty(last)
-        start = SpeedTrack.empty() if track is None else track
         norm = np.linalg.norm(rel[:, :3, 3], axis=1)  # each pair's own length (the plane's or the net's)
         lengths, from_road = self.smoother.admit(start, times, norm, from_road, refused, self.gate.max_scale_ratio)
         height = camera_height_m if camera_height_m is not None else self.camera_height_m
@@ -599,6 +614,7 @@ class VisualOdometry:
         smoothed, track = self.smoother.smooth(start, times, lengths, from_road)
         if self.under_car is not None:
             track = dataclasses.replace(track, road=self.under_car.prune(memory, track.last_time))
+        track = dataclasses.replace(track, net_gain=gain)
         scale = np.divide(smoothed, norm, out=np.ones_like(norm), where=norm > 1e-9)
         rel[:, :3, 3] *= scale[:, None]
         return rel, track
@@ -646,11 +662,17 @@ class VisualOdometry:
         return out, measured, dataclasses.replace(track, speeds=speeds, weights=weights), memory
 
     def _estimate(
-        self, images1: np.ndarray, images2: np.ndarray, intrinsics: Intrinsics, camera_height_m: float | None
-    ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray | None], np.ndarray]:
+        self,
+        images1: np.ndarray,
+        images2: np.ndarray,
+        intrinsics: Intrinsics,
+        camera_height_m: float | None,
+        net_gain: float | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray | None], np.ndarray, float | None]:
         """Relative poses (B, 4, 4); per pair, whether its length came from the road plane, its
         road points (3, M) in baseline units where its motion is the essential matrix's (else
-        None), and the road plane's length where the gate refused it for the net's (else NaN)."""
+        None), and the road plane's length where the gate refused it for the net's (else NaN);
+        and the drive's net gain to keep (:meth:`_net_gain`), given the one it had (``net_gain``)."""
         height = camera_height_m if camera_height_m is not None else self.camera_height_m
         if images1.shape[1:3] != (self.config.image_height, self.config.image_width):
             raise ShapeError(
@@ -668,34 +690,113 @@ class VisualOdometry:
             fit_flow, fit_back = warp_refine(self.flow, images1, images2, flow, back)
         t1 = time.perf_counter()
         vecs = self.predict_vec(downsample_flow(flow, self.config.downsample), intrinsics)
+        gain = 1.0 if net_gain is None else float(net_gain)
+        if net_gain is not None:  # the drive's camera is one the net is far off: its speeds as calibrated
+            vecs = vecs.copy()
+            vecs[:, :3] *= gain
         t2 = time.perf_counter()
-        out = np.empty((len(vecs), 4, 4))
-        from_road = np.zeros(len(vecs), dtype=bool)
-        refused = np.full(len(vecs), np.nan)
-        roads: list[np.ndarray | None] = [None] * len(vecs)
+        n = len(vecs)
+        out = np.empty((n, 4, 4))
+        from_road = np.zeros(n, dtype=bool)
+        refused = np.full(n, np.nan)
+        scales = np.full(n, np.nan)
+        roads: list[np.ndarray | None] = [None] * n
+        geos: list[tuple[np.ndarray, np.ndarray, float] | None] = [None] * n
+        points: list[np.ndarray | None] = [None] * n  # each pair's correspondences triangulated, for the road
         for b, v in enumerate(vecs):
-            geo, scale, road = None, None, None
-            speed = float(np.linalg.norm(v[:3]))
             if back is not None and fit_back is not None:
                 p1, p2 = consistent_points(fit_flow[b], fit_back[b], step=4)
-                geo = refine_essential(p1, p2, intrinsics, v, reject_moving=self.reject_moving)
-                if geo is not None and self.mode == "geometric" and height and speed > 0:
+                geos[b] = geo = refine_essential(p1, p2, intrinsics, v, reject_moving=self.reject_moving)
+                if geo is not None and self.mode == "geometric" and height:
                     if fit_flow is not flow:  # the road on the plain flow
                         p1, p2 = consistent_points(flow[b], back[b], step=4)
-                    X = triangulate(p1, p2, intrinsics, geo[0], geo[1])
-                    scale, road = settled_scale(X, speed, height, rounds=self.settle_road)  # 0 rounds: once
-            out[b], used = fuse_with_essential(v, geo, self.mode, self.gate, scale)
+                    points[b] = triangulate(p1, p2, intrinsics, geo[0], geo[1])
+
+        def fuse(b: int, v: np.ndarray) -> bool:
+            """Pair ``b``'s pose from the net's vector ``v``, its essential matrix and its road."""
+            scale, road = None, None
+            speed = float(np.linalg.norm(v[:3]))
+            X = points[b]
+            if X is not None and height and speed > 0:
+                scale, road = settled_scale(X, speed, height, rounds=self.settle_road)  # 0 rounds: once
+            out[b], used = fuse_with_essential(v, geos[b], self.mode, self.gate, scale)
+            scales[b] = np.nan if scale is None else scale
             from_road[b] = used and scale is not None and self.gate.scale_plausible(scale, speed)
-            if used and scale is not None and not from_road[b]:
-                refused[b] = scale  # the net disagreed: the drive's own speed may yet admit it
+            # where the net disagreed, the drive's own speed may yet admit the road's length
+            refused[b] = scale if used and scale is not None and not from_road[b] else np.nan
             roads[b] = road if used else None
-            self.stats.geometric += int(used)
+            return used
+
+        used = [fuse(b, v) for b, v in enumerate(vecs)]
+        more = self._net_gain(vecs, points, scales, from_road, height)
+        if more is not None:  # the net is far off this camera's speeds: the batch again, its speeds scaled
+            vecs = vecs.copy()
+            vecs[:, :3] *= more
+            gain *= more
+            used = [fuse(b, v) for b, v in enumerate(vecs)]
+            self.stats.calibrated += 1
+        self.stats.geometric += sum(used)
+        kept = self._gain_to_keep(vecs, scales, from_road, gain, calibrated=net_gain is not None or more is not None)
         t3 = time.perf_counter()
         self.stats.pairs += len(vecs)
         self.stats.seconds["flow"] += t1 - t0
         self.stats.seconds["net"] += t2 - t1
         self.stats.seconds["essential"] += t3 - t2
-        return out, from_road, roads, refused
+        return out, from_road, roads, refused, kept
+
+    def _gain_to_keep(
+        self, vecs: np.ndarray, scales: np.ndarray, from_road: np.ndarray, gain: float, calibrated: bool
+    ) -> float | None:
+        """The net gain a drive keeps for its next batch: ``gain`` (what this one's net speeds
+        were scaled by) corrected by the median ratio of its road lengths to them, where at
+        least :data:`NET_GAIN_MIN_PAIRS` pairs measured the road; None where it comes within
+        :data:`NET_GAIN_BEYOND` of 1 (the net's speeds as they come) or nothing was calibrated."""
+        if not calibrated:
+            return None
+        speeds = np.linalg.norm(vecs[:, :3], axis=1)
+        ok = from_road & np.isfinite(scales) & (speeds > 0)
+        if int(ok.sum()) >= NET_GAIN_MIN_PAIRS:
+            gain *= float(np.median(scales[ok] / speeds[ok]))
+        return None if 1.0 / NET_GAIN_BEYOND < gain < NET_GAIN_BEYOND else gain
+
+    def _net_gain(
+        self,
+        vecs: np.ndarray,
+        points: list[np.ndarray | None],
+        scales: np.ndarray,
+        from_road: np.ndarray,
+        height: float | None,
+    ) -> float | None:
+        """The factor that brings the net's speeds to the road's in this batch, where the net is
+        far off (another vehicle's camera): else None, and the batch stands.
+
+        The net learned its speeds from KITTI's camera. On another vehicle's camera (95 degrees,
+        1.95 m up) it read 2.07 times the true length, the road at its prior was found on 2
+        pairs of 32, and the net's length stood everywhere (BENCHMARKS §8, a thirteenth
+        session). So where the road told nothing, or was refused, on at least
+        :data:`NET_GAIN_FAILED_SHARE` of the pairs, each pair's road is measured with no prior
+        (:func:`models.epipolar.prior_free_scale`) and the median ratio of the road's lengths
+        to the net's is the gain, applied when it is beyond :data:`NET_GAIN_BEYOND` either way.
+        """
+        if self.mode != "geometric" or not height or not self.calibrate_speed:
+            return None
+        have = [b for b, X in enumerate(points) if X is not None]
+        failed = [b for b in have if not from_road[b]]
+        if len(failed) < max(NET_GAIN_MIN_PAIRS, NET_GAIN_FAILED_SHARE * len(have)):
+            return None
+        ratios = []
+        for b in have:
+            speed = float(np.linalg.norm(vecs[b][:3]))
+            X = points[b]
+            if speed <= 0 or X is None:
+                continue
+            scale = float(scales[b]) if from_road[b] else prior_free_scale(X, height)
+            if scale is not None and np.isfinite(scale):
+                ratios.append(scale / speed)
+        if len(ratios) < NET_GAIN_MIN_PAIRS:
+            return None
+        gain = float(np.median(ratios))
+        return gain if not 1.0 / NET_GAIN_BEYOND < gain < NET_GAIN_BEYOND else None
 
     def run(
         self,

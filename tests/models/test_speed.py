@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -71,6 +73,16 @@ def test_track_round_trips_and_rejects_bad_bytes():
     assert SpeedTrack.from_bytes(SpeedTrack.empty().to_bytes()).last_time is None
     with pytest.raises(ShapeError, match="1 \\+ 3k float64"):
         SpeedTrack.from_bytes(track.to_bytes()[:-8])
+    # a drive's net gain travels with it; a track without one is written as before
+    assert track.net_gain is None and back.net_gain is None
+    gained = dataclasses.replace(track, net_gain=0.53)
+    again = SpeedTrack.from_bytes(gained.to_bytes())
+    assert again.net_gain == 0.53 and again.last_time == 12.5 and len(again.road) == 0
+    np.testing.assert_array_equal(again.speeds, track.speeds)
+    with pytest.raises(ShapeError, match="net gain must be positive"):
+        SpeedTrack.from_bytes(dataclasses.replace(track, net_gain=-1.0).to_bytes())
+    with pytest.raises(ShapeError, match="cut short"):
+        SpeedTrack.from_bytes(gained.to_bytes()[:12])
 
 
 def test_gaps_and_unknown_times_are_left_as_measured():
