@@ -53,6 +53,7 @@ from app.db.models import (
     EDGE_PENDING,
 )
 from app.services.container import Services
+from app.services.lens_views import ViewSnapshot
 from app.services.maps import decoded_keyframe_image
 from models.data.kitti import Intrinsics
 from models.geometry import rotation_angle, se3_inverse, to_homogeneous
@@ -69,6 +70,7 @@ from models.loops import (
 )
 from models.posegraph import GraphEdge, PoseGraphConfig, odometry_sigmas, optimise_pose_graph
 from models.unionfind import UnionFind
+from models.views import narrower_view
 
 log = logging.getLogger(__name__)
 
@@ -547,11 +549,17 @@ class MapBuilder:
         (intrinsics and mount height of the matched keyframe's camera). Returns the verified
         hypotheses and how many candidates were verified.
         """
-        d2, ids = self.services.index.distances_to_all(index_map_id, query.embedding[None])
+        query_camera, _ = self._camera(query.camera)
+        in_view = self._in_view(index_map_id, table, cameras, query, query_camera)
+        if in_view is None:
+            d2, ids = self.services.index.distances_to_all(index_map_id, query.embedding[None])
+            d = np.sqrt(np.maximum(d2[0], 0.0))
+        else:
+            d, ids = in_view
         dist = np.full(len(table.ids), np.inf)
         rows = table.rows(ids)
         ok = rows >= 0
-        dist[rows[ok]] = np.sqrt(np.maximum(d2[0][ok], 0.0))
+        dist[rows[ok]] = d[ok]
         dist[table.ids == query.keyframe_id] = np.inf
         cands = place_candidates(
             query_id=query.before_id,
@@ -563,7 +571,6 @@ class MapBuilder:
         )
         if not cands:
             return [], 0
-        query_camera, _ = self._camera(query.camera)
         query_image = decoded_keyframe_image(self.services, query.keyframe_id)
         pipeline = self.services.pipeline
         out = []
@@ -603,6 +610,36 @@ class MapBuilder:
                 )
             )
         return out, len(cands)
+
+    def _in_view(
+        self, map_id: int, table: KeyframeTable, cameras: dict[int, Any], query: Query, query_camera: Intrinsics
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """A narrow lens's keyframe against map ``map_id`` in its own view of it: the distances
+        (M,) to every keyframe of ``table`` embedded through that view, and their ids (M,), or
+        None where its lens holds the encoder's camera's view (``app.services.lens_views``).
+
+        Embedded through the encoder's camera, a 60-degree lens's keyframes and KITTI's of the
+        same place are far apart: relocalization found the right one for 0.549 of queries, and
+        in the view 0.953 (BENCHMARKS §12f).
+        """
+        views = self.services.lens_views
+        view = narrower_view(query_camera) if views.enabled else None
+        if view is None:
+            return None
+        with self.services.sessions() as db:
+            version = repo.get_map(db, map_id=map_id).encoder_version
+        session_cameras = {
+            int(sid): (Intrinsics(s.fx, s.fy, s.cx, s.cy, s.width, s.height), s.mount_height_m)
+            for sid, s in cameras.items()
+        }
+        snapshot = ViewSnapshot(np.asarray(table.ids, np.int64), np.asarray(table.sessions, np.int64), session_cameras)
+        index = views.index_now(self.services, map_id=map_id, encoder_version=version, view=view, snapshot=snapshot)
+        if index is None:
+            return None
+        image = decoded_keyframe_image(self.services, query.keyframe_id)
+        embedding = self.services.pipeline.embed(image[None], version, camera=query_camera, view=view)[0]
+        d, ids = index.distances_to_all(embedding)
+        return np.asarray(d, dtype=np.float64).reshape(-1), ids
 
     def _pending_hypotheses(
         self,

@@ -122,6 +122,69 @@ def test_two_overlapping_vehicles_end_up_in_one_frame(make_client, street, islan
     assert moved
 
 
+@pytest.fixture(scope="module")
+def narrow_street(tmp_path_factory: pytest.TempPathFactory) -> Drive:
+    """The street of ``street`` driven once more by a van: a 60-degree lens 2.3 m up, turned a
+    little, with its own exposure and noise."""
+    root = tmp_path_factory.mktemp("narrow")
+    generate_sequence(
+        root,
+        "00",
+        frames=FRAMES,
+        width=416,
+        height=128,
+        seed=31,
+        photometric=True,
+        photo_seed=55,
+        progress=False,
+        camera_yaw_deg=2.0,
+        camera_pitch_deg=-1.0,
+        mount_height_m=2.3,
+        fov_deg=60.0,
+    )
+    return Drive.open(root, "00")
+
+
+def test_a_second_vehicle_with_a_narrow_lens_on_a_higher_mount_is_aligned(  # type: ignore[no-untyped-def]
+    make_client, street, narrow_street
+) -> None:
+    """Another vehicle's camera differs in every respect. Its VO must take its speeds from the
+    road (the net, trained on KITTI's camera, reads them 40 % short here), its keyframes must be
+    found from the first vehicle's in its own view of the map (lens views), and the pair's
+    geometry must be measured in the view both cameras see (DIS does not follow a zoom of 1.35)."""
+    client = make_client()
+    services = client.app.state.services
+    a_drive, _ = street
+    m = client.post("/v1/maps", json={"name": "two-cameras"}).json()
+    a = _upload(client, m["id"], a_drive, A_FRAMES, "A")
+    s = client.post(
+        f"/v1/maps/{m['id']}/sessions",
+        json={"vehicle_id": "van", "camera": {**narrow_street.camera, "mount_height_m": 2.3}},
+    )
+    assert s.status_code == 201, s.text
+    b = int(s.json()["id"])
+    for start in range(B_FRAMES[0], B_FRAMES[1], 32):
+        files, data = frames_form(narrow_street, start, min(B_FRAMES[1], start + 32))
+        body = json.loads(data["meta"])
+        for f in body["frames"]:
+            f["index"] -= B_FRAMES[0]
+        assert client.post(f"/v1/sessions/{b}/frames", files=files, data={"meta": json.dumps(body)}).status_code == 200
+    # the van's own trajectory has the right length before any alignment
+    traj = client.get(f"/v1/sessions/{b}/trajectory?format=json").json()
+    est = np.array([np.reshape(f["pose"], (3, 4))[:, 3] for f in traj["frames"]])
+    gt = narrow_street.poses[B_FRAMES[0] : B_FRAMES[1], :3, 3]
+    length = np.linalg.norm(np.diff(est, axis=0), axis=1).sum() / np.linalg.norm(np.diff(gt, axis=0), axis=1).sum()
+    assert abs(length - 1.0) < 0.1, length
+
+    MapBuilder(services).run_until_idle()
+    assert client.get(f"/v1/sessions/{b}").json()["aligned"] is True
+    graph = client.get(f"/v1/maps/{m['id']}/graph").json()
+    assert any(e["kind"] == "inter_session" and e["status"] == "accepted" for e in graph["edges"])
+    truth = {a: (a_drive, A_FRAMES[0]), b: (narrow_street, B_FRAMES[0])}
+    assert _map_ate_sessions(services, m["id"], truth, {a, b}) < 1.5
+    assert any(v.key[0] == m["id"] for v in services.lens_views.held())  # the van's view of the map
+
+
 def _map_ate_sessions(services, map_id: int, truth: dict[int, tuple[Drive, int]], only: set[int]) -> float:
     with services.sessions() as db:
         kfs = repo.graph_keyframes(db, map_id=map_id)
