@@ -160,10 +160,10 @@ class RelocResponse(BaseModel):
         "centre where two keyframes' directions meet (two-keyframes); the rotation alone, the keyframe's "
         "position kept (rotation); nothing (none: tight, or the pair told nothing)"
     )
-    view: Literal["encoder", "query", "pending"] = Field(
-        description="where the query was matched: through the encoder's camera (encoder); a lens narrower than "
-        "it, in the query's own view of the map (query); or through the encoder's camera while that view is "
-        "being built in the background (pending)"
+    view: Literal["encoder", "lens", "pending"] = Field(
+        description="where the query was matched: through the encoder's camera (encoder); in the view that it "
+        "and a lens narrower than the encoder's both see, the query's or some keyframes' (lens); or without a "
+        "view it needs, which is being built in the background (pending)"
     )
     session_id: int | None = Field(description="the session of the matched keyframe")
     aligned: bool = Field(description="false: the pose is in that session's own frame, not the map's")

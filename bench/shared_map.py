@@ -133,15 +133,15 @@ class Harness:
         errors, ms, kf_errors, true_map_errors = [], [], [], []
         now = self.keyframes(map_id)
         poses = {int(i): to_homogeneous(p) for i, p in zip(now.ids, now.poses, strict=True)}
+        # as a client sends it: the query camera's intrinsics. A map with another vehicle's
+        # narrower lens builds its view on the first query (app.services.lens_views); the
+        # queries are timed once it is built
+        ask = {"map_id": map_id, "pose_cache": cache, "heads": heads, "camera": seq.intrinsics}
+        relocalize(self.services, image=seq.image_paths[frames[0]].read_bytes(), **ask)
+        self.services.lens_views.wait_idle(1200)
         for i in frames:
             t0 = time.perf_counter()
-            body, _ = relocalize(
-                self.services,
-                map_id=map_id,
-                image=seq.image_paths[i].read_bytes(),
-                pose_cache=cache,
-                heads=heads,
-            )
+            body, _ = relocalize(self.services, image=seq.image_paths[i].read_bytes(), **ask)
             ms.append((time.perf_counter() - t0) * 1000)
             answer = np.vstack([np.reshape(body["pose"], (3, 4)), [0, 0, 0, 1]])
             errors.append(float(np.linalg.norm(answer[:3, 3] @ R.T + t - gt[i][:3, 3])))

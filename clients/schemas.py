@@ -457,8 +457,9 @@ class RelocResult:
     refinement: str | None = None
     session_id: int | None = None
     aligned: bool | None = None
-    # where the query was matched: "encoder", "query" (a narrow lens, in its own view of the
-    # map) or "pending" (that view still being built); None from an older service
+    # where the query was matched: "encoder", "lens" (in the view it shares with a narrower
+    # lens, its own or some keyframes') or "pending" (such a view still being built); None
+    # from an older service
     view: str | None = None
 
     @classmethod

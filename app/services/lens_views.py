@@ -138,7 +138,7 @@ class ViewStats:
     builds: int = 0
     keyframes_embedded: int = 0
     build_seconds: float = 0.0
-    queries: dict[str, int] = field(default_factory=dict)  # "view" / "pending" -> count
+    queries: dict[str, int] = field(default_factory=dict)  # "view" / "pending" -> count, per view asked
 
 
 class LensViews:

@@ -31,7 +31,7 @@ from app.core.errors import HeadNotReady, InvalidInput, NotFound
 from app.db import repositories as repo
 from app.services.container import Services
 from app.services.images import decode_image
-from app.services.lens_views import ViewIndex, ViewSnapshot
+from app.services.lens_views import ViewIndex, ViewSnapshot, view_key
 from app.services.maps import decoded_keyframe_image, pose12
 from app.services.pipeline import resize_for_network
 from models.data.kitti import Intrinsics
@@ -48,7 +48,7 @@ from models.reloc import (
     relocalize_tight,
     save_reloc_head,
 )
-from models.views import is_canonical, narrower_view
+from models.views import CANONICAL_CAMERA, common_view, is_canonical, narrower_view
 
 HEAD_RETRAIN_GROWTH = 0.1
 MAX_K = 100
@@ -335,6 +335,21 @@ def heads_of(services: Services) -> RelocHeads:
     return RelocHeads(services.settings.data_dir / "heads")
 
 
+def lens_views_for(query_camera: Intrinsics, cameras: dict[int, tuple[Intrinsics, float | None]]) -> list[Intrinsics]:
+    """The views a query is matched in besides the encoder's camera: the field of view it shares
+    with the encoder's and with each camera of the map's sessions (``cameras``: session id ->
+    its camera at its own size), where that leaves out enough of the encoder's frame
+    (:func:`models.views.narrower_view`). Empty for a map and a query of the encoder's camera."""
+    size = (CANONICAL_CAMERA.width, CANONICAL_CAMERA.height)
+    own = common_view(CANONICAL_CAMERA, query_camera.scaled(*size))
+    views: dict[tuple[float, ...], Intrinsics] = {}
+    for camera in [query_camera, *(c for c, _ in cameras.values())]:
+        view = narrower_view(common_view(own, camera.scaled(*size)))
+        if view is not None:
+            views.setdefault(view_key(0, "", view)[2], view)
+    return list(views.values())
+
+
 def relocalize(
     services: Services,
     *,
@@ -401,26 +416,46 @@ def relocalize(
             t_embed += time.perf_counter() - t0
     else:
         query_camera = camera.scaled(*net_size)
-    # a lens narrower than the encoder's is matched in its own view of the map, once built
-    # (not for the tight head, which regresses from the encoder camera's embeddings)
+    # where the query or some of the map's keyframes come from a lens narrower than the
+    # encoder's, it is matched in the view both see too, once built, and the match that stands
+    # out the most is taken (not for the tight head, which regresses from the encoder camera's
+    # embeddings)
     view_state = "encoder"
     in_view: ViewIndex | None = None
-    view = narrower_view(query_camera) if method == "loose" and services.lens_views.enabled else None
-    if view is not None:
-        view_state = "pending"
-        in_view = services.lens_views.index(
-            services,
-            map_id=map_id,
-            encoder_version=version,
-            view=view,
-            snapshot=ViewSnapshot(kf.ids, kf.sessions, kf.cameras),
-            known=keyframes,
-        )
-        if in_view is not None:
-            t0 = time.perf_counter()
-            embedding = pipeline.embed(query[None], version, camera=query_camera, view=view)[0]
-            t_embed += time.perf_counter() - t0
-            view_state = "query"
+    views = lens_views_for(query_camera, kf.cameras) if method == "loose" and services.lens_views.enabled else []
+    if views:
+        # (name, index, embedding): the map's own index where the query holds the encoder's view
+        options: list[tuple[str, Any, np.ndarray]] = []
+        if narrower_view(query_camera) is None:
+            options.append(("encoder", index, embedding))
+        for view in views:
+            held = services.lens_views.index(
+                services,
+                map_id=map_id,
+                encoder_version=version,
+                view=view,
+                snapshot=ViewSnapshot(kf.ids, kf.sessions, kf.cameras),
+                known=keyframes,
+            )
+            if held is not None:
+                t0 = time.perf_counter()
+                options.append(("lens", held, pipeline.embed(query[None], version, camera=query_camera, view=view)[0]))
+                t_embed += time.perf_counter() - t0
+        if sum(name == "lens" for name, _, _ in options) < len(views):
+            view_state = "pending"  # a view the query needs is still being built
+        if len(options) > 1:
+            # the retrieval alone in each, and the match that stands out the most; on a tie (a map
+            # too small for the outlier test tells 0.5 everywhere) the view, which compares like
+            # with like
+            def standing(option: tuple[str, Any, np.ndarray]) -> tuple[float, bool]:
+                found = relocalize_loose(keyframes, query_embedding=option[2], index=option[1])
+                return -found.confidence, option[0] != "lens"
+
+            options.sort(key=standing)
+        if options:
+            name, chosen, embedding = options[0]
+            if name == "lens":
+                in_view, view_state = chosen, "lens"
 
     def pair(keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
         t0 = time.perf_counter()

@@ -203,7 +203,7 @@ def test_a_narrow_lens_is_matched_in_its_own_view_of_the_map_once_that_view_is_b
     assert view.ready and view.ids.tolist() == keyframe_ids
     # then in the view: the keyframe cropped to the lens is the query again, to its JPEG
     told = relocalize(client, mapped["map_id"], as_tele(kf["index"]), **tele_form)
-    assert told["view"] == "query" and told["keyframe_id"] == kf["keyframe_id"]
+    assert told["view"] == "lens" and told["keyframe_id"] == kf["keyframe_id"]
     # (0.10 against 0.47 through the encoder's camera, and the next keyframe's 0.23)
     assert told["distance"] < 0.25 * first["distance"]
     # keyframes committed later (a second vehicle) are caught up by the next query itself
@@ -213,7 +213,7 @@ def test_a_narrow_lens_is_matched_in_its_own_view_of_the_map_once_that_view_is_b
     new_ids = [f["keyframe_id"] for f in added["frames"] if f["keyframe_id"] is not None]
     assert new_ids
     again = relocalize(client, mapped["map_id"], as_tele(kf["index"]), **tele_form)
-    assert again["view"] == "query" and set(new_ids) <= set(views.held()[0].ids.tolist())
+    assert again["view"] == "lens" and set(new_ids) <= set(views.held()[0].ids.tolist())
     # more of them than a query catches up goes back to the builder, and the query meanwhile
     # through the encoder's camera
     views.catch_up_max = 0
@@ -222,7 +222,7 @@ def test_a_narrow_lens_is_matched_in_its_own_view_of_the_map_once_that_view_is_b
     later_ids = [f["keyframe_id"] for f in added["frames"] if f["keyframe_id"] is not None]
     assert relocalize(client, mapped["map_id"], as_tele(kf["index"]), **tele_form)["view"] == "pending"
     assert views.wait_idle(120) and set(later_ids) <= set(views.held()[0].ids.tolist())
-    assert relocalize(client, mapped["map_id"], as_tele(kf["index"]), **tele_form)["view"] == "query"
+    assert relocalize(client, mapped["map_id"], as_tele(kf["index"]), **tele_form)["view"] == "lens"
     metrics = client.get("/metrics").text
     assert "atdn_lens_view_builds_total 2.0" in metrics  # the build and the catch-up behind it
     assert 'atdn_lens_view_queries_total{outcome="view"} 3.0' in metrics
@@ -230,6 +230,40 @@ def test_a_narrow_lens_is_matched_in_its_own_view_of_the_map_once_that_view_is_b
     # a deleted map's views go with it
     assert client.delete(f"/v1/maps/{mapped['map_id']}").status_code == 204
     assert views.held() == []
+
+
+def test_a_query_from_the_encoders_camera_is_matched_in_the_view_of_a_map_built_with_a_narrow_lens(
+    client: TestClient, drive: Drive
+) -> None:
+    import dataclasses
+
+    import cv2
+
+    from models.data.kitti import Intrinsics
+    from models.data.synth.conditions import CameraRig
+    from models.views import to_camera
+
+    ours = Intrinsics(**drive.camera)
+    tele = CameraRig(fov_deg=60).intrinsics(ours)
+
+    def as_tele(png: bytes) -> bytes:
+        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        return cv2.imencode(".png", cv2.cvtColor(to_camera(rgb[None], ours, tele)[0], cv2.COLOR_RGB2BGR))[1].tobytes()
+
+    van = dataclasses.replace(drive, pngs=[as_tele(p) for p in drive.pngs], camera=tele.as_dict())
+    m = client.post("/v1/maps", json={"name": "van's street"}).json()
+    s = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "van", "camera": van.camera}).json()
+    files, data = frames_form(van, 0, 32)
+    frames = client.post(f"/v1/sessions/{s['id']}/frames", files=files, data=data).json()["frames"]
+    kf = next(f for f in frames[8:] if f["keyframe_id"] is not None)
+    # a car's frame of that place, sent with the car's camera: the van's view of the map is built
+    first = relocalize(client, m["id"], drive.pngs[kf["index"]], camera=json.dumps(drive.camera))
+    assert first["view"] == "pending"
+    assert client.app.state.services.lens_views.wait_idle(120)  # type: ignore[attr-defined]
+    told = relocalize(client, m["id"], drive.pngs[kf["index"]], camera=json.dumps(drive.camera))
+    # the car's frame cropped to the van's lens is the van's keyframe again, to its JPEG
+    assert told["view"] == "lens" and told["keyframe_id"] == kf["keyframe_id"]
+    assert told["distance"] < 0.25 * first["distance"], (told["distance"], first["distance"])
 
 
 def test_without_lens_views_a_narrow_lens_is_matched_through_the_encoders_camera(make_client, drive: Drive) -> None:  # type: ignore[no-untyped-def]
