@@ -99,14 +99,15 @@ class LensView:
 
 
 class ViewIndex:
-    """A :class:`LensView` as ``models.reloc.EmbeddingIndex``, answering only the keyframes of
-    the query's pose snapshot (``known``), as the map's FAISS adapter does."""
+    """A :class:`LensView`'s ids (N,) and embeddings (N, D), as they were when it was taken,
+    as ``models.reloc.EmbeddingIndex``, answering only the keyframes of the query's pose snapshot
+    (``known``; None: all), as the map's FAISS adapter does."""
 
-    def __init__(self, view: LensView, known: KeyframeSet | None, distribution_rows: int) -> None:
-        assert view.embeddings is not None
-        keep = np.ones(len(view.ids), dtype=bool) if known is None else known.has(view.ids)
-        ids, emb = view.ids[keep], view.embeddings[keep]
-        self.view = view
+    def __init__(
+        self, ids: np.ndarray, embeddings: np.ndarray, known: KeyframeSet | None, distribution_rows: int
+    ) -> None:
+        keep = np.ones(len(ids), dtype=bool) if known is None else known.has(ids)
+        ids, emb = ids[keep], embeddings[keep]
         self._search = BruteForceIndex(emb, ids)
         # the outlier test's distribution over an even stride, as the map's index gives it
         rows = np.linspace(0, len(ids) - 1, min(len(ids), distribution_rows)).round().astype(np.int64)
@@ -184,7 +185,8 @@ class LensViews:
             self._enqueue(key, services, snapshot, view)
             self._count("pending")
             return None
-        missing = held.missing(snapshot.ids)
+        with self._lock:
+            missing = held.missing(snapshot.ids)
         if len(missing) > self.catch_up_max:
             self._enqueue(key, services, snapshot, view)
             self._count("pending")
@@ -193,8 +195,9 @@ class LensViews:
             ids, emb = self._embed(services, map_id, encoder_version, view, snapshot, missing)
             with self._lock:
                 held.add(ids, emb)
-        self._count("view")
-        return ViewIndex(held, known, services.settings.reloc_distribution_rows)
+        taken = self._taken(held, known, services.settings.reloc_distribution_rows)
+        self._count("view" if taken is not None else "pending")
+        return taken
 
     def index_now(
         self, services: Services, *, map_id: int, encoder_version: str, view: Intrinsics, snapshot: ViewSnapshot
@@ -214,7 +217,7 @@ class LensViews:
                     gone, _ = self._views.popitem(last=False)
                     self._queue.pop(gone, None)
             self._views.move_to_end(key)
-        missing = held.missing(snapshot.ids)
+            missing = held.missing(snapshot.ids)
         if len(missing):
             t0 = time.perf_counter()
             for start in range(0, len(missing), BUILD_BATCH * 4):
@@ -226,7 +229,7 @@ class LensViews:
                 held.built_s += time.perf_counter() - t0
         with self._lock:
             held.ready = True
-        return ViewIndex(held, None, max(1, len(held.ids)))
+        return self._taken(held, None, max(1, len(held.ids)))
 
     def drop(self, map_id: int) -> None:
         """Forget a map's views (its deletion)."""
@@ -259,6 +262,16 @@ class LensViews:
             builder = self._builder
         if builder is not None:
             builder.join(timeout=30)
+
+    def _taken(self, view: LensView, known: KeyframeSet | None, distribution_rows: int) -> ViewIndex | None:
+        """The view as an index: its ids and embeddings read together, under the lock that
+        :meth:`LensView.add` swaps them under; None while it holds no keyframe (all of the
+        snapshot's deleted before they were read)."""
+        with self._lock:
+            ids, embeddings = view.ids, view.embeddings
+        if embeddings is None or not len(ids):
+            return None
+        return ViewIndex(ids, embeddings, known, distribution_rows)
 
     # ------------------------------------------------------------------ building
 
@@ -305,7 +318,8 @@ class LensViews:
     def _build(self, services: Services, view: LensView, snapshot: ViewSnapshot) -> None:
         t0 = time.perf_counter()
         map_id, version, _ = view.key
-        missing = view.missing(snapshot.ids)
+        with self._lock:
+            missing = view.missing(snapshot.ids)
         for start in range(0, len(missing), BUILD_BATCH * 4):
             with self._lock:
                 if self._closing or self._views.get(view.key) is not view:
