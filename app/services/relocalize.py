@@ -119,6 +119,17 @@ class _MapPoses:
     # the same keyframes as relocalize_loose reads them, built once per refresh: building it
     # sorts and checks every id, 16 ms a query at a million keyframes (bench.cost_curves)
     keyframes: KeyframeSet | None = None
+    # the sessions' cameras, each once, for the lens views (a fleet's map has a session a
+    # drive and a handful of cameras); built on first use
+    lenses: list[Intrinsics] | None = None
+
+    def distinct_cameras(self) -> list[Intrinsics]:
+        if self.lenses is None:
+            seen: dict[tuple[float, ...], Intrinsics] = {}
+            for camera, _ in self.cameras.values():
+                seen.setdefault((camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height), camera)
+            self.lenses = list(seen.values())
+        return self.lenses
 
 
 class KeyframePoseCache:
@@ -335,15 +346,15 @@ def heads_of(services: Services) -> RelocHeads:
     return RelocHeads(services.settings.data_dir / "heads")
 
 
-def lens_views_for(query_camera: Intrinsics, cameras: dict[int, tuple[Intrinsics, float | None]]) -> list[Intrinsics]:
+def lens_views_for(query_camera: Intrinsics, cameras: list[Intrinsics]) -> list[Intrinsics]:
     """The views a query is matched in besides the encoder's camera: the field of view it shares
-    with the encoder's and with each camera of the map's sessions (``cameras``: session id ->
-    its camera at its own size), where that leaves out enough of the encoder's frame
+    with the encoder's and with each of the map's sessions' ``cameras`` (each once, at its own
+    size), where that leaves out enough of the encoder's frame
     (:func:`models.views.narrower_view`). Empty for a map and a query of the encoder's camera."""
     size = (CANONICAL_CAMERA.width, CANONICAL_CAMERA.height)
     own = common_view(CANONICAL_CAMERA, query_camera.scaled(*size))
     views: dict[tuple[float, ...], Intrinsics] = {}
-    for camera in [query_camera, *(c for c, _ in cameras.values())]:
+    for camera in [query_camera, *cameras]:
         view = narrower_view(common_view(own, camera.scaled(*size)))
         if view is not None:
             views.setdefault(view_key(0, "", view)[2], view)
@@ -422,7 +433,9 @@ def relocalize(
     # embeddings)
     view_state = "encoder"
     in_view: ViewIndex | None = None
-    views = lens_views_for(query_camera, kf.cameras) if method == "loose" and services.lens_views.enabled else []
+    views = (
+        lens_views_for(query_camera, kf.distinct_cameras()) if method == "loose" and services.lens_views.enabled else []
+    )
     if views:
         # (name, index, embedding): the map's own index where the query holds the encoder's view
         options: list[tuple[str, Any, np.ndarray]] = []
