@@ -305,6 +305,7 @@ def two_vehicles(
     query_stride: int,
     name: str = "two-vehicles",
     second_height_m: float | None = None,
+    first_height_m: float | None = None,
 ) -> dict[str, Any]:
     from app.db import repositories as repo
     from app.services.mapbuilder import MapBuilder
@@ -313,7 +314,7 @@ def two_vehicles(
     builder = MapBuilder(h.services)
     builder.start()  # as `atdn serve` runs it: during the uploads
     try:
-        a, _ = h.upload(map_id, base, 0, 900, "A")
+        a, _ = h.upload(map_id, base, 0, 900, "A", first_height_m)
         b, _ = h.upload(map_id, second, 600, 1500, "B", second_height_m)
         t_last = time.perf_counter()
         aligned_after = None
@@ -505,7 +506,8 @@ def main(argv: list[str] | None = None) -> None:
         help="which experiments, comma-separated, of one (drive), choices (needs one), two (vehicles), cost, "
         "lane (two vehicles, B 2.6 m to the left: bench.reloc_conditions' other-lane render; not in the default), "
         "vehicle and narrow (two vehicles, B with bench.reloc_conditions' other vehicle's camera, 95 degrees "
-        "wide, or its narrow vehicle's, 60 degrees, each with its mount height; not in the default)",
+        "wide, or its narrow vehicle's, 60 degrees, each with its mount height; narrow-first: the van first, "
+        "B KITTI's camera; not in the default)",
     )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "shared_map.json")
     parser.add_argument("--plot", type=Path, default=REPO / "runs" / "bench" / "shared_map.png")
@@ -555,23 +557,28 @@ def main(argv: list[str] | None = None) -> None:
             lane = two_vehicles(h, base, lane_seq, third, args.query_stride // 2 or 1, name="two-lanes")
             print(json.dumps(lane, indent=1), flush=True)
         rigs = {}
-        for part, first_word in (("vehicle", "other vehicle"), ("narrow", "narrow vehicle")):
+        for part, first_word in (
+            ("vehicle", "other vehicle"),
+            ("narrow", "narrow vehicle"),
+            ("narrow-first", "narrow"),
+        ):
             if part not in parts:
                 continue
             from bench.reloc_conditions import VARIANTS, render_variant
 
             rig = next(v for v in VARIANTS if v.label.startswith(first_word))
             rig_seq = KittiSequence.open(args.work, render_variant(args.shared, args.work, rig))
-            print(f"2c. two vehicles, B the {rig.label}", flush=True)
-            rigs[part] = two_vehicles(
-                h,
-                base,
-                rig_seq,
-                third,
-                args.query_stride // 2 or 1,
-                name=f"two-{part}",
-                second_height_m=rig.options["mount_height_m"],
-            )
+            height = rig.options["mount_height_m"]
+            if part == "narrow-first":  # the van drives first, and the map is in its frame
+                print(f"2c. two vehicles, A the {rig.label}, B KITTI's camera", flush=True)
+                rigs[part] = two_vehicles(
+                    h, rig_seq, second, third, args.query_stride // 2 or 1, name=f"two-{part}", first_height_m=height
+                )
+            else:
+                print(f"2c. two vehicles, B the {rig.label}", flush=True)
+                rigs[part] = two_vehicles(
+                    h, base, rig_seq, third, args.query_stride // 2 or 1, name=f"two-{part}", second_height_m=height
+                )
             print(json.dumps(rigs[part], indent=1), flush=True)
         if "cost" in parts:
             print("3. ingest with the worker on and off", flush=True)
@@ -594,6 +601,7 @@ def main(argv: list[str] | None = None) -> None:
             "two_lanes": lane,
             "two_vehicles_other_camera": rigs.get("vehicle"),
             "two_vehicles_narrow_camera": rigs.get("narrow"),
+            "two_vehicles_narrow_camera_first": rigs.get("narrow-first"),
             "ingest_cost": cost,
             "graph_choices": choices,
         },

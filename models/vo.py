@@ -57,6 +57,7 @@ from models.flow import FlowEstimator, downsample_flow, flow_from_key, forward_b
 from models.geometry import make_pose, so3_exp, so3_log, vec_to_pose
 from models.road import RoadMemory, UnderCar
 from models.speed import SpeedSmoother, SpeedTrack
+from models.views import is_canonical
 
 VOMode = Literal["net", "hybrid", "geometric"]
 VO_MODES: tuple[str, ...] = ("net", "hybrid", "geometric")
@@ -453,6 +454,8 @@ def fuse_with_essential(
 NET_GAIN_FAILED_SHARE = 0.5
 NET_GAIN_MIN_PAIRS = 4
 NET_GAIN_BEYOND = 1.3
+# the camera the net learned its speeds on: KITTI's (models.views.CANONICAL_CAMERA), this high
+NET_CAMERA_HEIGHT_M = 1.65
 
 
 @dataclass
@@ -728,7 +731,7 @@ class VisualOdometry:
             return used
 
         used = [fuse(b, v) for b, v in enumerate(vecs)]
-        more = self._net_gain(vecs, points, scales, from_road, height)
+        more = self._net_gain(vecs, points, scales, from_road, height, intrinsics)
         if more is not None:  # the net is far off this camera's speeds: the batch again, its speeds scaled
             vecs = vecs.copy()
             vecs[:, :3] *= more
@@ -766,9 +769,14 @@ class VisualOdometry:
         scales: np.ndarray,
         from_road: np.ndarray,
         height: float | None,
+        intrinsics: Intrinsics,
     ) -> float | None:
         """The factor that brings the net's speeds to the road's in this batch, where the net is
-        far off (another vehicle's camera): else None, and the batch stands.
+        far off (another vehicle's camera): else None, and the batch stands. On the camera the
+        net was trained with (KITTI's intrinsics, 1.65 m up) it is never looked for: there the
+        road is refused in traffic and where the speed changes fast, not because the net is off
+        the camera, and calibrating on those batches cost the held-out route in traffic 0.83 ->
+        1.09 % t_err (BENCHMARKS §3, a thirteenth session).
 
         The net learned its speeds from KITTI's camera. On another vehicle's camera (95 degrees,
         1.95 m up) it read 2.07 times the true length, the road at its prior was found on 2
@@ -779,6 +787,8 @@ class VisualOdometry:
         to the net's is the gain, applied when it is beyond :data:`NET_GAIN_BEYOND` either way.
         """
         if self.mode != "geometric" or not height or not self.calibrate_speed:
+            return None
+        if is_canonical(intrinsics) and abs(height - NET_CAMERA_HEIGHT_M) < 0.05:
             return None
         have = [b for b, X in enumerate(points) if X is not None]
         failed = [b for b in have if not from_road[b]]

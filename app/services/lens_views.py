@@ -43,6 +43,7 @@ from app.db import repositories as repo
 from app.services.images import decode_image
 from models.data.kitti import Intrinsics
 from models.reloc import BruteForceIndex, KeyframeSet
+from models.views import CANONICAL_CAMERA, common_view, narrower_view
 
 if TYPE_CHECKING:
     from app.services.container import Services
@@ -60,6 +61,21 @@ def view_key(map_id: int, encoder_version: str, view: Intrinsics) -> ViewKey:
     """Views within a hundredth of a pixel of each other are one view."""
     shape = (view.fx, view.fy, view.cx, view.cy, float(view.width), float(view.height))
     return int(map_id), str(encoder_version), tuple(round(v, 2) for v in shape)
+
+
+def lens_views_for(query_camera: Intrinsics, cameras: list[Intrinsics]) -> list[Intrinsics]:
+    """The views a query is matched in besides the encoder's camera: the field of view it shares
+    with the encoder's and with each of the map's sessions' ``cameras`` (each once, at its own
+    size), where that leaves out enough of the encoder's frame
+    (:func:`models.views.narrower_view`). Empty for a map and a query of the encoder's camera."""
+    size = (CANONICAL_CAMERA.width, CANONICAL_CAMERA.height)
+    own = common_view(CANONICAL_CAMERA, query_camera.scaled(*size))
+    views: dict[tuple[float, ...], Intrinsics] = {}
+    for camera in [query_camera, *cameras]:
+        view = narrower_view(common_view(own, camera.scaled(*size)))
+        if view is not None:
+            views.setdefault(view_key(0, "", view)[2], view)
+    return list(views.values())
 
 
 @dataclass(frozen=True)

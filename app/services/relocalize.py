@@ -31,7 +31,7 @@ from app.core.errors import HeadNotReady, InvalidInput, NotFound
 from app.db import repositories as repo
 from app.services.container import Services
 from app.services.images import decode_image
-from app.services.lens_views import ViewIndex, ViewSnapshot, view_key
+from app.services.lens_views import ViewIndex, ViewSnapshot, lens_views_for
 from app.services.maps import decoded_keyframe_image, pose12
 from app.services.pipeline import resize_for_network
 from models.data.kitti import Intrinsics
@@ -48,7 +48,7 @@ from models.reloc import (
     relocalize_tight,
     save_reloc_head,
 )
-from models.views import CANONICAL_CAMERA, common_view, is_canonical, narrower_view
+from models.views import is_canonical, narrower_view
 
 HEAD_RETRAIN_GROWTH = 0.1
 MAX_K = 100
@@ -344,21 +344,6 @@ def heads_of(services: Services) -> RelocHeads:
     """The heads folder of a service, for callers that store or remove heads (the worker,
     bundles, map deletion); queries use the app's one :class:`RelocHeads`, which caches them."""
     return RelocHeads(services.settings.data_dir / "heads")
-
-
-def lens_views_for(query_camera: Intrinsics, cameras: list[Intrinsics]) -> list[Intrinsics]:
-    """The views a query is matched in besides the encoder's camera: the field of view it shares
-    with the encoder's and with each of the map's sessions' ``cameras`` (each once, at its own
-    size), where that leaves out enough of the encoder's frame
-    (:func:`models.views.narrower_view`). Empty for a map and a query of the encoder's camera."""
-    size = (CANONICAL_CAMERA.width, CANONICAL_CAMERA.height)
-    own = common_view(CANONICAL_CAMERA, query_camera.scaled(*size))
-    views: dict[tuple[float, ...], Intrinsics] = {}
-    for camera in [query_camera, *cameras]:
-        view = narrower_view(common_view(own, camera.scaled(*size)))
-        if view is not None:
-            views.setdefault(view_key(0, "", view)[2], view)
-    return list(views.values())
 
 
 def relocalize(
