@@ -215,38 +215,6 @@ class LensViews:
         self._count("view" if taken is not None else "pending")
         return taken
 
-    def index_now(
-        self, services: Services, *, map_id: int, encoder_version: str, view: Intrinsics, snapshot: ViewSnapshot
-    ) -> ViewIndex | None:
-        """The map's keyframes in ``view``, built or caught up in the caller's thread, however
-        many are missing (the map-building worker, which is in the background already); every
-        keyframe is answered and the outlier test's distribution is all of them. None when
-        views are off."""
-        if not self.enabled:
-            return None
-        key = view_key(map_id, encoder_version, view)
-        with self._lock:
-            held = self._views.get(key)
-            if held is None:
-                held = self._views[key] = LensView(key=key, camera=view)
-                while len(self._views) > self.capacity:
-                    gone, _ = self._views.popitem(last=False)
-                    self._queue.pop(gone, None)
-            self._views.move_to_end(key)
-            missing = held.missing(snapshot.ids)
-        if len(missing):
-            t0 = time.perf_counter()
-            for start in range(0, len(missing), BUILD_BATCH * 4):
-                part = missing[start : start + BUILD_BATCH * 4]
-                ids, emb = self._embed(services, map_id, encoder_version, view, snapshot, part)
-                with self._lock:
-                    held.add(ids, emb)
-            with self._lock:
-                held.built_s += time.perf_counter() - t0
-        with self._lock:
-            held.ready = True
-        return self._taken(held, None, max(1, len(held.ids)))
-
     def drop(self, map_id: int) -> None:
         """Forget a map's views (its deletion)."""
         with self._lock:

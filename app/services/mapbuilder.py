@@ -53,7 +53,6 @@ from app.db.models import (
     EDGE_PENDING,
 )
 from app.services.container import Services
-from app.services.lens_views import ViewSnapshot, lens_views_for
 from app.services.maps import decoded_keyframe_image
 from models.data.kitti import Intrinsics
 from models.geometry import rotation_angle, se3_inverse, to_homogeneous
@@ -70,7 +69,6 @@ from models.loops import (
 )
 from models.posegraph import GraphEdge, PoseGraphConfig, odometry_sigmas, optimise_pose_graph
 from models.unionfind import UnionFind
-from models.views import narrower_view
 
 log = logging.getLogger(__name__)
 
@@ -115,10 +113,6 @@ class Query:
 ODOMETRY_T_FRAC = 0.08
 
 
-# the sessions dict of a job, its cameras by session (intrinsics, mount height), its distinct cameras
-_LensCameras = tuple[dict[int, Any], dict[int, tuple[Intrinsics, float | None]], list[Intrinsics]]
-
-
 def odometry_edge(a: int, b: int, raw_a: np.ndarray, raw_b: np.ndarray) -> GraphEdge:
     """The odometry edge between two consecutive keyframes of a session, from their raw VO poses."""
     T = se3_inverse(raw_a) @ raw_b
@@ -159,7 +153,6 @@ class MapBuilder:
         # per thread, as a merge's job may run beside the background thread's: the lease heartbeat
         self._local = threading.local()
         self.jobs = 0
-        self._lens_cameras: _LensCameras | None = None  # _in_views' reading of a job's sessions
         self.last_report: JobReport | None = None
 
     # ------------------------------------------------------------------ running
@@ -554,32 +547,23 @@ class MapBuilder:
         (intrinsics and mount height of the matched keyframe's camera). Returns the verified
         hypotheses and how many candidates were verified.
         """
-        query_camera, _ = self._camera(query.camera)
-        # the distances through the encoder's camera (where the query's lens holds its view) and
-        # in each view the query shares with a narrower lens of the map: each view's candidates
-        # are verified, and the geometry decides
-        options = self._in_views(index_map_id, table, cameras, query, query_camera)
-        if narrower_view(query_camera) is None or not self.services.lens_views.enabled:
-            d2, ids = self.services.index.distances_to_all(index_map_id, query.embedding[None])
-            options.insert(0, (np.sqrt(np.maximum(d2[0], 0.0)), ids))
-        cands: list[Any] = []
-        for d, ids in options:
-            dist = np.full(len(table.ids), np.inf)
-            rows = table.rows(ids)
-            ok = rows >= 0
-            dist[rows[ok]] = d[ok]
-            dist[table.ids == query.keyframe_id] = np.inf
-            found = place_candidates(
-                query_id=query.before_id,
-                query_session=query.session_id,
-                query_frame=query.frame_index,
-                table=table,
-                distances=dist,
-                conf=self.loops,
-            )
-            cands += [c for c in found if all(c.keyframe_id != k.keyframe_id for k in cands)]
+        d2, ids = self.services.index.distances_to_all(index_map_id, query.embedding[None])
+        dist = np.full(len(table.ids), np.inf)
+        rows = table.rows(ids)
+        ok = rows >= 0
+        dist[rows[ok]] = np.sqrt(np.maximum(d2[0][ok], 0.0))
+        dist[table.ids == query.keyframe_id] = np.inf
+        cands = place_candidates(
+            query_id=query.before_id,
+            query_session=query.session_id,
+            query_frame=query.frame_index,
+            table=table,
+            distances=dist,
+            conf=self.loops,
+        )
         if not cands:
             return [], 0
+        query_camera, _ = self._camera(query.camera)
         query_image = decoded_keyframe_image(self.services, query.keyframe_id)
         pipeline = self.services.pipeline
         out = []
@@ -619,49 +603,6 @@ class MapBuilder:
                 )
             )
         return out, len(cands)
-
-    def _in_views(
-        self, map_id: int, table: KeyframeTable, cameras: dict[int, Any], query: Query, query_camera: Intrinsics
-    ) -> list[tuple[np.ndarray, np.ndarray]]:
-        """The query keyframe against map ``map_id`` in each view it shares with a lens narrower
-        than the encoder's, its own or a session's (``app.services.lens_views.lens_views_for``):
-        per view, the distances (M,) to every keyframe of ``table`` embedded through it and their
-        ids (M,). Empty where neither the query's lens nor the map's need one, or views are off.
-
-        Embedded through the encoder's camera, a 60-degree lens's keyframes and KITTI's of the
-        same place are far apart: relocalization found the right one for 0.549 of queries, and
-        in the view 0.953 (BENCHMARKS §12f). Views are built here, in the worker's thread.
-        """
-        views = self.services.lens_views
-        if not views.enabled:
-            return []
-        # a job asks this for each of its keyframes with one sessions dict: read it once (a
-        # local copy: a merge's job may run beside the background thread's)
-        cached = self._lens_cameras
-        if cached is None or cached[0] is not cameras:
-            by_session = {
-                int(sid): (Intrinsics(s.fx, s.fy, s.cx, s.cy, s.width, s.height), s.mount_height_m)
-                for sid, s in cameras.items()
-            }
-            distinct = {(c.fx, c.fy, c.cx, c.cy, c.width, c.height): c for c, _ in by_session.values()}
-            cached = self._lens_cameras = (cameras, by_session, list(distinct.values()))
-        _, session_cameras, lenses = cached
-        wanted = lens_views_for(query_camera, lenses)
-        if not wanted:
-            return []
-        with self.services.sessions() as db:
-            version = repo.get_map(db, map_id=map_id).encoder_version
-        snapshot = ViewSnapshot(np.asarray(table.ids, np.int64), np.asarray(table.sessions, np.int64), session_cameras)
-        image = decoded_keyframe_image(self.services, query.keyframe_id)
-        out = []
-        for view in wanted:
-            index = views.index_now(self.services, map_id=map_id, encoder_version=version, view=view, snapshot=snapshot)
-            if index is None:
-                continue
-            embedding = self.services.pipeline.embed(image[None], version, camera=query_camera, view=view)[0]
-            d, ids = index.distances_to_all(embedding)
-            out.append((np.asarray(d, dtype=np.float64).reshape(-1), ids))
-        return out
 
     def _pending_hypotheses(
         self,

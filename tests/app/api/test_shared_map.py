@@ -149,8 +149,7 @@ def test_a_second_vehicle_with_a_narrow_lens_on_a_higher_mount_is_aligned(  # ty
     make_client, street, narrow_street
 ) -> None:
     """Another vehicle's camera differs in every respect. Its VO must take its speeds from the
-    road (the net, trained on KITTI's camera, reads them 40 % short here), its keyframes must be
-    found from the first vehicle's in its own view of the map (lens views), and the pair's
+    road (the net, trained on KITTI's camera, reads them 40 % short here), and the pair's
     geometry must be measured in the view both cameras see (DIS does not follow a zoom of 1.35)."""
     client = make_client()
     services = client.app.state.services
@@ -182,7 +181,6 @@ def test_a_second_vehicle_with_a_narrow_lens_on_a_higher_mount_is_aligned(  # ty
     assert any(e["kind"] == "inter_session" and e["status"] == "accepted" for e in graph["edges"])
     truth = {a: (a_drive, A_FRAMES[0]), b: (narrow_street, B_FRAMES[0])}
     assert _map_ate_sessions(services, m["id"], truth, {a, b}) < 1.5
-    assert any(v.key[0] == m["id"] for v in services.lens_views.held())  # the van's view of the map
 
 
 def _map_ate_sessions(services, map_id: int, truth: dict[int, tuple[Drive, int]], only: set[int]) -> float:
