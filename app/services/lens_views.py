@@ -98,6 +98,9 @@ class LensView:
     embeddings: np.ndarray | None = None
     ready: bool = False
     built_s: float = 0.0
+    # the searchable form last taken of it: (its ids array, the snapshot, the distribution's rows,
+    # the search index, the distribution's index); a new ids array or snapshot makes it again
+    taken: tuple[np.ndarray, KeyframeSet | None, int, BruteForceIndex, BruteForceIndex] | None = None
 
     def missing(self, ids: np.ndarray) -> np.ndarray:
         """Those of ``ids`` that the view does not hold yet."""
@@ -117,18 +120,31 @@ class LensView:
 class ViewIndex:
     """A :class:`LensView`'s ids (N,) and embeddings (N, D), as they were when it was taken,
     as ``models.reloc.EmbeddingIndex``, answering only the keyframes of the query's pose snapshot
-    (``known``; None: all), as the map's FAISS adapter does."""
+    (``known``; None: all), as the map's FAISS adapter does. One per query, for its timing; the
+    indexes it searches are shared (:meth:`parts`)."""
 
-    def __init__(
-        self, ids: np.ndarray, embeddings: np.ndarray, known: KeyframeSet | None, distribution_rows: int
-    ) -> None:
+    def __init__(self, search: BruteForceIndex, distribution: BruteForceIndex) -> None:
+        self._search = search
+        self._distribution = distribution
+        self.seconds = 0.0
+
+    @classmethod
+    def of(
+        cls, ids: np.ndarray, embeddings: np.ndarray, known: KeyframeSet | None, distribution_rows: int
+    ) -> ViewIndex:
+        return cls(*cls.parts(ids, embeddings, known, distribution_rows))
+
+    @staticmethod
+    def parts(
+        ids: np.ndarray, embeddings: np.ndarray, known: KeyframeSet | None, distribution_rows: int
+    ) -> tuple[BruteForceIndex, BruteForceIndex]:
+        """The search over the keyframes ``known`` holds, and the outlier test's distribution
+        over an even stride of at most ``distribution_rows`` of them, as the map's index gives it."""
         keep = np.ones(len(ids), dtype=bool) if known is None else known.has(ids)
         ids, emb = ids[keep], embeddings[keep]
-        self._search = BruteForceIndex(emb, ids)
-        # the outlier test's distribution over an even stride, as the map's index gives it
+        search = BruteForceIndex(emb, ids)
         rows = np.linspace(0, len(ids) - 1, min(len(ids), distribution_rows)).round().astype(np.int64)
-        self._distribution = BruteForceIndex(emb[rows], ids[rows]) if len(ids) else self._search
-        self.seconds = 0.0
+        return search, BruteForceIndex(emb[rows], ids[rows]) if len(ids) else search
 
     def __len__(self) -> int:
         return len(self._search)
@@ -252,10 +268,18 @@ class LensViews:
         :meth:`LensView.add` swaps them under; None while it holds no keyframe (all of the
         snapshot's deleted before they were read)."""
         with self._lock:
-            ids, embeddings = view.ids, view.embeddings
+            ids, embeddings, taken = view.ids, view.embeddings, view.taken
         if embeddings is None or not len(ids):
             return None
-        return ViewIndex(ids, embeddings, known, distribution_rows)
+        # taking it is most of a query's cost in a large view (147 ms at 100k keyframes, against
+        # 3.9 ms for the retrieval), so it is made again only when the view or the snapshot changed
+        if taken is not None and taken[0] is ids and taken[1] is known and taken[2] == distribution_rows:
+            return ViewIndex(taken[3], taken[4])
+        search, distribution = ViewIndex.parts(ids, embeddings, known, distribution_rows)
+        with self._lock:
+            if view.ids is ids:
+                view.taken = (ids, known, distribution_rows, search, distribution)
+        return ViewIndex(search, distribution)
 
     # ------------------------------------------------------------------ building
 

@@ -206,6 +206,10 @@ def test_a_narrow_lens_is_matched_in_its_own_view_of_the_map_once_that_view_is_b
     assert told["view"] == "lens" and told["keyframe_id"] == kf["keyframe_id"]
     # (0.10 against 0.47 through the encoder's camera, and the next keyframe's 0.23)
     assert told["distance"] < 0.25 * first["distance"]
+    # asked again with nothing new, the view's searchable form is the one taken before
+    taken = views.held()[0].taken
+    assert taken is not None and relocalize(client, mapped["map_id"], as_tele(kf["index"]), **tele_form) == told
+    assert views.held()[0].taken is taken
     # keyframes committed later (a second vehicle) are caught up by the next query itself
     other = client.post(f"/v1/maps/{mapped['map_id']}/sessions", json={"vehicle_id": "car-2", "camera": drive.camera})
     files, data = frames_form(drive, 0, 16)
@@ -225,7 +229,7 @@ def test_a_narrow_lens_is_matched_in_its_own_view_of_the_map_once_that_view_is_b
     assert relocalize(client, mapped["map_id"], as_tele(kf["index"]), **tele_form)["view"] == "lens"
     metrics = client.get("/metrics").text
     assert "atdn_lens_view_builds_total 2.0" in metrics  # the build and the catch-up behind it
-    assert 'atdn_lens_view_queries_total{outcome="view"} 3.0' in metrics
+    assert 'atdn_lens_view_queries_total{outcome="view"} 4.0' in metrics
     assert 'atdn_lens_view_queries_total{outcome="pending"} 2.0' in metrics
     # a deleted map's views go with it
     assert client.delete(f"/v1/maps/{mapped['map_id']}").status_code == 204

@@ -43,7 +43,7 @@ def test_a_view_answers_only_the_keyframes_of_the_querys_snapshot() -> None:
     assert view.missing(np.array([9, 10, 16])).tolist() == [9, 16]
     known = KeyframeSet(poses=np.tile(np.eye(4), (3, 1, 1)), ids=np.array([10, 12, 14]))
     assert view.embeddings is not None
-    index = ViewIndex(view.ids, view.embeddings, known, distribution_rows=2)
+    index = ViewIndex.of(view.ids, view.embeddings, known, distribution_rows=2)
     assert len(index) == 3
     d, ids = index.search(emb[[2]], 3)
     assert ids[0, 0] == 12 and set(ids[0].tolist()) == {10, 12, 14} and d[0, 0] < 1e-5
