@@ -5,14 +5,16 @@ camera, with a margin of repeated border pixels it never saw (``models.views.to_
 the encoder, which flattens its last feature map, matches it poorly: a 60° lens against
 KITTI's 81° scored 0.549 recall@1 within 5 m (BENCHMARKS §12e). Matched the other way round,
 each keyframe cropped to what the query's lens sees (``models.views.narrower_view``) and the
-query as it was taken, it scores 0.953 (§12f). A :class:`LensView` is that second set of a
-map's embeddings, for one encoder version and one view.
+query as it was taken, it scores 0.953 (§12f). The same holds the other way round, for a car's
+query in a map a van's narrow lens drove (:func:`lens_views_for` gives the views a query
+needs). A :class:`LensView` is that second set of a map's embeddings, for one encoder version
+and one view.
 
 What happens, in order:
 
-1. A query whose lens needs a view asks :meth:`LensViews.index` for it. If the map has no such
-   view yet, one is queued for the builder thread, and the query is answered from the map's
-   own index, as before the views, and says so (``view.ready`` false).
+1. A query that needs a view asks :meth:`LensViews.index` for it. If the map has no such view
+   yet, one is queued for the builder thread, and the query is answered without it, as before
+   the views, and says so (``"view": "pending"``).
 2. The builder reads the map's keyframes from the database a page at a time, resamples each
    from its session's camera into the view, embeds them in batches in the query lane
    (``Pipeline.embed``, so that queries interleave with it), and publishes the view when every
