@@ -102,7 +102,7 @@ class LensView:
     built_s: float = 0.0
     # the searchable form last taken of it: (its ids array, the snapshot, the distribution's rows,
     # the search index, the distribution's index); a new ids array or snapshot makes it again
-    taken: tuple[np.ndarray, KeyframeSet | None, int, BruteForceIndex, BruteForceIndex] | None = None
+    taken: tuple[np.ndarray, KeyframeSet, int, BruteForceIndex, BruteForceIndex] | None = None
 
     def missing(self, ids: np.ndarray) -> np.ndarray:
         """Those of ``ids`` that the view does not hold yet."""
@@ -122,7 +122,7 @@ class LensView:
 class ViewIndex:
     """A :class:`LensView`'s ids (N,) and embeddings (N, D), as they were when it was taken,
     as ``models.reloc.EmbeddingIndex``, answering only the keyframes of the query's pose snapshot
-    (``known``; None: all), as the map's FAISS adapter does. One per query, for its timing; the
+    (``known``), as the map's FAISS adapter does. One per query, for its timing; the
     indexes it searches are shared (:meth:`parts`)."""
 
     def __init__(self, search: BruteForceIndex, distribution: BruteForceIndex) -> None:
@@ -131,18 +131,16 @@ class ViewIndex:
         self.seconds = 0.0
 
     @classmethod
-    def of(
-        cls, ids: np.ndarray, embeddings: np.ndarray, known: KeyframeSet | None, distribution_rows: int
-    ) -> ViewIndex:
+    def of(cls, ids: np.ndarray, embeddings: np.ndarray, known: KeyframeSet, distribution_rows: int) -> ViewIndex:
         return cls(*cls.parts(ids, embeddings, known, distribution_rows))
 
     @staticmethod
     def parts(
-        ids: np.ndarray, embeddings: np.ndarray, known: KeyframeSet | None, distribution_rows: int
+        ids: np.ndarray, embeddings: np.ndarray, known: KeyframeSet, distribution_rows: int
     ) -> tuple[BruteForceIndex, BruteForceIndex]:
         """The search over the keyframes ``known`` holds, and the outlier test's distribution
         over an even stride of at most ``distribution_rows`` of them, as the map's index gives it."""
-        keep = np.ones(len(ids), dtype=bool) if known is None else known.has(ids)
+        keep = known.has(ids)
         ids, emb = ids[keep], embeddings[keep]
         search = BruteForceIndex(emb, ids)
         rows = np.linspace(0, len(ids) - 1, min(len(ids), distribution_rows)).round().astype(np.int64)
@@ -265,7 +263,7 @@ class LensViews:
         if builder is not None:
             builder.join(timeout=30)
 
-    def _taken(self, view: LensView, known: KeyframeSet | None, distribution_rows: int) -> ViewIndex | None:
+    def _taken(self, view: LensView, known: KeyframeSet, distribution_rows: int) -> ViewIndex | None:
         """The view as an index: its ids and embeddings read together, under the lock that
         :meth:`LensView.add` swaps them under; None while it holds no keyframe (all of the
         snapshot's deleted before they were read)."""
