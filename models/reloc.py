@@ -174,10 +174,19 @@ class EmbeddingIndex(Protocol):
         ...
 
 
+def squared_norms(embeddings: np.ndarray) -> np.ndarray:
+    """(N,) float64 squared norms of (N, D) rows, summed in float64 without a float64 copy of them."""
+    return np.einsum("nd,nd->n", embeddings, embeddings, dtype=np.float64)
+
+
 class BruteForceIndex:
     """Exact search over an (N, D) array, in numpy; the default :class:`EmbeddingIndex`."""
 
-    def __init__(self, embeddings: np.ndarray, ids: np.ndarray | None = None) -> None:
+    def __init__(
+        self, embeddings: np.ndarray, ids: np.ndarray | None = None, sq_norms: np.ndarray | None = None
+    ) -> None:
+        """``sq_norms`` (N,) float64 are the rows' squared norms where the caller keeps them
+        (:func:`squared_norms`): at 100k rows they are half of building the index."""
         emb = np.ascontiguousarray(embeddings, dtype=np.float32)
         if emb.ndim != 2:
             raise ShapeError(f"BruteForceIndex: expected embeddings (N, D), got {emb.shape}")
@@ -185,7 +194,11 @@ class BruteForceIndex:
         self.ids = np.arange(len(emb), dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64)
         if self.ids.shape != (len(emb),):
             raise ShapeError(f"BruteForceIndex: expected ids ({len(emb)},), got {self.ids.shape}")
-        self._sq_norms = (emb.astype(np.float64) ** 2).sum(1)
+        if sq_norms is None:
+            sq_norms = squared_norms(emb)
+        elif np.shape(sq_norms) != (len(emb),):
+            raise ShapeError(f"BruteForceIndex: expected sq_norms ({len(emb)},), got {np.shape(sq_norms)}")
+        self._sq_norms = np.asarray(sq_norms, dtype=np.float64)
 
     def __len__(self) -> int:
         return len(self.embeddings)

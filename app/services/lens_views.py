@@ -44,7 +44,7 @@ import numpy as np
 from app.db import repositories as repo
 from app.services.images import decode_image
 from models.data.kitti import Intrinsics
-from models.reloc import BruteForceIndex, KeyframeSet
+from models.reloc import BruteForceIndex, KeyframeSet, squared_norms
 from models.views import CANONICAL_CAMERA, common_view, narrower_view
 
 if TYPE_CHECKING:
@@ -92,17 +92,26 @@ class ViewSnapshot:
 
 @dataclass
 class LensView:
-    """One map's keyframes embedded through one view (ids ascending, rows alike)."""
+    """One map's keyframes embedded through one view (ids ascending, rows alike).
+
+    ``ids``, ``embeddings`` and ``sq_norms`` (each row's squared norm, for the search) are the
+    first rows of buffers with room to grow. A catch-up appends (keyframe ids only grow) into
+    the room, so it copies only the new rows, and an index taken of the arrays before it still
+    sees the rows it was taken with; only a full buffer, or ids that arrive out of order, copy
+    everything.
+    """
 
     key: ViewKey
     camera: Intrinsics
     ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     embeddings: np.ndarray | None = None
+    sq_norms: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
     ready: bool = False
     built_s: float = 0.0
     # the searchable form last taken of it: (its ids array, the snapshot, the distribution's rows,
     # the search index, the distribution's index); a new ids array or snapshot makes it again
     taken: tuple[np.ndarray, KeyframeSet, int, BruteForceIndex, BruteForceIndex] | None = None
+    _room: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     def missing(self, ids: np.ndarray) -> np.ndarray:
         """Those of ``ids`` that the view does not hold yet."""
@@ -113,10 +122,42 @@ class LensView:
         keep = ~np.isin(ids, self.ids)
         if not keep.any():
             return
-        merged_ids = np.concatenate([self.ids, ids[keep]])
-        stack = embeddings[keep] if self.embeddings is None else np.concatenate([self.embeddings, embeddings[keep]])
-        order = np.argsort(merged_ids, kind="stable")
-        self.ids, self.embeddings = merged_ids[order], np.ascontiguousarray(stack[order], dtype=np.float32)
+        order = np.argsort(ids[keep], kind="stable")
+        new_ids = ids[keep][order]
+        new = np.ascontiguousarray(np.asarray(embeddings, dtype=np.float32)[keep][order])
+        norms = squared_norms(new)
+        n, k = len(self.ids), len(new_ids)
+        room = self._room
+        if room is not None and self.embeddings is not None and new_ids[0] > self.ids[-1] and n + k <= len(room[0]):
+            room[0][n : n + k], room[1][n : n + k], room[2][n : n + k] = new_ids, new, norms
+            self._show(n + k)
+            return
+        if self.embeddings is None:
+            all_ids, rows, all_norms = new_ids, new, norms
+        else:
+            all_ids = np.concatenate([self.ids, new_ids])
+            rows, all_norms = np.concatenate([self.embeddings, new]), np.concatenate([self.sq_norms, norms])
+            if new_ids[0] < self.ids[-1]:  # out of order: merged by id
+                by_id = np.argsort(all_ids, kind="stable")
+                all_ids, rows, all_norms = all_ids[by_id], rows[by_id], all_norms[by_id]
+        size = max(2 * len(all_ids), 64)
+        self._room = (
+            np.empty(size, np.int64),
+            np.empty((size, rows.shape[1]), np.float32),
+            np.empty(size, np.float64),
+        )
+        self._room[0][: len(all_ids)], self._room[1][: len(all_ids)], self._room[2][: len(all_ids)] = (
+            all_ids,
+            rows,
+            all_norms,
+        )
+        self._show(len(all_ids))
+
+    def _show(self, n: int) -> None:
+        """The first ``n`` rows of the buffers as the view's arrays (new array objects, so that
+        :meth:`LensViews._taken` sees that the view changed)."""
+        assert self._room is not None
+        self.ids, self.embeddings, self.sq_norms = self._room[0][:n], self._room[1][:n], self._room[2][:n]
 
 
 class ViewIndex:
@@ -131,20 +172,39 @@ class ViewIndex:
         self.seconds = 0.0
 
     @classmethod
-    def of(cls, ids: np.ndarray, embeddings: np.ndarray, known: KeyframeSet, distribution_rows: int) -> ViewIndex:
-        return cls(*cls.parts(ids, embeddings, known, distribution_rows))
+    def of(
+        cls,
+        ids: np.ndarray,
+        embeddings: np.ndarray,
+        known: KeyframeSet,
+        distribution_rows: int,
+        sq_norms: np.ndarray | None = None,
+    ) -> ViewIndex:
+        return cls(*cls.parts(ids, embeddings, known, distribution_rows, sq_norms))
 
     @staticmethod
     def parts(
-        ids: np.ndarray, embeddings: np.ndarray, known: KeyframeSet, distribution_rows: int
+        ids: np.ndarray,
+        embeddings: np.ndarray,
+        known: KeyframeSet,
+        distribution_rows: int,
+        sq_norms: np.ndarray | None = None,
     ) -> tuple[BruteForceIndex, BruteForceIndex]:
         """The search over the keyframes ``known`` holds, and the outlier test's distribution
-        over an even stride of at most ``distribution_rows`` of them, as the map's index gives it."""
+        over an even stride of at most ``distribution_rows`` of them, as the map's index gives it.
+        ``sq_norms`` are the rows' squared norms where the caller keeps them. Where the snapshot
+        holds every keyframe of the view (as it does but for deletions and keyframes newer than
+        it), the search is over the arrays as they are, with no copy."""
+        if sq_norms is None:
+            sq_norms = squared_norms(embeddings)
         keep = known.has(ids)
-        ids, emb = ids[keep], embeddings[keep]
-        search = BruteForceIndex(emb, ids)
+        if not keep.all():
+            ids, embeddings, sq_norms = ids[keep], embeddings[keep], sq_norms[keep]
+        search = BruteForceIndex(embeddings, ids, sq_norms)
+        if not len(ids):
+            return search, search
         rows = np.linspace(0, len(ids) - 1, min(len(ids), distribution_rows)).round().astype(np.int64)
-        return search, BruteForceIndex(emb[rows], ids[rows]) if len(ids) else search
+        return search, BruteForceIndex(embeddings[rows], ids[rows], sq_norms[rows])
 
     def __len__(self) -> int:
         return len(self._search)
@@ -268,14 +328,15 @@ class LensViews:
         :meth:`LensView.add` swaps them under; None while it holds no keyframe (all of the
         snapshot's deleted before they were read)."""
         with self._lock:
-            ids, embeddings, taken = view.ids, view.embeddings, view.taken
+            ids, embeddings, norms, taken = view.ids, view.embeddings, view.sq_norms, view.taken
         if embeddings is None or not len(ids):
             return None
-        # taking it is most of a query's cost in a large view (147 ms at 100k keyframes, against
-        # 3.9 ms for the retrieval), so it is made again only when the view or the snapshot changed
+        # taking it costs about as much as the retrieval in a large view (3 ms at 100k keyframes,
+        # with the kept norms and no copy; 33 ms before, BENCHMARKS §12f), so it is made again only
+        # when the view or the snapshot changed
         if taken is not None and taken[0] is ids and taken[1] is known and taken[2] == distribution_rows:
             return ViewIndex(taken[3], taken[4])
-        search, distribution = ViewIndex.parts(ids, embeddings, known, distribution_rows)
+        search, distribution = ViewIndex.parts(ids, embeddings, known, distribution_rows, norms)
         with self._lock:
             if view.ids is ids:
                 view.taken = (ids, known, distribution_rows, search, distribution)

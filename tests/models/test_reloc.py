@@ -22,6 +22,7 @@ from models.reloc import (
     rotation_6d_to_matrix,
     save_reloc_head,
     select_anchors,
+    squared_norms,
 )
 from models.train.reloc_head import RelocHeadTrainConfig, train_reloc_head
 
@@ -100,6 +101,18 @@ def test_brute_force_finds_the_right_ids():
     d_all, ids_all = index.distances_to_all(q[0])
     np.testing.assert_allclose(d_all, ref[0], rtol=1e-4, atol=1e-5)
     np.testing.assert_array_equal(ids_all, ids)
+
+
+def test_brute_force_takes_the_squared_norms_a_caller_keeps():
+    rng = np.random.default_rng(3)
+    emb = rng.normal(size=(30, 8)).astype(np.float32)
+    kept = squared_norms(emb)
+    np.testing.assert_allclose(kept, (emb.astype(np.float64) ** 2).sum(1), rtol=1e-12)
+    q = rng.normal(size=(2, 8)).astype(np.float32)
+    for a, b in zip(BruteForceIndex(emb, sq_norms=kept).search(q, 4), BruteForceIndex(emb).search(q, 4), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ShapeError, match=r"expected sq_norms \(30,\), got \(29,\)"):
+        BruteForceIndex(emb, sq_norms=kept[:29])
 
 
 def test_search_pads_when_k_exceeds_the_map():
