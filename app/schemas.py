@@ -10,6 +10,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from models.views import MAX_MOUNT_TURN_DEG
+
 Pose = Annotated[list[float], Field(min_length=12, max_length=12, description="3x4 row-major T_world_camera")]
 
 
@@ -61,6 +63,15 @@ class Camera(_Strict):
         default=None,
         description="The camera's height above the road, in metres: the scale of geometric VO. "
         "Unset: the service's ATDN_CAMERA_HEIGHT_M.",
+    )
+    mount_yaw_deg: Annotated[float | None, Field(ge=-MAX_MOUNT_TURN_DEG, le=MAX_MOUNT_TURN_DEG)] = Field(
+        default=None,
+        description="How far the camera is turned to the right of the car's straight ahead, in degrees. "
+        "The encoder sees each image turned back by it. Unset: straight ahead.",
+    )
+    mount_pitch_deg: Annotated[float | None, Field(ge=-MAX_MOUNT_TURN_DEG, le=MAX_MOUNT_TURN_DEG)] = Field(
+        default=None,
+        description="How far the camera is pitched up from the car's straight ahead, in degrees. Unset: level.",
     )
 
 

@@ -15,7 +15,9 @@ sent with its intrinsics and with every upload; ``--no-intrinsics`` measures wit
 narrower than the map's is matched as the service matches it: in its own view of the map, each
 keyframe cropped to what the lens sees (``models.views.narrower_view``, the service's
 ``app.services.lens_views``), the query as taken; the row's ``encoder_encoder_camera`` is the
-same query through the map's camera, as before 24 December (a thirteenth session). The
+same query through the map's camera, as before 24 December (a thirteenth session). Another
+vehicle's queries are sent with its camera's mounting rotation (yaw and pitch) and seen turned
+back to look straight ahead (``--no-mount``: without, as before a fourteenth session). The
 baselines are scored on the frames as taken, and where a variant's camera differs from the
 map's, on the resampled frames too (``thumbnails_resampled``, ``hog_resampled``): which suits
 them better depends on the camera (BENCHMARKS §12d).
@@ -106,15 +108,16 @@ def load_frames(seq: Any, frames: np.ndarray) -> np.ndarray:
     return np.stack([load_image(seq.image_paths[int(i)], SERVICE_IMAGE_SIZE) for i in frames])
 
 
-def descriptors(images: np.ndarray, encoder: Any, camera: Any = None) -> dict[str, np.ndarray]:
-    """Each method's descriptors of RGB frames. ``camera`` (the frames' intrinsics) is for the
-    encoder, which sees them through the map's camera as the service does; the baselines get the
-    frames as taken (``main`` scores them on the resampled frames as well)."""
+def descriptors(images: np.ndarray, encoder: Any, camera: Any = None, mount: Any = None) -> dict[str, np.ndarray]:
+    """Each method's descriptors of RGB frames. ``camera`` (the frames' intrinsics) and ``mount``
+    (how their camera is turned on its car) are for the encoder, which sees them through the
+    map's camera, looking straight ahead, as the service does; the baselines get the frames as
+    taken (``main`` scores them on the resampled frames as well)."""
     from models.baselines import hog_descriptors, thumbnail_descriptors
     from models.mapper import embed_images
 
     def encode(batch: np.ndarray) -> np.ndarray:
-        return embed_images(encoder, batch, camera=camera)
+        return embed_images(encoder, batch, camera=camera, mount=mount)
 
     return {
         "encoder": np.concatenate([encode(images[s : s + 256]) for s in range(0, len(images), 256)]),
@@ -156,6 +159,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="match a narrower lens through the map's camera too, as before the lens views (24 December)",
     )
+    parser.add_argument(
+        "--no-mount",
+        action="store_true",
+        help="send no mounting rotation with another vehicle's queries, as before 24 December (a fourteenth session)",
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "reloc_conditions.json")
     args = parser.parse_args(argv)
     set_threads(2)
@@ -166,7 +174,7 @@ def main(argv: list[str] | None = None) -> None:
     from models.mapper import SERVICE_IMAGE_SIZE, embed_images, load_mapper
     from models.reloc import BruteForceIndex, KeyframeSet
     from models.train.default_weights import render_heldout
-    from models.views import CANONICAL_CAMERA, is_canonical, narrower_view, to_camera
+    from models.views import CANONICAL_CAMERA, is_canonical, mount_rotation, narrower_view, to_camera
 
     chosen = VARIANTS
     if args.variants:
@@ -194,7 +202,14 @@ def main(argv: list[str] | None = None) -> None:
         # the encoder as the service runs it on a query sent with its camera's intrinsics
         camera = None if args.no_intrinsics else seq.intrinsics.scaled(*SERVICE_IMAGE_SIZE)
         q_images = load_frames(seq, q)
-        q_desc = descriptors(q_images, encoder, camera)
+        # the mounting rotation a vehicle declares with its camera
+        o = variant.options
+        mount = (
+            None
+            if camera is None or args.no_mount
+            else mount_rotation(float(o.get("camera_yaw_deg", 0.0)), float(o.get("camera_pitch_deg", 0.0)))
+        )
+        q_desc = descriptors(q_images, encoder, camera, mount)
         view = None if camera is None or args.no_lens_views else narrower_view(camera)
         view_index, view_indexes, view_build_s = indexes["encoder"], {}, 0.0
         if view is not None and camera is not None:
@@ -218,7 +233,7 @@ def main(argv: list[str] | None = None) -> None:
             q_desc["hog_view"] = hog_descriptors(to_camera(q_images, camera, view))
         if camera is not None and not is_canonical(camera):
             # the baselines given the encoder's input too, where it differs: each keeps its better
-            resampled = to_camera(q_images, camera)
+            resampled = to_camera(q_images, camera, mount=mount)
             q_desc["thumbnails_resampled"] = thumbnail_descriptors(resampled)
             q_desc["hog_resampled"] = hog_descriptors(resampled)
         dist = np.linalg.norm(q_pos[:, None] - kf_pos[None], axis=2)

@@ -16,6 +16,8 @@ truth, with no scale; relocalization errors are against the truth, under that sa
 2. **Two vehicles**: A drives frames 0-899, B frames 600-1499 of another pass, each in its own
    frame; the in-process worker runs during the uploads, as in ``atdn serve``. Map ATE over
    both, seconds from B's last upload to ``aligned: true``, relocalization of a third pass.
+   ``--parts vehicle,narrow,narrow-first`` give B (or A) another vehicle's camera, its session
+   declaring the camera's height and its turn on the car (``--no-mount``: the height only).
 3. **Cost**: worker seconds per keyframe; ingest frames/s with the worker thread on and off
    in the same run (in-process, batch 32).
 4. **The pose graph's design choices** on the one-drive graph: Pose3 against Sim3, the robust
@@ -83,17 +85,17 @@ class Harness:
         return int(maps.create_map(self.services, name=name)["id"])
 
     def upload(
-        self, map_id: int, seq: Any, start: int, stop: int, vehicle: str, mount_height_m: float | None = None
+        self, map_id: int, seq: Any, start: int, stop: int, vehicle: str, mount: dict[str, float] | None = None
     ) -> tuple[int, float]:
-        """A session of frames start..stop-1 of ``seq`` (indices from 0), from a camera
-        ``mount_height_m`` above the road (None: the service's default); returns (id, seconds)."""
+        """A session of frames start..stop-1 of ``seq`` (indices from 0), from a camera mounted as
+        ``mount`` says (``mount_height_m`` above the road, turned by ``mount_yaw_deg`` and
+        ``mount_pitch_deg``; None: the service's default height, straight ahead); returns (id, seconds)."""
         from app.services import maps
         from app.services.ingest import Upload, ingest_frames
 
         k = seq.intrinsics
         camera: dict[str, Any] = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height}
-        if mount_height_m is not None:
-            camera["mount_height_m"] = mount_height_m
+        camera.update(mount or {})
         sid = int(maps.create_session(self.services, map_id=map_id, vehicle_id=vehicle, camera=camera)["id"])
         t0 = time.perf_counter()
         for i in range(start, stop, FRAME_BATCH):
@@ -304,8 +306,8 @@ def two_vehicles(
     third: Any,
     query_stride: int,
     name: str = "two-vehicles",
-    second_height_m: float | None = None,
-    first_height_m: float | None = None,
+    second_mount: dict[str, float] | None = None,
+    first_mount: dict[str, float] | None = None,
 ) -> dict[str, Any]:
     from app.db import repositories as repo
     from app.services.mapbuilder import MapBuilder
@@ -314,8 +316,8 @@ def two_vehicles(
     builder = MapBuilder(h.services)
     builder.start()  # as `atdn serve` runs it: during the uploads
     try:
-        a, _ = h.upload(map_id, base, 0, 900, "A", first_height_m)
-        b, _ = h.upload(map_id, second, 600, 1500, "B", second_height_m)
+        a, _ = h.upload(map_id, base, 0, 900, "A", first_mount)
+        b, _ = h.upload(map_id, second, 600, 1500, "B", second_mount)
         t_last = time.perf_counter()
         aligned_after = None
         while time.perf_counter() - t_last < 600:
@@ -509,6 +511,11 @@ def main(argv: list[str] | None = None) -> None:
         "wide, or its narrow vehicle's, 60 degrees, each with its mount height; narrow-first: the van first, "
         "B KITTI's camera; not in the default)",
     )
+    parser.add_argument(
+        "--no-mount",
+        action="store_true",
+        help="B's camera declared with its height only, not its turn (as before 24 December, a fourteenth session)",
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "shared_map.json")
     parser.add_argument("--plot", type=Path, default=REPO / "runs" / "bench" / "shared_map.png")
     args = parser.parse_args(argv)
@@ -568,16 +575,22 @@ def main(argv: list[str] | None = None) -> None:
 
             rig = next(v for v in VARIANTS if v.label.startswith(first_word))
             rig_seq = KittiSequence.open(args.work, render_variant(args.shared, args.work, rig))
-            height = rig.options["mount_height_m"]
+            # as the vehicle declares its camera: its height, and its turn unless --no-mount
+            mount = {"mount_height_m": rig.options["mount_height_m"]}
+            if not args.no_mount:
+                mount |= {
+                    "mount_yaw_deg": rig.options["camera_yaw_deg"],
+                    "mount_pitch_deg": rig.options["camera_pitch_deg"],
+                }
             if part == "narrow-first":  # the van drives first, and the map is in its frame
                 print(f"2c. two vehicles, A the {rig.label}, B KITTI's camera", flush=True)
                 rigs[part] = two_vehicles(
-                    h, rig_seq, second, third, args.query_stride // 2 or 1, name=f"two-{part}", first_height_m=height
+                    h, rig_seq, second, third, args.query_stride // 2 or 1, name=f"two-{part}", first_mount=mount
                 )
             else:
                 print(f"2c. two vehicles, B the {rig.label}", flush=True)
                 rigs[part] = two_vehicles(
-                    h, base, rig_seq, third, args.query_stride // 2 or 1, name=f"two-{part}", second_height_m=height
+                    h, base, rig_seq, third, args.query_stride // 2 or 1, name=f"two-{part}", second_mount=mount
                 )
             print(json.dumps(rigs[part], indent=1), flush=True)
         if "cost" in parts:

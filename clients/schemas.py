@@ -199,6 +199,9 @@ class Camera:
     height: int
     # height above the road (m): the scale of the service's geometric VO; None: its default
     mount_height_m: float | None = None
+    # how the camera is turned on its car (degrees; yaw to the right, pitch up); None: straight ahead
+    mount_yaw_deg: float | None = None
+    mount_pitch_deg: float | None = None
 
     def to_json(self) -> dict[str, float | int]:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
@@ -214,6 +217,8 @@ class Camera:
             width=f.integer("width"),
             height=f.integer("height"),
             mount_height_m=f.opt_number("mount_height_m"),
+            mount_yaw_deg=f.opt_number("mount_yaw_deg"),
+            mount_pitch_deg=f.opt_number("mount_pitch_deg"),
         )
 
 

@@ -26,7 +26,7 @@ from models.geometry import to_homogeneous
 from models.loops import pair_motion
 from models.mapper import MappingEncoder, embed_images, load_mapper
 from models.reloc import KeyframeSet, LooseRelocConfig, PairMotion, RelocResult, relocalize_loose
-from models.views import is_canonical
+from models.views import is_canonical, mount_rotation
 from models.vo import VisualOdometry
 
 BUNDLE_FORMAT = "atdn-map-bundle"
@@ -119,24 +119,40 @@ class OfflineMap:
         intr = Intrinsics(cam["fx"], cam["fy"], cam["cx"], cam["cy"], int(cam["width"]), int(cam["height"]))
         return intr, None if height is None else float(height)
 
+    def mount(self, keyframe_id: int) -> np.ndarray | None:
+        """How the camera of the session a keyframe is of is turned on its car (R_car_camera;
+        None: straight ahead, or a bundle from before the turn was kept)."""
+        sid = int(self.session_of[int(self.keyframes.rows(np.array([keyframe_id]))[0])])
+        cam = next(s["camera"] for s in self.sessions if int(s["id"]) == sid)
+        return mount_rotation(float(cam.get("mount_yaw_deg") or 0.0), float(cam.get("mount_pitch_deg") or 0.0))
+
     def relocalize(
-        self, image: np.ndarray, k: int = 5, camera_height_m: float = 1.65, camera: Intrinsics | None = None
+        self,
+        image: np.ndarray,
+        k: int = 5,
+        camera_height_m: float = 1.65,
+        camera: Intrinsics | None = None,
+        mount: np.ndarray | None = None,
     ) -> RelocResult:
         """Loosely coupled relocalization of one RGB image (H, W, 3) uint8 against the bundle.
 
-        ``camera`` is the query's intrinsics; without them the query is taken to be of the
-        nearest keyframe's camera, as the service takes it. The image is embedded as the
-        encoder's camera would see it (``models.views``). With VO weights loaded, the pose is
-        refined as the service refines it (``models.reloc``'s "Refinement", on VO's flow), and
-        ``camera_height_m`` stands in for a session's unknown mount height.
+        ``camera`` is the query's intrinsics and ``mount`` how its camera is turned on its car
+        (``models.views.mount_rotation``); without a camera the query is taken to be of the
+        nearest keyframe's camera and turn, as the service takes it. The image is embedded as
+        the encoder's camera, looking straight ahead, would see it (``models.views``). With VO
+        weights loaded, the pose is refined as the service refines it (``models.reloc``'s
+        "Refinement", on VO's flow), and ``camera_height_m`` stands in for a session's unknown
+        mount height.
         """
         query = np.asarray(image)
-        embedding = embed_images(self.encoder, query[None], camera=camera)[0]
+        embedding = embed_images(self.encoder, query[None], camera=camera, mount=mount)[0]
         if camera is None:
             best = int(self.keyframes.index().search(embedding[None], 1)[1][0, 0])
             camera = self.camera(best)
-            if not is_canonical(camera):
-                embedding = embed_images(self.encoder, query[None], camera=camera)[0]
+            if mount is None:
+                mount = self.mount(best)
+            if not is_canonical(camera) or mount is not None:
+                embedding = embed_images(self.encoder, query[None], camera=camera, mount=mount)[0]
         motion = None
         if self.vo is not None:
             flow, size = self.vo.flow, self.vo.image_size

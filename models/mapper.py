@@ -372,6 +372,7 @@ def embed_images(
     batch_size: int = 64,
     camera: Intrinsics | None = None,
     view: Intrinsics | None = None,
+    mount: np.ndarray | None = None,
 ) -> np.ndarray:
     """Embeddings of RGB uint8 images (any size), in eval mode, batch by batch.
 
@@ -380,7 +381,8 @@ def embed_images(
     of view or principal point does not move the scene in the frame. Without it the images are
     taken as they come, as from that camera. ``view`` resamples them to another camera instead
     (a narrow query's own, :func:`models.views.narrower_view`); ``camera`` defaults to the
-    encoder's then.
+    encoder's then. ``mount`` (R_car_camera, :func:`models.views.mount_rotation`) turns the
+    images back to look straight ahead along the car, as the encoder's camera does.
 
     Shape:
         - images: (B, H, W, 3) uint8
@@ -390,9 +392,9 @@ def embed_images(
     if arr.ndim != 4 or arr.shape[-1] != 3:
         raise ShapeError(f"embed_images: expected (B, H, W, 3) RGB images, got {arr.shape}")
     if view is not None and len(arr):
-        arr = to_camera(arr, camera or CANONICAL_CAMERA, view)
-    elif camera is not None and len(arr):
-        arr = to_camera(arr, camera)
+        arr = to_camera(arr, camera or CANONICAL_CAMERA, view, mount)
+    elif (camera is not None or mount is not None) and len(arr):
+        arr = to_camera(arr, camera or CANONICAL_CAMERA, mount=mount)
     was_training = model.training
     model.eval()
     try:

@@ -30,6 +30,8 @@ from models.errors import ShapeError
 # What the bundled encoder was trained on: KITTI's left colour camera at the service's
 # 416x128 (the synthetic drives are rendered with it)
 CANONICAL_CAMERA = KITTI_00_INTRINSICS.scaled(416, 128)
+# a camera turned further than this on its car (yaw or pitch) is not a road camera
+MAX_MOUNT_TURN_DEG = 30.0
 # focal lengths within this share, and principal points within this many pixels, count as
 # the same camera: no resampling
 _SAME_FOCAL = 0.005
@@ -63,12 +65,30 @@ def is_canonical(camera: Intrinsics) -> bool:
     return same_camera(camera.scaled(CANONICAL_CAMERA.width, CANONICAL_CAMERA.height), CANONICAL_CAMERA)
 
 
-def to_camera(images: np.ndarray, src: Intrinsics, dst: Intrinsics = CANONICAL_CAMERA) -> np.ndarray:
-    """RGB uint8 images (N, H, W, 3) taken with ``src`` as ``dst`` would see them from the same
-    place and orientation (bilinear; what ``src`` did not see repeats its border pixels).
+def mount_rotation(yaw_deg: float = 0.0, pitch_deg: float = 0.0) -> np.ndarray | None:
+    """R_car_camera (3x3) of a camera turned on its car by ``yaw_deg`` (to the right, about the
+    car's down axis) and then ``pitch_deg`` (up, about the camera's x axis), in the camera
+    convention of x right, y down, z ahead; None for a camera that looks straight ahead."""
+    if yaw_deg == 0.0 and pitch_deg == 0.0:
+        return None
+    y, p = np.radians(yaw_deg), np.radians(pitch_deg)
+    yaw = np.array([[np.cos(y), 0.0, np.sin(y)], [0.0, 1.0, 0.0], [-np.sin(y), 0.0, np.cos(y)]])
+    pitch = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(p), -np.sin(p)], [0.0, np.sin(p), np.cos(p)]])
+    return yaw @ pitch
 
-    ``src`` is rescaled to the images' size first (intrinsics describe a camera at one size);
-    the output has ``dst``'s size. Images from ``dst`` itself come back unchanged.
+
+def to_camera(
+    images: np.ndarray, src: Intrinsics, dst: Intrinsics = CANONICAL_CAMERA, mount: np.ndarray | None = None
+) -> np.ndarray:
+    """RGB uint8 images (N, H, W, 3) taken with ``src`` as ``dst`` would see them from the same
+    place (bilinear; what ``src`` did not see repeats its border pixels).
+
+    ``mount`` (R_car_camera, :func:`mount_rotation`) is how ``src`` is turned on its car; ``dst``
+    then looks straight ahead along the car, so that a camera mounted 4° to the right sees the
+    street as the encoder's camera does (the other vehicle's recall@1 within 5 m 0.808 -> 0.997,
+    BENCHMARKS §12g). Without it ``dst`` has ``src``'s orientation. ``src`` is rescaled to the
+    images' size first (intrinsics describe a camera at one size); the output has ``dst``'s
+    size. Images from ``dst`` itself, not turned, come back unchanged.
     """
     import cv2
 
@@ -78,9 +98,10 @@ def to_camera(images: np.ndarray, src: Intrinsics, dst: Intrinsics = CANONICAL_C
     h, w = arr.shape[1:3]
     if (src.width, src.height) != (w, h):
         src = src.scaled(w, h)
-    if same_camera(src, dst):
+    if mount is None and same_camera(src, dst):
         return arr
-    m = homography(src, dst)
+    # dst looks along the car: its rays, in src's frame, are R_car_camera^T times its own
+    m = homography(src, dst, None if mount is None else np.asarray(mount, dtype=np.float64).T)
     size = (dst.width, dst.height)
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP  # m maps the output's pixels to the input's
     return np.stack([cv2.warpPerspective(img, m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE) for img in arr])

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from datetime import datetime
 
+import numpy as np
 from sqlalchemy import (
     Boolean,
     CheckConstraint,
@@ -44,6 +45,7 @@ from sqlalchemy.orm import Mapped, mapped_column
 
 from app.db.base import Base
 from app.db.types import IdType, PoseArray, PoseType, UTCDateTime, identity_pose, utcnow
+from models.views import mount_rotation
 
 # Column lengths: names and keys come from HTTP clients, so they are bounded.
 NAME_LEN = 200
@@ -96,6 +98,15 @@ class DriveSession(Base):
     height: Mapped[int] = mapped_column(Integer)
     # The camera's height above the road (m): the metric scale of geometric VO; NULL: the service default.
     mount_height_m: Mapped[float | None] = mapped_column(Double, nullable=True)
+    # How the camera is turned on its car (degrees; yaw to the right, pitch up); NULL: straight ahead.
+    mount_yaw_deg: Mapped[float | None] = mapped_column(Double, nullable=True)
+    mount_pitch_deg: Mapped[float | None] = mapped_column(Double, nullable=True)
+
+    @property
+    def mount_rotation(self) -> np.ndarray | None:
+        """R_car_camera of the camera's mounting (``models.views.mount_rotation``); None: straight ahead."""
+        return mount_rotation(self.mount_yaw_deg or 0.0, self.mount_pitch_deg or 0.0)
+
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     # The session's VO frame into the map frame (see the module docstring). A session starts
     # unaligned, in its own frame (identity), unless it is the first of its map; it becomes

@@ -52,6 +52,7 @@ from models.data.kitti import Intrinsics, format_kitti_poses, format_tum_traject
 from models.errors import WeightsError
 from models.geometry import matrix_to_quaternion, se3_inverse, to_homogeneous
 from models.reloc import RELOC_HEAD_FORMAT
+from models.views import MAX_MOUNT_TURN_DEG
 
 _IMAGE_NAME = re.compile(r"^images/(\d{1,19})\.jpg$")
 HEAD_MEMBER = "reloc_head.pt"  # optional: the map's tight-coupling head, when one is trained
@@ -400,6 +401,8 @@ def _import_bundle(services: Services, *, bundle: IO[bytes], name: str | None, m
                 width=int(cam["width"]),
                 height=int(cam["height"]),
                 mount_height_m=None if cam.get("mount_height_m") is None else float(cam["mount_height_m"]),
+                mount_yaw_deg=_optional_float(cam, "mount_yaw_deg"),
+                mount_pitch_deg=_optional_float(cam, "mount_pitch_deg"),
                 T_map_session=T_map_session,
                 closed=True,
                 next_index=int(s.get("frames", 0)),
@@ -440,6 +443,12 @@ def _import_bundle(services: Services, *, bundle: IO[bytes], name: str | None, m
     return map_out_by_id(services, map_id)
 
 
+def _optional_float(camera: dict[str, Any], name: str) -> float | None:
+    """A camera field that older bundles lack (None there); :func:`_check_tables` checked its type."""
+    value = camera.get(name)
+    return None if value is None else float(value)
+
+
 def _check_tables(manifest: Any, sessions: Any, keyframes: Any) -> None:
     """The shapes the import relies on, each refusal naming the table and the field (422)."""
     if not isinstance(manifest, dict) or not isinstance(manifest.get("models"), dict):
@@ -457,6 +466,20 @@ def _check_tables(manifest: Any, sessions: Any, keyframes: Any) -> None:
             value = s["camera"].get(name)
             if not isinstance(value, int | float) or isinstance(value, bool):
                 raise InvalidInput(f"sessions.json[{i}].camera: field {name!r} is missing or not a number")
+        for name, low, high in (  # optional; older bundles lack the turn
+            ("mount_height_m", 0.0, 10.0),  # the height above 0
+            ("mount_yaw_deg", -MAX_MOUNT_TURN_DEG, MAX_MOUNT_TURN_DEG),
+            ("mount_pitch_deg", -MAX_MOUNT_TURN_DEG, MAX_MOUNT_TURN_DEG),
+        ):
+            value = s["camera"].get(name)
+            if value is None:
+                continue
+            if not isinstance(value, int | float) or isinstance(value, bool):
+                raise InvalidInput(f"sessions.json[{i}].camera: field {name!r} is not a number")
+            above_zero = name == "mount_height_m"
+            if not low <= value <= high or (above_zero and value == 0):
+                span = f"{'(' if above_zero else '['}{low:g}, {high:g}]"
+                raise InvalidInput(f"sessions.json[{i}].camera: field {name!r} must lie in {span}, got {value}")
     known = {s["id"] for s in sessions}
     for i, kf in enumerate(keyframes):
         for name, kinds in (

@@ -176,6 +176,7 @@ def _ingest(
         encoder_version = map_row.encoder_version
         camera = Intrinsics(drive.fx, drive.fy, drive.cx, drive.cy, drive.width, drive.height)
         mount_height_m = drive.mount_height_m
+        mount = drive.mount_rotation
         tail_png = drive.tail_image
         tail_pose = drive.tail_pose
         speed_track = SpeedTrack.from_bytes(drive.speed_track)
@@ -210,6 +211,7 @@ def _ingest(
         images=images,
         intrinsics=camera.scaled(*net_size),
         camera_height_m=mount_height_m,
+        mount=mount,
         tail_image=tail,
         tail_pose=None if tail_pose is None else to_homogeneous(tail_pose),
         selector=selector,

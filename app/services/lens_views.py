@@ -422,6 +422,7 @@ class LensViews:
         for session_id in np.unique(session_of):
             rows_of = np.flatnonzero(session_of == session_id)
             camera = _session_camera(snapshot.cameras, int(session_id), width, height)
+            # as taken, not turned back by their mount, as the query in the view is
             for s in range(0, len(rows_of), BUILD_BATCH):
                 part = rows_of[s : s + BUILD_BATCH]
                 out.append(services.pipeline.embed(images[part], version, camera=camera, view=view))

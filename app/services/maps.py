@@ -86,6 +86,8 @@ def camera_out(s: DriveSession) -> dict[str, Any]:
         "width": s.width,
         "height": s.height,
         "mount_height_m": s.mount_height_m,
+        "mount_yaw_deg": s.mount_yaw_deg,
+        "mount_pitch_deg": s.mount_pitch_deg,
     }
 
 

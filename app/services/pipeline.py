@@ -239,14 +239,16 @@ class Pipeline:
         encoder_version: str,
         camera: Intrinsics | None = None,
         view: Intrinsics | None = None,
+        mount: np.ndarray | None = None,
     ) -> np.ndarray:
         """Embeddings (N, D) of RGB images (N, H, W, 3) uint8 by the given encoder, in the
-        query lane; ``camera``, their intrinsics where known, and ``view``, the camera to see
-        them through if not the encoder's (``models.mapper.embed_images``)."""
+        query lane; ``camera``, their intrinsics where known, ``view``, the camera to see
+        them through if not the encoder's, and ``mount``, how their camera is turned on its
+        car (``models.mapper.embed_images``)."""
         encoder = self.encoders.get(encoder_version)
 
         def run() -> np.ndarray:
-            return embed_images(encoder, images, self.device, camera=camera, view=view)
+            return embed_images(encoder, images, self.device, camera=camera, view=view, mount=mount)
 
         with self._query_lane:
             t0 = time.perf_counter()
@@ -285,6 +287,7 @@ class Pipeline:
         encoder_version: str,
         timestamps: np.ndarray | None = None,
         speed_track: SpeedTrack | None = None,
+        mount: np.ndarray | None = None,
     ) -> BatchOutput:
         """Poses, embeddings and keyframe choice for one upload batch, all stages batched.
 
@@ -293,6 +296,8 @@ class Pipeline:
         them the batch starts the session and its first frame has the identity pose.
         ``timestamps`` (N,) of the frames and ``speed_track`` (the previous batch's, which
         knows the tail frame's time) let geometric VO smooth its scale along the drive.
+        ``mount`` (R_car_camera) is how the camera is turned on its car: the encoder sees the
+        frames turned back by it (``models.views.to_camera``); VO needs no such thing.
         """
         n = len(images)
         track = SpeedTrack.empty() if speed_track is None else speed_track
@@ -324,7 +329,9 @@ class Pipeline:
                 chain.append(pose)
             poses = np.stack(chain)
             # seen through the encoder's own camera: another vehicle's keyframes embed as ours
-            embeddings = embed_images(self.encoders.get(encoder_version), images, self.device, camera=intrinsics)
+            embeddings = embed_images(
+                self.encoders.get(encoder_version), images, self.device, camera=intrinsics, mount=mount
+            )
             t2 = time.perf_counter()
             keyframes = selector.update(poses, embeddings) - (selector.frames_seen - n)
             self.times.add("vo", t1 - t0, n)

@@ -116,6 +116,8 @@ class _MapPoses:
     aligned: dict[int, bool] = field(default_factory=dict)  # session id -> aligned
     # session id -> its camera at its own size and its mount height (None: the default)
     cameras: dict[int, tuple[Intrinsics, float | None]] = field(default_factory=dict)
+    # session id -> how its camera is turned on its car (R_car_camera), for the sessions not straight ahead
+    mounts: dict[int, np.ndarray] = field(default_factory=dict)
     # the same keyframes as relocalize_loose reads them, built once per refresh: building it
     # sorts and checks every id, 16 ms a query at a million keyframes (bench.cost_curves)
     keyframes: KeyframeSet | None = None
@@ -164,7 +166,7 @@ class KeyframePoseCache:
             after = int(cur.ids[-1]) if len(cur.ids) else -1
             with services.sessions() as db:
                 rows = repo.keyframe_poses_after(db, map_id=map_id, after_id=after)
-                aligned, cameras = cur.aligned, cur.cameras
+                aligned, cameras, mounts = cur.aligned, cur.cameras, cur.mounts
                 if len(rows.ids) or not cur.aligned:
                     sessions = repo.list_sessions(db, map_id=map_id)
                     aligned = {s.id: bool(s.aligned) for s in sessions}
@@ -172,6 +174,7 @@ class KeyframePoseCache:
                         s.id: (Intrinsics(s.fx, s.fy, s.cx, s.cy, s.width, s.height), s.mount_height_m)
                         for s in sessions
                     }
+                    mounts = {s.id: r for s in sessions if (r := s.mount_rotation) is not None}
             if len(rows.ids) or aligned is not cur.aligned:
                 cur = _MapPoses(
                     np.concatenate([cur.ids, rows.ids]),
@@ -180,6 +183,7 @@ class KeyframePoseCache:
                     revision,
                     aligned,
                     cameras,
+                    mounts,
                 )
             self._maps[map_id] = cur
             return cur
@@ -357,8 +361,13 @@ def relocalize(
     camera: Intrinsics | None = None,
     pose_cache: KeyframePoseCache,
     heads: RelocHeads,
+    mount: np.ndarray | None = None,
 ) -> tuple[dict[str, Any], dict[str, float]]:
     """Answer one relocalization query: (the body of ``POST /v1/maps/{id}/relocalize``, stage ms).
+
+    ``camera`` (the query's intrinsics) and ``mount`` (how its camera is turned on its car,
+    R_car_camera) default to those of the nearest keyframe's session; given a camera and no
+    mount, the camera looks straight ahead.
 
     The stage timings (decode, embed, faiss, vo, total) become the response's Server-Timing.
     """
@@ -381,7 +390,7 @@ def relocalize(
     query = resize_for_network([rgb], net_size)[0]
     t_embed = time.perf_counter()
     given_camera = None if camera is None else camera.scaled(*net_size)
-    embedding = pipeline.embed(query[None], version, camera=given_camera)[0]
+    embedding = pipeline.embed(query[None], version, camera=given_camera, mount=mount)[0]
     t_embed = time.perf_counter() - t_embed
     index = _FaissAdapter(services, map_id, keyframes)
     vo_seconds = [0.0]
@@ -405,10 +414,12 @@ def relocalize(
         if not len(known):
             raise NotFound(f"map {map_id} has no keyframes to relocalize against")
         query_camera = session_camera(int(known[0]))[0]
-        if not is_canonical(query_camera):
+        if mount is None:
+            mount = kf.mounts.get(int(kf.sessions[int(np.searchsorted(kf.ids, int(known[0])))]))
+        if not is_canonical(query_camera) or mount is not None:
             # taken, as far as we know, with that session's camera: seen through the encoder's
             t0 = time.perf_counter()
-            embedding = pipeline.embed(query[None], version, camera=query_camera)[0]
+            embedding = pipeline.embed(query[None], version, camera=query_camera, mount=mount)[0]
             t_embed += time.perf_counter() - t0
     else:
         query_camera = camera.scaled(*net_size)
@@ -437,6 +448,8 @@ def relocalize(
             )
             if held is not None:
                 t0 = time.perf_counter()
+                # as taken: turned back, a turned narrow lens's frame gains a margin it never saw,
+                # which cost more than the turn (BENCHMARKS §12g)
                 options.append(("lens", held, pipeline.embed(query[None], version, camera=query_camera, view=view)[0]))
                 t_embed += time.perf_counter() - t0
         if sum(name == "lens" for name, _, _ in options) < len(views):

@@ -11,6 +11,7 @@ from models.views import (
     common_view,
     homography,
     is_canonical,
+    mount_rotation,
     narrower_view,
     same_camera,
     to_camera,
@@ -44,6 +45,34 @@ def test_a_wider_camera_is_resampled_to_what_the_canonical_one_sees():
     # interpolation error, where the raw frame is another picture
     assert np.abs(as_canonical - truth).mean() < 1.5
     assert np.abs(seen.astype(np.float64) - truth).mean() > 20
+
+
+def test_the_mount_rotation_is_the_renderers_rig_rotation():
+    for yaw, pitch in ((4.0, -3.0), (-3.0, 2.0), (0.0, 5.0)):
+        np.testing.assert_allclose(
+            mount_rotation(yaw, pitch), CameraRig(yaw_deg=yaw, pitch_deg=pitch).rotation(), atol=1e-12
+        )
+    assert mount_rotation(0.0, 0.0) is None
+
+
+def test_a_camera_turned_on_its_car_is_turned_back_to_look_straight_ahead():
+    # another vehicle: 95 degrees wide, turned 4 degrees right and 3 down on its car
+    vehicle = wider(CANONICAL_CAMERA, 95.0)
+    mount = mount_rotation(4.0, -3.0)
+    assert mount is not None
+    truth = ray_scene(CANONICAL_CAMERA).astype(np.float64)  # the car's straight ahead
+    seen = ray_scene(vehicle, rotation=mount)
+    turned_back = to_camera(seen, vehicle, mount=mount).astype(np.float64)
+    only_resampled = to_camera(seen, vehicle).astype(np.float64)
+    inner = (slice(8, -8), slice(16, -16))  # what a 95-degree lens turned by 4 degrees still sees
+    assert np.abs(turned_back[0][inner] - truth[0][inner]).mean() < 1.5
+    assert np.abs(only_resampled[0][inner] - truth[0][inner]).mean() > 10
+    # the encoder's own camera, turned, is resampled too, where unturned it passes as it is
+    same = ray_scene(CANONICAL_CAMERA, rotation=mount)
+    assert (
+        np.abs(to_camera(same, CANONICAL_CAMERA, mount=mount).astype(np.float64)[0][inner] - truth[0][inner]).mean()
+        < 1.5
+    )
 
 
 def test_a_narrower_camera_fills_the_centre_exactly_and_repeats_its_border_in_the_rest():

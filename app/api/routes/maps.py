@@ -14,6 +14,7 @@ from app.core.errors import InvalidInput
 from app.schemas import Camera, GraphOut, KeyframeList, MapCreate, MapList, MapOut, MergeRequest, RelocResponse
 from app.services import access, maps, merge, relocalize
 from models.data.kitti import Intrinsics
+from models.views import mount_rotation
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"], dependencies=[Access], responses=errors(401, 422))
 
@@ -123,20 +124,22 @@ def relocalize_image(
         str | None,
         Form(
             description='Optional JSON {"fx","fy","cx","cy","width","height"} of the query camera '
-            "(default: the nearest keyframe's session camera). A mount_height_m in it is accepted and "
+            "(default: the nearest keyframe's session camera), with mount_yaw_deg and mount_pitch_deg "
+            "where the camera is turned on its car. A mount_height_m in it is accepted and "
             "not needed: the refinement measures the scale under the matched keyframe's camera."
         ),
     ] = None,
 ) -> Response:
     """Where was this image taken? Stage timings come back in the Server-Timing header."""
     access.authorize(who, map_id=map_id, action="read")
-    intr = None
+    intr, mount = None, None
     if camera is not None:
         try:
             cam = Camera.model_validate(json.loads(camera))
         except (ValueError, TypeError) as exc:
             raise InvalidInput(f"camera is not valid: {exc}") from None
         intr = Intrinsics(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
+        mount = mount_rotation(cam.mount_yaw_deg or 0.0, cam.mount_pitch_deg or 0.0)
     data = image.file.read()
     body, timings = relocalize.relocalize(
         services,
@@ -148,6 +151,7 @@ def relocalize_image(
         camera=intr,
         pose_cache=pose_cache,
         heads=heads,
+        mount=mount,
     )
     timing = ", ".join(f"{k};dur={v:.2f}" for k, v in timings.items())
     return JSONResponse(RelocResponse.model_validate(body).model_dump(), headers={"Server-Timing": timing})

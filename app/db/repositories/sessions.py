@@ -27,6 +27,7 @@ from app.db.types import (
     pose_to_3x4,
     unpack_embedding,
 )
+from models.views import MAX_MOUNT_TURN_DEG
 
 
 def create_session(
@@ -41,6 +42,8 @@ def create_session(
     width: int,
     height: int,
     mount_height_m: float | None = None,
+    mount_yaw_deg: float | None = None,
+    mount_pitch_deg: float | None = None,
     T_map_session: npt.ArrayLike | None = None,
     closed: bool = False,
     next_index: int = 0,
@@ -58,6 +61,9 @@ def create_session(
         raise InvalidInput(f"image size must be positive, got {width}x{height}")
     if mount_height_m is not None and not 0 < mount_height_m <= 10:
         raise InvalidInput(f"camera mount height must be in (0, 10] m, got {mount_height_m}")
+    for name, deg in (("yaw", mount_yaw_deg), ("pitch", mount_pitch_deg)):
+        if deg is not None and not -MAX_MOUNT_TURN_DEG <= deg <= MAX_MOUNT_TURN_DEG:
+            raise InvalidInput(f"camera mount {name} must be within ±{MAX_MOUNT_TURN_DEG:g} degrees, got {deg}")
     if aligned is None:
         aligned = session.scalar(select(DriveSession.id).where(DriveSession.map_id == map_id).limit(1)) is None
     row = DriveSession(
@@ -71,6 +77,8 @@ def create_session(
         width=width,
         height=height,
         mount_height_m=mount_height_m,
+        mount_yaw_deg=mount_yaw_deg or None,
+        mount_pitch_deg=mount_pitch_deg or None,
         T_map_session=identity_pose() if T_map_session is None else pose_to_3x4(T_map_session),
         next_index=next_index,
         closed=closed,

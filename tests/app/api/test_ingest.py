@@ -286,3 +286,98 @@ def test_the_sessions_mount_height_sets_the_geometric_scale(client: TestClient, 
         r = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "v", "camera": camera})
         assert r.status_code == 422, bad
         assert "mount_height_m" in json.dumps(r.json()["detail"])
+
+
+def test_a_cameras_mount_is_kept_and_its_frames_are_turned_back_for_the_encoder(
+    client: TestClient, drive: Drive
+) -> None:
+    """A vehicle whose camera looks 4 degrees right and 3 down declares it; the encoder sees its
+    frames as a camera looking straight ahead would (the same embedding as ``embed_images`` with
+    that mount), where the same frames from an undeclared camera embed as they are."""
+    from app.services.images import decode_image
+    from models.data.kitti import Intrinsics
+    from models.mapper import embed_images
+    from models.views import mount_rotation
+
+    services = client.app.state.services  # type: ignore[attr-defined]
+    m = client.post("/v1/maps", json={"name": "turned"}).json()
+    turned_camera = {**drive.camera, "mount_yaw_deg": 4.0, "mount_pitch_deg": -3.0}
+    made = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "turned", "camera": turned_camera})
+    assert made.status_code == 201, made.text
+    assert made.json()["camera"]["mount_yaw_deg"] == 4.0 and made.json()["camera"]["mount_pitch_deg"] == -3.0
+    plain = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "plain", "camera": drive.camera}).json()
+    assert plain["camera"]["mount_yaw_deg"] is None
+    embeddings = {}
+    for sid in (made.json()["id"], plain["id"]):
+        assert upload(client, sid, drive, 0, 8).status_code == 200
+        with services.sessions() as db:
+            rows = db.scalars(select(Keyframe).where(Keyframe.session_id == sid).order_by(Keyframe.id)).all()
+            embeddings[sid] = (
+                np.stack([np.frombuffer(r.embedding, np.float32) for r in rows]),
+                [r.frame_index for r in rows],
+            )
+    frames = np.stack([decode_image(drive.pngs[i], name=f"frame {i}", max_pixels=1 << 20) for i in range(8)])
+    encoder = services.pipeline.encoders.get(m["encoder_version"])
+    camera = Intrinsics(**drive.camera)
+    got, index = embeddings[made.json()["id"]]
+    want = embed_images(encoder, frames[index], camera=camera, mount=mount_rotation(4.0, -3.0))
+    np.testing.assert_allclose(got, want, atol=1e-4)
+    as_taken, index_plain = embeddings[plain["id"]]
+    np.testing.assert_allclose(as_taken, embed_images(encoder, frames[index_plain], camera=camera), atol=1e-4)
+    assert np.abs(got[0] - as_taken[index_plain.index(index[0])]).max() > 1e-2
+    for bad in (31.0, -45.0, "left"):
+        for name in ("mount_yaw_deg", "mount_pitch_deg"):
+            r = client.post(
+                f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "v", "camera": {**drive.camera, name: bad}}
+            )
+            assert r.status_code == 422, (name, bad)
+            assert name in json.dumps(r.json()["detail"])
+
+
+def test_a_query_is_turned_back_as_its_camera_is_or_as_the_nearest_keyframes_camera_was(
+    client: TestClient, drive: Drive, tmp_path
+) -> None:
+    """In a map of a turned camera, a keyframe's own frame finds itself when the query is turned
+    back as the keyframe was: by the mount its camera declares, or, sent with no camera, by that
+    of the nearest keyframe's session; declared straight ahead, it is another picture. The
+    map's bundle keeps the turn, and a vehicle offline answers as the service does."""
+    from models.bundle import OfflineMap, unpack_bundle
+    from models.data.kitti import Intrinsics
+
+    m = client.post("/v1/maps", json={"name": "turned only"}).json()
+    turned_camera = {**drive.camera, "mount_yaw_deg": 4.0, "mount_pitch_deg": -3.0}
+    sid = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "turned", "camera": turned_camera}).json()[
+        "id"
+    ]
+    body = upload(client, sid, drive, 0, 16).json()
+    kf = next(f for f in body["frames"][3:] if f["keyframe_id"] is not None)
+
+    def ask(camera: dict | None) -> dict:
+        data = {} if camera is None else {"camera": json.dumps(camera)}
+        files = {"image": ("q.png", drive.pngs[kf["index"]], "image/png")}
+        r = client.post(f"/v1/maps/{m['id']}/relocalize", files=files, data=data)
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    for camera in (None, turned_camera):
+        found = ask(camera)
+        assert found["keyframe_id"] == kf["keyframe_id"] and found["distance"] < 1e-2, camera
+    straight = ask(drive.camera)
+    assert straight["distance"] > 0.05
+    files = {"image": ("q.png", drive.pngs[0], "image/png")}
+    r = client.post(
+        f"/v1/maps/{m['id']}/relocalize",
+        files=files,
+        data={"camera": json.dumps({**drive.camera, "mount_yaw_deg": 60})},
+    )
+    assert r.status_code == 422 and "mount_yaw_deg" in r.text
+
+    bundle = client.get(f"/v1/maps/{m['id']}/export", params={"format": "bundle"})
+    (tmp_path / "m.zip").write_bytes(bundle.content)
+    offline = OfflineMap.load(unpack_bundle(tmp_path / "m.zip", tmp_path / "m"))
+    rgb = cv2.cvtColor(
+        cv2.imdecode(np.frombuffer(drive.pngs[kf["index"]], np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB
+    )
+    off = offline.relocalize(rgb)
+    assert off.keyframe_id == kf["keyframe_id"] and off.distance < 1e-2
+    assert offline.relocalize(rgb, camera=Intrinsics(**drive.camera)).distance > 0.05

@@ -546,6 +546,22 @@ def test_malformed_bundle_tables_are_422_not_500(client: TestClient, mapped: dic
             {**members, "manifest.json": json.dumps({k: v for k, v in manifest.items() if k != "models"}).encode()}
         ),
         "mapper.pt not a checkpoint": _resealed(members, **{"mapper.pt": b"\x80\x04not a torch checkpoint"}),
+        "camera turned by words": _resealed(
+            members,
+            **{
+                "sessions.json": json.dumps(
+                    [{**sessions[0], "camera": {**sessions[0]["camera"], "mount_yaw_deg": "left"}}]
+                ).encode()
+            },
+        ),
+        "camera turned sideways": _resealed(
+            members,
+            **{
+                "sessions.json": json.dumps(
+                    [{**sessions[0], "camera": {**sessions[0]["camera"], "mount_pitch_deg": 90.0}}]
+                ).encode()
+            },
+        ),
     }
     for what, data in cases.items():
         r = client.post("/v1/maps/import", files={"bundle": ("b.zip", data, "application/zip")})
