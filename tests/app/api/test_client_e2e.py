@@ -34,9 +34,14 @@ def test_async_client_in_process(make_client, drive: Drive) -> None:
             again = await client.upload_sequence(s, paths[:20], batch_size=8, progress=False)
             assert again.frames_sent == 0
             assert (await client.get_session(s.id)).next_index == 20
-            other = await client.create_session(m.id, vehicle_id="bot-2", camera=_camera(drive))
+            turned = Camera(**drive.camera, mount_yaw_deg=4.0, mount_pitch_deg=-3.0)  # type: ignore[arg-type]
+            other = await client.create_session(m.id, vehicle_id="bot-2", camera=turned)
+            assert other.camera == turned  # the turn is kept and read back
             listed = await client.list_sessions(m.id, page_size=1)  # two pages
             assert [x.id for x in listed] == [s.id, other.id] and listed[0].frame_count == 20
+            assert listed[1].camera.mount_yaw_deg == 4.0 and listed[0].camera.mount_yaw_deg is None
+            turned_answer = await client.relocalize(m.id, paths[13], camera=turned)
+            assert turned_answer.keyframe_id is not None
             ans = await client.relocalize(m.id, paths[13])
             assert ans.keyframe_id is not None
             with pytest.raises(NotFoundError):
