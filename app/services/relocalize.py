@@ -395,9 +395,12 @@ def relocalize(
     index = _FaissAdapter(services, map_id, keyframes)
     vo_seconds = [0.0]
 
+    def session_of(keyframe_id: int) -> int:
+        return int(kf.sessions[int(np.searchsorted(kf.ids, keyframe_id))])
+
     def session_camera(keyframe_id: int) -> tuple[Intrinsics, float]:
         """The camera (at the network's size) and mount height of the session a keyframe is of."""
-        session_id = int(kf.sessions[int(np.searchsorted(kf.ids, keyframe_id))])
+        session_id = session_of(keyframe_id)
         known = kf.cameras.get(session_id)
         if known is None:  # not in the snapshot's list (it cannot lag its keyframes): ask the database
             with services.sessions() as db:
@@ -415,7 +418,7 @@ def relocalize(
             raise NotFound(f"map {map_id} has no keyframes to relocalize against")
         query_camera = session_camera(int(known[0]))[0]
         if mount is None:
-            mount = kf.mounts.get(int(kf.sessions[int(np.searchsorted(kf.ids, int(known[0])))]))
+            mount = kf.mounts.get(session_of(int(known[0])))
         if not is_canonical(query_camera) or mount is not None:
             # taken, as far as we know, with that session's camera: seen through the encoder's
             t0 = time.perf_counter()
@@ -498,7 +501,7 @@ def relocalize(
     services.counters.relocalized("outlier" if result.is_outlier else "match")
     matched_session = None
     if result.keyframe_id is not None:
-        matched_session = int(kf.sessions[int(np.searchsorted(kf.ids, result.keyframe_id))])
+        matched_session = session_of(result.keyframe_id)
     return {
         "pose": pose12(pose),
         "keyframe_id": result.keyframe_id,

@@ -47,12 +47,19 @@ def test_a_wider_camera_is_resampled_to_what_the_canonical_one_sees():
     assert np.abs(seen.astype(np.float64) - truth).mean() > 20
 
 
-def test_the_mount_rotation_is_the_renderers_rig_rotation():
-    for yaw, pitch in ((4.0, -3.0), (-3.0, 2.0), (0.0, 5.0)):
-        np.testing.assert_allclose(
-            mount_rotation(yaw, pitch), CameraRig(yaw_deg=yaw, pitch_deg=pitch).rotation(), atol=1e-12
-        )
+def test_a_mount_turned_right_and_up_looks_right_and_up_along_the_car():
+    # the camera's optical axis in the car's frame (x right, y down, z ahead)
+    axis = mount_rotation(10.0, 0.0) @ np.array([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(axis, [np.sin(np.radians(10.0)), 0.0, np.cos(np.radians(10.0))], atol=1e-12)
+    axis = mount_rotation(0.0, 10.0) @ np.array([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(axis, [0.0, -np.sin(np.radians(10.0)), np.cos(np.radians(10.0))], atol=1e-12)
+    # yaw about the car's down axis after the pitch: the camera's x axis stays level
+    turned = mount_rotation(4.0, -3.0)
+    assert turned is not None
+    assert abs((turned @ np.array([1.0, 0.0, 0.0]))[1]) < 1e-12
+    np.testing.assert_allclose(turned @ turned.T, np.eye(3), atol=1e-12)
     assert mount_rotation(0.0, 0.0) is None
+    np.testing.assert_array_equal(CameraRig().rotation(), np.eye(3))  # the renderer's rig, not turned
 
 
 def test_a_camera_turned_on_its_car_is_turned_back_to_look_straight_ahead():

@@ -31,6 +31,7 @@ import numpy as np
 from models.data.kitti import Intrinsics
 from models.data.synth.ground import CAMERA_HEIGHT_M
 from models.errors import ConfigError
+from models.views import mount_rotation
 
 Array = np.ndarray
 Colour = tuple[float, float, float]
@@ -261,11 +262,10 @@ class CameraRig:
         return self == CameraRig()
 
     def rotation(self) -> Array:
-        """(3, 3) R_car_camera: yaw about the car's down axis, then pitch about the camera's x."""
-        y, p = math.radians(self.yaw_deg), math.radians(self.pitch_deg)
-        Ry = np.array([[math.cos(y), 0.0, math.sin(y)], [0.0, 1.0, 0.0], [-math.sin(y), 0.0, math.cos(y)]])
-        Rx = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(p), -math.sin(p)], [0.0, math.sin(p), math.cos(p)]])
-        return Ry @ Rx
+        """(3, 3) R_car_camera: yaw about the car's down axis, then pitch about the camera's x
+        (``models.views.mount_rotation``, the turn a session declares)."""
+        turned = mount_rotation(self.yaw_deg, self.pitch_deg)
+        return np.eye(3) if turned is None else turned
 
     def camera_xz(self, car_poses: Array) -> Array:
         """(N, 2) world (x, z) of the camera on cars at ``car_poses`` (N, 4, 4): offset sideways."""
