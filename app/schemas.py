@@ -67,11 +67,13 @@ class Camera(_Strict):
     mount_yaw_deg: Annotated[float | None, Field(ge=-MAX_MOUNT_TURN_DEG, le=MAX_MOUNT_TURN_DEG)] = Field(
         default=None,
         description="How far the camera is turned to the right of the car's straight ahead, in degrees. "
-        "The encoder sees each image turned back by it. Unset: straight ahead.",
+        "The encoder sees each image turned back by it. Unset (with mount_pitch_deg): a session's turn is "
+        "estimated from its drive (mount_source), a query's is straight ahead.",
     )
     mount_pitch_deg: Annotated[float | None, Field(ge=-MAX_MOUNT_TURN_DEG, le=MAX_MOUNT_TURN_DEG)] = Field(
         default=None,
-        description="How far the camera is pitched up from the car's straight ahead, in degrees. Unset: level.",
+        description="How far the camera is pitched up from the car's straight ahead, in degrees. Unset: as "
+        "mount_yaw_deg.",
     )
 
 
@@ -85,6 +87,20 @@ class SessionOut(BaseModel):
     map_id: int
     vehicle_id: str
     camera: Camera
+    mount_source: Literal["declared", "estimated"] | None = Field(
+        default=None,
+        description="Where camera.mount_yaw_deg and mount_pitch_deg come from: declared by the vehicle, or "
+        "estimated from the drive's motion (once ATDN_MOUNT_ESTIMATE_PAIRS frame pairs tell it); null: "
+        "not known yet, frames are seen as straight ahead.",
+    )
+    mount_since_index: int | None = Field(
+        default=None,
+        description="For an estimated turn: the first frame index whose keyframes embed turned back by it; the "
+        "session's keyframes before it embed as taken.",
+    )
+    mount_pairs: int | None = Field(
+        default=None, description="For an estimated turn: how many moving, nearly straight frame pairs it is read from."
+    )
     frame_count: int
     keyframe_count: int
     next_index: int

@@ -17,7 +17,12 @@ keyframe cropped to what the lens sees (``models.views.narrower_view``, the serv
 ``app.services.lens_views``), the query as taken; the row's ``encoder_encoder_camera`` is the
 same query through the map's camera, as before 24 December (a thirteenth session). Another
 vehicle's queries are sent with its camera's mounting rotation (yaw and pitch) and seen turned
-back to look straight ahead (``--no-mount``: without, as before a fourteenth session). The
+back to look straight ahead (``--no-mount``: without, as before a fourteenth session).
+``--estimate-mount N`` declares no turn: every drive's turn, the map's and each variant's, is
+read from the service's VO over N of its frames (``models.mount``), as a session that
+declares none has it estimated: the map's over its first N, each variant's over N from the
+middle of the route, another stretch of road. The map's keyframes and the queries are turned
+back by their own drive's estimate. The
 baselines are scored on the frames as taken, and where a variant's camera differs from the
 map's, on the resampled frames too (``thumbnails_resampled``, ``hog_resampled``): which suits
 them better depends on the camera (BENCHMARKS §12d).
@@ -101,6 +106,39 @@ def render_variant(shared: Path, root: Path, variant: Variant) -> str:
     return name
 
 
+def estimated_turn(seq: Any, weights: Path, frames: int, start: int = 0) -> dict[str, float | int]:
+    """A drive's camera turn as the service estimates it for a session that declares none: its
+    VO (the service's defaults) over ``frames`` frames of the drive from ``start``, then
+    ``models.mount``."""
+    import tempfile
+
+    from app.services.container import build_pipeline
+    from bench._common import service_settings
+    from models.mount import heading_of_motion, mount_from_heading
+    from models.train.vo import load_grey_images
+
+    with tempfile.TemporaryDirectory() as tmp:
+        vo = build_pipeline(service_settings(Path(tmp), weights=weights, database_url=None)).vo
+        stop = min(start + frames, len(seq))
+        images = load_grey_images(seq, vo.image_size)[start:stop]
+        times = np.asarray(seq.times, dtype=np.float64)[start:stop]
+        t0 = time.perf_counter()
+        traj = vo.run(images, seq.intrinsics.scaled(*vo.image_size), times=times)
+        vo_s = time.perf_counter() - t0
+    heading = heading_of_motion(traj)
+    if heading is None:
+        return {"yaw_deg": 0.0, "pitch_deg": 0.0, "pairs": 0, "start": start, "frames": stop - start}
+    yaw, pitch = mount_from_heading(heading)
+    return {
+        "yaw_deg": round(yaw, 3),
+        "pitch_deg": round(pitch, 3),
+        "pairs": heading.pairs,
+        "start": start,
+        "frames": stop - start,
+        "vo_s": round(vo_s, 1),
+    }
+
+
 def load_frames(seq: Any, frames: np.ndarray) -> np.ndarray:
     from models.data.kitti import load_image
     from models.mapper import SERVICE_IMAGE_SIZE
@@ -164,6 +202,14 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="send no mounting rotation with another vehicle's queries, as before 24 December (a fourteenth session)",
     )
+    parser.add_argument(
+        "--estimate-mount",
+        type=int,
+        default=0,
+        metavar="N",
+        help="declare no turn: estimate every drive's (the map's too) from VO over its first N frames, as the "
+        "service does for a session that declares none",
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "reloc_conditions.json")
     args = parser.parse_args(argv)
     set_threads(2)
@@ -187,9 +233,19 @@ def main(argv: list[str] | None = None) -> None:
     encoder = load_mapper(args.weights / "mapper.pt")
     t0 = time.perf_counter()
     map_images = load_frames(base, kf)
-    map_desc = descriptors(map_images, encoder)
+    map_turn = None
+    if args.estimate_mount:
+        map_turn = estimated_turn(base, args.weights, args.estimate_mount)
+        print(f"map drive's turn, estimated: {map_turn}", flush=True)
+    map_mount = None if map_turn is None else mount_rotation(map_turn["yaw_deg"], map_turn["pitch_deg"])
+    map_desc = descriptors(map_images, encoder, base.intrinsics.scaled(*SERVICE_IMAGE_SIZE), map_mount)
     print(f"map: {len(kf)} keyframes of the base drive ({time.perf_counter() - t0:.0f} s)", flush=True)
     indexes = {name: BruteForceIndex(d) for name, d in map_desc.items()}
+    if map_mount is not None:
+        # the baselines' resampled queries are turned back by their estimate: so is their map
+        turned_map = to_camera(map_images, CANONICAL_CAMERA, mount=map_mount)
+        indexes["thumbnails_resampled"] = BruteForceIndex(thumbnail_descriptors(turned_map))
+        indexes["hog_resampled"] = BruteForceIndex(hog_descriptors(turned_map))
     keyframes = KeyframeSet(poses=poses[kf], ids=np.arange(len(kf)), embeddings=map_desc["encoder"])
 
     results: dict[str, Any] = {}
@@ -204,11 +260,15 @@ def main(argv: list[str] | None = None) -> None:
         q_images = load_frames(seq, q)
         # the mounting rotation a vehicle declares with its camera
         o = variant.options
-        mount = (
-            None
-            if camera is None or args.no_mount
-            else mount_rotation(float(o.get("camera_yaw_deg", 0.0)), float(o.get("camera_pitch_deg", 0.0)))
-        )
+        turn = None
+        if camera is None or args.no_mount:
+            mount = None
+        elif args.estimate_mount:
+            # from another stretch of road than the map's, as another vehicle's drive would be
+            turn = estimated_turn(seq, args.weights, args.estimate_mount, start=len(seq) // 2)
+            mount = mount_rotation(turn["yaw_deg"], turn["pitch_deg"])
+        else:
+            mount = mount_rotation(float(o.get("camera_yaw_deg", 0.0)), float(o.get("camera_pitch_deg", 0.0)))
         q_desc = descriptors(q_images, encoder, camera, mount)
         view = None if camera is None or args.no_lens_views else narrower_view(camera)
         view_index, view_indexes, view_build_s = indexes["encoder"], {}, 0.0
@@ -231,18 +291,22 @@ def main(argv: list[str] | None = None) -> None:
             }
             q_desc["thumbnails_view"] = thumbnail_descriptors(to_camera(q_images, camera, view))
             q_desc["hog_view"] = hog_descriptors(to_camera(q_images, camera, view))
-        if camera is not None and not is_canonical(camera):
+        if camera is not None and (not is_canonical(camera) or map_mount is not None):
             # the baselines given the encoder's input too, where it differs: each keeps its better
             resampled = to_camera(q_images, camera, mount=mount)
             q_desc["thumbnails_resampled"] = thumbnail_descriptors(resampled)
             q_desc["hog_resampled"] = hog_descriptors(resampled)
         dist = np.linalg.norm(q_pos[:, None] - kf_pos[None], axis=2)
         row: dict[str, Any] = {"queries": len(q), "render_s": round(t_render, 1)}
+        if turn is not None:
+            row["estimated_turn"] = turn
         for name, d in q_desc.items():
             if view is not None and name == "encoder":
                 index = view_index
             elif name.endswith("_view"):
                 index = view_indexes[name]
+            elif name in indexes:
+                index = indexes[name]
             else:
                 index = indexes[name.removesuffix("_resampled").removesuffix("_encoder_camera")]
             _, ranked = index.search(d, 5)
@@ -279,6 +343,7 @@ def main(argv: list[str] | None = None) -> None:
             "query_photo_seed": QUERY_PHOTO_SEED,
             "query_intrinsics": not args.no_intrinsics,
             "lens_views": not args.no_lens_views,
+            "map_estimated_turn": map_turn,
             "results": results,
         },
     )

@@ -18,6 +18,10 @@ truth, with no scale; relocalization errors are against the truth, under that sa
    both, seconds from B's last upload to ``aligned: true``, relocalization of a third pass.
    ``--parts vehicle,narrow,narrow-first`` give B (or A) another vehicle's camera, its session
    declaring the camera's height and its turn on the car (``--no-mount``: the height only).
+   ``--mount estimated`` declares only the heights, and the service estimates every session's
+   turn from its drive (``ATDN_MOUNT_ESTIMATE_PAIRS``, its default since 24 December, a
+   fifteenth session); ``--mount off`` switches the estimate off, as before that (the turn
+   declared, or with ``--no-mount`` not).
 3. **Cost**: worker seconds per keyframe; ingest frames/s with the worker thread on and off
    in the same run (in-process, batch 32).
 4. **The pose graph's design choices** on the one-drive graph: Pose3 against Sim3, the robust
@@ -62,6 +66,7 @@ class Harness:
         warp_refine: bool = True,
         settle_road: bool = True,
         reject_moving: bool = True,
+        mount_estimate: bool = True,
     ) -> None:
         from app.core.config import Settings
         from app.services.container import build_services
@@ -76,6 +81,7 @@ class Harness:
             vo_warp_refine=warp_refine,
             vo_settle_road=settle_road,
             vo_reject_moving=reject_moving,
+            **({} if mount_estimate else {"mount_estimate_pairs": 0}),
         )
         self.services = build_services(settings)
 
@@ -347,8 +353,20 @@ def two_vehicles(
     residual = kfs.poses[:, :3, 3] @ R.T + t - G
     axes = {k: round(float(v), 2) for k, v in zip("xyz", np.sqrt(np.mean(residual**2, axis=0)), strict=True)}
     reloc = h.relocalize(map_id, third, range(3, 1500, query_stride), R, t, _truth_poses(kfs, truth))
+    turns = {}
+    with h.services.sessions() as db:
+        for sid, vehicle in ((a, "A"), (b, "B")):
+            s = repo.get_session(db, session_id=sid)
+            turns[vehicle] = {
+                "source": s.mount_source,
+                "yaw_deg": None if s.mount_yaw_deg is None else round(s.mount_yaw_deg, 3),
+                "pitch_deg": None if s.mount_pitch_deg is None else round(s.mount_pitch_deg, 3),
+                "since_index": s.mount_since_index,
+                "pairs": s.mount_pairs,
+            }
     return {
         "keyframes": len(kfs.ids),
+        "turns": turns,
         "ate_before_m": round(ate_raw, 2),
         "ate_after_m": round(ate, 2),
         "ate_each_alone_m": per_session,
@@ -516,6 +534,14 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="B's camera declared with its height only, not its turn (as before 24 December, a fourteenth session)",
     )
+    parser.add_argument(
+        "--mount",
+        choices=("declared", "estimated", "off"),
+        default="declared",
+        help="declared: B declares its turn and the service estimates the rest (A's); estimated: only the heights "
+        "are declared, the service estimates every turn; off: no estimate (as before 24 December, a fifteenth "
+        "session), B's turn declared unless --no-mount",
+    )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "shared_map.json")
     parser.add_argument("--plot", type=Path, default=REPO / "runs" / "bench" / "shared_map.png")
     args = parser.parse_args(argv)
@@ -538,6 +564,7 @@ def main(argv: list[str] | None = None) -> None:
             warp_refine=not args.plain_flow,
             settle_road=not args.road_once,
             reject_moving=not args.keep_moving,
+            mount_estimate=args.mount != "off" and not args.no_mount,
         )
         parts = set(args.parts.split(","))
         if "choices" in parts and "one" not in parts:
@@ -577,7 +604,7 @@ def main(argv: list[str] | None = None) -> None:
             rig_seq = KittiSequence.open(args.work, render_variant(args.shared, args.work, rig))
             # as the vehicle declares its camera: its height, and its turn unless --no-mount
             mount = {"mount_height_m": rig.options["mount_height_m"]}
-            if not args.no_mount:
+            if not args.no_mount and args.mount != "estimated":
                 mount |= {
                     "mount_yaw_deg": rig.options["camera_yaw_deg"],
                     "mount_pitch_deg": rig.options["camera_pitch_deg"],

@@ -119,6 +119,9 @@ class _Fields:
             raise self._fail(key, "a string", value)
         return value
 
+    def opt_text(self, key: str) -> str | None:
+        return None if self.data.get(key) is None else self.text(key)
+
     def flag(self, key: str, default: Any = _MISSING) -> Any:
         if key not in self.data and default is not _MISSING:
             return default
@@ -295,6 +298,11 @@ class Session:
 
     ``aligned``: its poses are in the map's frame (its main component); false while they are
     still in the session's own frame, until a verified edge joins it to the map.
+
+    ``mount_source`` says where ``camera.mount_yaw_deg`` and ``mount_pitch_deg`` come from:
+    "declared", "estimated" from the drive (from frame ``mount_since_index`` on, read from
+    ``mount_pairs`` frame pairs), or None while a camera that declared no turn has not driven
+    enough to tell. An older service sends none of them.
     """
 
     id: int
@@ -306,6 +314,9 @@ class Session:
     created_at: datetime
     next_index: int
     aligned: bool = True
+    mount_source: str | None = None
+    mount_since_index: int | None = None
+    mount_pairs: int | None = None
 
     @classmethod
     def from_json(cls, data: object, what: str = "session") -> Session:
@@ -323,6 +334,9 @@ class Session:
             next_index=f.integer("next_index", frame_count),
             # An older service had one frame per map, so every session was in it.
             aligned=f.flag("aligned", True),
+            mount_source=f.opt_text("mount_source"),
+            mount_since_index=f.opt_integer("mount_since_index"),
+            mount_pairs=f.opt_integer("mount_pairs"),
         )
 
 

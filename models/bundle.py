@@ -26,7 +26,7 @@ from models.geometry import to_homogeneous
 from models.loops import pair_motion
 from models.mapper import MappingEncoder, embed_images, load_mapper
 from models.reloc import KeyframeSet, LooseRelocConfig, PairMotion, RelocResult, relocalize_loose
-from models.views import is_canonical, mount_rotation
+from models.views import is_canonical, mount_rotation, same_camera
 from models.vo import VisualOdometry
 
 BUNDLE_FORMAT = "atdn-map-bundle"
@@ -137,8 +137,10 @@ class OfflineMap:
         """Loosely coupled relocalization of one RGB image (H, W, 3) uint8 against the bundle.
 
         ``camera`` is the query's intrinsics and ``mount`` how its camera is turned on its car
-        (``models.views.mount_rotation``); without a camera the query is taken to be of the
-        nearest keyframe's camera and turn, as the service takes it. The image is embedded as
+        (``models.views.mount_rotation``; the identity declares it straight ahead); without
+        them the query is taken to be of the nearest keyframe's camera, and turned as the
+        nearest keyframe's session with that camera was, as the service takes it. The image is
+        embedded as
         the encoder's camera, looking straight ahead, would see it (``models.views``). With VO
         weights loaded, the pose is refined as the service refines it (``models.reloc``'s
         "Refinement", on VO's flow), and ``camera_height_m`` stands in for a session's unknown
@@ -146,12 +148,15 @@ class OfflineMap:
         """
         query = np.asarray(image)
         embedding = embed_images(self.encoder, query[None], camera=camera, mount=mount)[0]
-        if camera is None:
-            best = int(self.keyframes.index().search(embedding[None], 1)[1][0, 0])
-            camera = self.camera(best)
-            if mount is None:
-                mount = self.mount(best)
-            if not is_canonical(camera) or mount is not None:
+        if camera is None or mount is None:
+            nearest = [int(i) for i in self.keyframes.index().search(embedding[None], 8)[1][0] if i >= 0]
+            guessed_camera = camera is None
+            camera = self.camera(nearest[0]) if camera is None else camera
+            if mount is None:  # the turn of the nearest keyframe's session with this camera
+                size = (camera.width, camera.height)
+                alike = [i for i in nearest if guessed_camera or same_camera(self.camera(i).scaled(*size), camera)]
+                mount = self.mount(alike[0]) if alike else None
+            if (guessed_camera and not is_canonical(camera)) or mount is not None:
                 embedding = embed_images(self.encoder, query[None], camera=camera, mount=mount)[0]
         motion = None
         if self.vo is not None:

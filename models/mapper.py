@@ -382,7 +382,8 @@ def embed_images(
     taken as they come, as from that camera. ``view`` resamples them to another camera instead
     (a narrow query's own, :func:`models.views.narrower_view`); ``camera`` defaults to the
     encoder's then. ``mount`` (R_car_camera, :func:`models.views.mount_rotation`) turns the
-    images back to look straight ahead along the car, as the encoder's camera does.
+    images back to look straight ahead along the car, as the encoder's camera does (the
+    identity, a camera declared straight ahead, leaves them as they are).
 
     Shape:
         - images: (B, H, W, 3) uint8
@@ -391,6 +392,8 @@ def embed_images(
     arr = np.asarray(images)
     if arr.ndim != 4 or arr.shape[-1] != 3:
         raise ShapeError(f"embed_images: expected (B, H, W, 3) RGB images, got {arr.shape}")
+    if mount is not None and np.allclose(mount, np.eye(3)):  # declared straight ahead: no turn
+        mount = None
     if view is not None and len(arr):
         arr = to_camera(arr, camera or CANONICAL_CAMERA, view, mount)
     elif (camera is not None or mount is not None) and len(arr):

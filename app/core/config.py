@@ -102,6 +102,13 @@ class Settings(BaseSettings):
         description="Camera height above the road for geometric-mode scale (KITTI: 1.65 m); a session's own "
         "camera.mount_height_m overrides it. (hybrid mode keeps the net's scale.)",
     )
+    mount_estimate_pairs: int = Field(
+        default=100,
+        ge=0,
+        description="A session that declares no camera turn has it estimated from its drive's VO once this many "
+        "moving, nearly straight frame pairs tell it (models.mount); its keyframes from then on embed turned back "
+        "by it. 0: not estimated, straight ahead.",
+    )
     device: str = Field(default="cpu", description="torch device for the networks: cpu or cuda.")
     keyframe_min_translation_m: float = Field(default=1.5, gt=0, description="New keyframe after this distance.")
     keyframe_min_rotation_deg: float = Field(default=5.0, gt=0, description="New keyframe after this rotation.")

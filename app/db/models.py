@@ -74,6 +74,11 @@ class Map(Base):
     optimised_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
 
+# where a session camera's turn comes from (sessions.mount_source)
+MOUNT_DECLARED = "declared"
+MOUNT_ESTIMATED = "estimated"
+
+
 class DriveSession(Base):
     """One drive of one vehicle with one camera, appended to a map batch by batch."""
 
@@ -83,6 +88,7 @@ class DriveSession(Base):
         CheckConstraint("next_index >= 0", name="next_index_non_negative"),
         CheckConstraint("length(t_map_session) = 96", name="t_map_session_is_3x4_f64"),
         CheckConstraint("tail_pose IS NULL OR length(tail_pose) = 96", name="tail_pose_is_3x4_f64"),
+        CheckConstraint("mount_source IS NULL OR mount_source IN ('declared', 'estimated')", name="mount_source_known"),
         _AUTOINCREMENT,
     )
 
@@ -101,6 +107,13 @@ class DriveSession(Base):
     # How the camera is turned on its car (degrees; yaw to the right, pitch up); NULL: straight ahead.
     mount_yaw_deg: Mapped[float | None] = mapped_column(Double, nullable=True)
     mount_pitch_deg: Mapped[float | None] = mapped_column(Double, nullable=True)
+    # Where that turn comes from: "declared" by the vehicle, "estimated" from the drive's VO
+    # (``models.mount``), or NULL while a session that declared none has not driven enough to tell.
+    mount_source: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    # For an estimated turn: the first frame index embedded with it (the keyframes before it were
+    # embedded as taken), and how many of the drive's frame pairs it is the median of.
+    mount_since_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    mount_pairs: Mapped[int | None] = mapped_column(Integer, nullable=True)
 
     @property
     def mount_rotation(self) -> np.ndarray | None:

@@ -41,10 +41,11 @@ from sqlalchemy.orm import Session
 from app.core.errors import Conflict, InvalidInput, PayloadTooLarge, ServiceError
 from app.db import repositories as repo
 from app.db.engine import begin_write
+from app.db.models import MOUNT_DECLARED, MOUNT_ESTIMATED
 from app.services.container import Services
 from app.services.images import image_format, image_size
 from app.services.mapbuilder import MapBuilder
-from app.services.maps import camera_out, delete_map, get_map, graph_fields, map_out, pose12
+from app.services.maps import camera_out, delete_map, get_map, graph_fields, map_out, mount_out, pose12
 from app.services.merge import merge_maps
 from app.services.relocalize import heads_of
 from models.bundle import BUNDLE_FORMAT, BUNDLE_VERSION
@@ -98,6 +99,7 @@ def _keyframe_rows(db: Session, map_id: int) -> tuple[dict[str, Any], list[dict[
             "id": s.id,
             "vehicle_id": s.vehicle_id,
             "camera": camera_out(s),
+            **mount_out(s),
             "T_map_session": pose12(s.T_map_session),
             "aligned": bool(s.aligned),
             "frames": s.next_index,
@@ -403,6 +405,10 @@ def _import_bundle(services: Services, *, bundle: IO[bytes], name: str | None, m
                 mount_height_m=None if cam.get("mount_height_m") is None else float(cam["mount_height_m"]),
                 mount_yaw_deg=_optional_float(cam, "mount_yaw_deg"),
                 mount_pitch_deg=_optional_float(cam, "mount_pitch_deg"),
+                # older bundles lack where the turn came from: a turn given is then taken as declared
+                mount_source=s.get("mount_source"),
+                mount_since_index=s.get("mount_since_index"),
+                mount_pairs=s.get("mount_pairs"),
                 T_map_session=T_map_session,
                 closed=True,
                 next_index=int(s.get("frames", 0)),
@@ -480,6 +486,16 @@ def _check_tables(manifest: Any, sessions: Any, keyframes: Any) -> None:
             if not low <= value <= high or (above_zero and value == 0):
                 span = f"{'(' if above_zero else '['}{low:g}, {high:g}]"
                 raise InvalidInput(f"sessions.json[{i}].camera: field {name!r} must lie in {span}, got {value}")
+        source = s.get("mount_source")
+        if source is not None and source not in (MOUNT_DECLARED, MOUNT_ESTIMATED):
+            raise InvalidInput(
+                f"sessions.json[{i}]: field 'mount_source' must be {MOUNT_DECLARED!r}, {MOUNT_ESTIMATED!r} or null, "
+                f"got {source!r}"
+            )
+        for name in ("mount_since_index", "mount_pairs"):
+            value = s.get(name)
+            if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
+                raise InvalidInput(f"sessions.json[{i}]: field {name!r} must be a count of 0 or more, got {value!r}")
     known = {s["id"] for s in sessions}
     for i, kf in enumerate(keyframes):
         for name, kinds in (

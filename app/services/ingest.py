@@ -12,9 +12,11 @@ One function, :func:`ingest_frames`, owns the whole operation and its transactio
    succeeds within seconds.
 3. Flow, VO and the encoder run on the whole batch at once. VO continues across batches from
    the session's tail frame and speed track, which the database keeps, so it also continues
-   across restarts.
-4. Frames, keyframes, the new tail and the stored response are written in one transaction:
-   a batch is all or nothing.
+   across restarts. A session that declared no camera turn has it read from its drive
+   (``models.mount``) once enough of its frame pairs tell it: that batch's frames and every
+   later one's embed turned back by it, the earlier keyframes stay as they were embedded.
+4. Frames, keyframes, the new tail, the estimated turn and the stored response are written in
+   one transaction: a batch is all or nothing.
 5. Only after the commit are the new keyframes added to the map's FAISS index; an index that
    misses them (a crash just here) catches up from the database at the next start.
 """
@@ -47,12 +49,16 @@ from app.services.pipeline import resize_for_network
 from models.data.kitti import Intrinsics
 from models.geometry import to_homogeneous
 from models.keyframes import KeyframeSelector
+from models.mount import heading_of_motion, mount_from_heading
 from models.speed import SpeedTrack
+from models.views import mount_rotation
 
 log = logging.getLogger(__name__)
 
 STALE_CLAIM = timedelta(seconds=15)
 HEARTBEAT = timedelta(seconds=4)
+# a session's turn is estimated over at most its last this many frames
+MOUNT_WINDOW_FRAMES = 1000
 
 
 @dataclass(frozen=True)
@@ -61,6 +67,35 @@ class Upload:
 
     filename: str
     data: bytes
+
+
+@dataclass
+class TurnEstimate:
+    """A camera's turn on its car, read from its session's drive so far and one more batch.
+
+    Called with the batch's poses (``Pipeline.process_batch``'s ``mount_of_poses``), it joins
+    them to ``prior`` (the session's last frames, which end at the batch's first pose) and answers
+    the turn's R_car_camera once ``min_pairs`` moving, nearly straight pairs tell it
+    (``models.mount``), else None; ``yaw_deg``, ``pitch_deg`` and ``pairs`` then say what it was.
+    """
+
+    prior: np.ndarray  # (M, 3, 4) poses in the session frame
+    min_pairs: int
+    yaw_deg: float | None = None
+    pitch_deg: float | None = None
+    pairs: int = 0
+
+    def __call__(self, poses: np.ndarray) -> np.ndarray | None:
+        heading = heading_of_motion(np.concatenate([to_homogeneous(self.prior), np.asarray(poses)]))
+        if heading is None or heading.pairs < self.min_pairs:
+            return None
+        self.yaw_deg, self.pitch_deg = mount_from_heading(heading)
+        self.pairs = heading.pairs
+        return mount_rotation(self.yaw_deg, self.pitch_deg)
+
+    @property
+    def settled(self) -> bool:
+        return self.yaw_deg is not None
 
 
 def parse_meta(meta: str) -> FramesMeta:
@@ -177,6 +212,10 @@ def _ingest(
         camera = Intrinsics(drive.fx, drive.fy, drive.cx, drive.cy, drive.width, drive.height)
         mount_height_m = drive.mount_height_m
         mount = drive.mount_rotation
+        turn = None
+        if drive.mount_source is None and services.settings.mount_estimate_pairs > 0:
+            prior = repo.recent_session_poses(db, session_id=session_id, limit=MOUNT_WINDOW_FRAMES)
+            turn = TurnEstimate(prior, services.settings.mount_estimate_pairs)
         tail_png = drive.tail_image
         tail_pose = drive.tail_pose
         speed_track = SpeedTrack.from_bytes(drive.speed_track)
@@ -212,6 +251,7 @@ def _ingest(
         intrinsics=camera.scaled(*net_size),
         camera_height_m=mount_height_m,
         mount=mount,
+        mount_of_poses=turn,
         tail_image=tail,
         tail_pose=None if tail_pose is None else to_homogeneous(tail_pose),
         selector=selector,
@@ -245,6 +285,23 @@ def _ingest(
             tail_pose=out.poses[-1],
             speed_track=out.speed_track.to_bytes(),
         )
+        if turn is not None and turn.settled and result.session.mount_source is None:
+            assert turn.yaw_deg is not None and turn.pitch_deg is not None
+            repo.set_estimated_mount(
+                db,
+                session_id=session_id,
+                yaw_deg=turn.yaw_deg,
+                pitch_deg=turn.pitch_deg,
+                since_index=first,
+                pairs=turn.pairs,
+            )
+            log.info(
+                "session %d: camera turn estimated from %d frame pairs: yaw %.2f, pitch %.2f degrees",
+                session_id,
+                turn.pairs,
+                turn.yaw_deg,
+                turn.pitch_deg,
+            )
         kf_of = {k.frame_index: k.id for k in result.keyframes}
         # poses in the map frame as of this commit (the session's own frame while unaligned)
         T_map_session = to_homogeneous(result.session.T_map_session)

@@ -91,6 +91,12 @@ def camera_out(s: DriveSession) -> dict[str, Any]:
     }
 
 
+def mount_out(s: DriveSession) -> dict[str, Any]:
+    """Where a session camera's turn (``camera.mount_yaw_deg`` and ``mount_pitch_deg``) comes from,
+    as the API and the exports spell it."""
+    return {"mount_source": s.mount_source, "mount_since_index": s.mount_since_index, "mount_pairs": s.mount_pairs}
+
+
 def session_out(summary: repo.SessionSummary) -> dict[str, Any]:
     s: DriveSession = summary.session
     return {
@@ -98,6 +104,7 @@ def session_out(summary: repo.SessionSummary) -> dict[str, Any]:
         "map_id": s.map_id,
         "vehicle_id": s.vehicle_id,
         "camera": camera_out(s),
+        **mount_out(s),
         "frame_count": summary.frame_count,
         "keyframe_count": summary.keyframe_count,
         "next_index": s.next_index,

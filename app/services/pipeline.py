@@ -23,7 +23,7 @@ from __future__ import annotations
 import shutil
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -288,6 +288,7 @@ class Pipeline:
         timestamps: np.ndarray | None = None,
         speed_track: SpeedTrack | None = None,
         mount: np.ndarray | None = None,
+        mount_of_poses: Callable[[np.ndarray], np.ndarray | None] | None = None,
     ) -> BatchOutput:
         """Poses, embeddings and keyframe choice for one upload batch, all stages batched.
 
@@ -297,7 +298,8 @@ class Pipeline:
         ``timestamps`` (N,) of the frames and ``speed_track`` (the previous batch's, which
         knows the tail frame's time) let geometric VO smooth its scale along the drive.
         ``mount`` (R_car_camera) is how the camera is turned on its car: the encoder sees the
-        frames turned back by it (``models.views.to_camera``); VO needs no such thing.
+        frames turned back by it (``models.views.to_camera``); VO needs no such thing. Where it is
+        not known, ``mount_of_poses`` is asked with the batch's poses, once VO has them.
         """
         n = len(images)
         track = SpeedTrack.empty() if speed_track is None else speed_track
@@ -328,6 +330,8 @@ class Pipeline:
                 pose = pose @ T
                 chain.append(pose)
             poses = np.stack(chain)
+            if mount is None and mount_of_poses is not None:
+                mount = mount_of_poses(poses)
             # seen through the encoder's own camera: another vehicle's keyframes embed as ours
             embeddings = embed_images(
                 self.encoders.get(encoder_version), images, self.device, camera=intrinsics, mount=mount

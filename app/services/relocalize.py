@@ -48,7 +48,7 @@ from models.reloc import (
     relocalize_tight,
     save_reloc_head,
 )
-from models.views import is_canonical, narrower_view
+from models.views import is_canonical, narrower_view, same_camera
 
 HEAD_RETRAIN_GROWTH = 0.1
 MAX_K = 100
@@ -366,8 +366,10 @@ def relocalize(
     """Answer one relocalization query: (the body of ``POST /v1/maps/{id}/relocalize``, stage ms).
 
     ``camera`` (the query's intrinsics) and ``mount`` (how its camera is turned on its car,
-    R_car_camera) default to those of the nearest keyframe's session; given a camera and no
-    mount, the camera looks straight ahead.
+    R_car_camera; the identity declares it straight ahead) default to those of the nearest
+    keyframe's session. A camera given without a turn takes the turn of the nearest keyframe's
+    session that has the same camera (of the 8 nearest), as the same model of vehicle would be
+    turned; where none has, it is taken as straight ahead.
 
     The stage timings (decode, embed, faiss, vo, total) become the response's Server-Timing.
     """
@@ -409,18 +411,19 @@ def relocalize(
         cam, height = known
         return cam.scaled(*net_size), float(height or services.settings.camera_height_m)
 
-    # the refinement needs the query's intrinsics: as given, else the camera of the nearest
-    # keyframe's session
-    if camera is None:
+    # the refinement needs the query's intrinsics, and the encoder its turn: as given, else
+    # those of the nearest keyframe's session
+    if camera is None or mount is None:
         _, nearest = index.search(embedding[None], 8)
         known = nearest[0][nearest[0] >= 0]
         if not len(known):
             raise NotFound(f"map {map_id} has no keyframes to relocalize against")
-        query_camera = session_camera(int(known[0]))[0]
+        query_camera = session_camera(int(known[0]))[0] if camera is None else camera.scaled(*net_size)
         if mount is None:
-            mount = kf.mounts.get(session_of(int(known[0])))
-        if not is_canonical(query_camera) or mount is not None:
-            # taken, as far as we know, with that session's camera: seen through the encoder's
+            alike = [int(i) for i in known if camera is None or same_camera(session_camera(int(i))[0], query_camera)]
+            mount = kf.mounts.get(session_of(alike[0])) if alike else None
+        if (camera is None and not is_canonical(query_camera)) or mount is not None:
+            # taken, as far as we know, with that session's camera or turn: seen through the encoder's
             t0 = time.perf_counter()
             embedding = pipeline.embed(query[None], version, camera=query_camera, mount=mount)[0]
             t_embed += time.perf_counter() - t0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile, status
 from fastapi.responses import JSONResponse
 
@@ -125,7 +126,8 @@ def relocalize_image(
         Form(
             description='Optional JSON {"fx","fy","cx","cy","width","height"} of the query camera '
             "(default: the nearest keyframe's session camera), with mount_yaw_deg and mount_pitch_deg "
-            "where the camera is turned on its car. A mount_height_m in it is accepted and "
+            "where the camera is turned on its car (neither given: the nearest keyframe's session's turn; "
+            "0 declares straight ahead). A mount_height_m in it is accepted and "
             "not needed: the refinement measures the scale under the matched keyframe's camera."
         ),
     ] = None,
@@ -139,7 +141,9 @@ def relocalize_image(
         except (ValueError, TypeError) as exc:
             raise InvalidInput(f"camera is not valid: {exc}") from None
         intr = Intrinsics(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
-        mount = mount_rotation(cam.mount_yaw_deg or 0.0, cam.mount_pitch_deg or 0.0)
+        if cam.mount_yaw_deg is not None or cam.mount_pitch_deg is not None:  # declared: straight is a turn too
+            turned = mount_rotation(cam.mount_yaw_deg or 0.0, cam.mount_pitch_deg or 0.0)
+            mount = np.eye(3) if turned is None else turned
     data = image.file.read()
     body, timings = relocalize.relocalize(
         services,

@@ -104,7 +104,9 @@ from app.db.repositories.sessions import (
     get_session_summary,
     last_keyframe_of_session,
     list_sessions,
+    recent_session_poses,
     session_page,
+    set_estimated_mount,
     set_session_alignment,
 )
 from app.db.repositories.trajectories import (
@@ -179,6 +181,7 @@ __all__ = [
     "lock_map_for_ingest",
     "move_map_contents",
     "raise_builder_hwm",
+    "recent_session_poses",
     "release_claim",
     "renew_claim",
     "request_optimisation",
@@ -189,6 +192,7 @@ __all__ = [
     "session_trajectory",
     "sessions_with_keyframes",
     "set_edge_status",
+    "set_estimated_mount",
     "set_keyframe_poses",
     "set_session_alignment",
     "set_session_frame",

@@ -40,6 +40,8 @@ def test_async_client_in_process(make_client, drive: Drive) -> None:
             listed = await client.list_sessions(m.id, page_size=1)  # two pages
             assert [x.id for x in listed] == [s.id, other.id] and listed[0].frame_count == 20
             assert listed[1].camera.mount_yaw_deg == 4.0 and listed[0].camera.mount_yaw_deg is None
+            # 20 frames are fewer pairs than the service's default needs to tell an undeclared turn
+            assert (listed[1].mount_source, listed[0].mount_source) == ("declared", None)
             turned_answer = await client.relocalize(m.id, paths[13], camera=turned)
             assert turned_answer.keyframe_id is not None
             ans = await client.relocalize(m.id, paths[13])

@@ -338,8 +338,9 @@ def test_a_query_is_turned_back_as_its_camera_is_or_as_the_nearest_keyframes_cam
     client: TestClient, drive: Drive, tmp_path
 ) -> None:
     """In a map of a turned camera, a keyframe's own frame finds itself when the query is turned
-    back as the keyframe was: by the mount its camera declares, or, sent with no camera, by that
-    of the nearest keyframe's session; declared straight ahead, it is another picture. The
+    back as the keyframe was: by the mount its camera declares, or, sent with no camera or with
+    one that declares no turn, by that of the nearest keyframe's session; declared straight
+    ahead, it is another picture. The
     map's bundle keeps the turn, and a vehicle offline answers as the service does."""
     from models.bundle import OfflineMap, unpack_bundle
     from models.data.kitti import Intrinsics
@@ -359,10 +360,11 @@ def test_a_query_is_turned_back_as_its_camera_is_or_as_the_nearest_keyframes_cam
         assert r.status_code == 200, r.text
         return r.json()
 
-    for camera in (None, turned_camera):
+    # no camera, or one that declares no turn: the nearest keyframe's session's turn
+    for camera in (None, turned_camera, drive.camera):
         found = ask(camera)
         assert found["keyframe_id"] == kf["keyframe_id"] and found["distance"] < 1e-2, camera
-    straight = ask(drive.camera)
+    straight = ask({**drive.camera, "mount_yaw_deg": 0.0})
     assert straight["distance"] > 0.05
     files = {"image": ("q.png", drive.pngs[0], "image/png")}
     r = client.post(
@@ -380,4 +382,103 @@ def test_a_query_is_turned_back_as_its_camera_is_or_as_the_nearest_keyframes_cam
     )
     off = offline.relocalize(rgb)
     assert off.keyframe_id == kf["keyframe_id"] and off.distance < 1e-2
-    assert offline.relocalize(rgb, camera=Intrinsics(**drive.camera)).distance > 0.05
+    assert offline.relocalize(rgb, camera=Intrinsics(**drive.camera)).distance < 1e-2
+    assert offline.relocalize(rgb, camera=Intrinsics(**drive.camera), mount=np.eye(3)).distance > 0.05
+
+
+@pytest.fixture(scope="module")
+def turned_drive(tmp_path_factory: pytest.TempPathFactory) -> Drive:
+    """48 frames of a procedural street from a camera turned 4 degrees right and 3 down on its car."""
+    from models.data.synth.generate import generate_sequence
+
+    root = tmp_path_factory.mktemp("turned")
+    generate_sequence(
+        root,
+        "00",
+        frames=48,
+        width=416,
+        height=128,
+        seed=7,
+        photometric=True,
+        camera_yaw_deg=4.0,
+        camera_pitch_deg=-3.0,
+        workers=1,
+        progress=False,
+    )
+    return Drive.open(root, "00")
+
+
+def test_a_turn_declared_by_no_one_is_estimated_from_the_drive(make_client, turned_drive: Drive) -> None:
+    """A session that declares no turn has it read from its VO once enough frame pairs tell it:
+    from that batch on its keyframes embed turned back by the estimate, those before as taken.
+    A declared turn is kept as declared, and with the estimate switched off nothing is read."""
+    from app.services.images import decode_image
+    from models.data.kitti import Intrinsics
+    from models.mapper import embed_images
+    from models.views import mount_rotation
+
+    client = make_client(mount_estimate_pairs=20)
+    services = client.app.state.services  # type: ignore[attr-defined]
+    m = client.post("/v1/maps", json={"name": "estimated"}).json()
+    sid = client.post(
+        f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "undeclared", "camera": turned_drive.camera}
+    ).json()["id"]
+    assert upload(client, sid, turned_drive, 0, 16).status_code == 200
+    s = client.get(f"/v1/sessions/{sid}").json()
+    assert s["mount_source"] is None and s["camera"]["mount_yaw_deg"] is None  # 15 pairs: not yet
+    assert upload(client, sid, turned_drive, 16, 32).status_code == 200
+    s = client.get(f"/v1/sessions/{sid}").json()
+    assert s["mount_source"] == "estimated" and s["mount_since_index"] == 16
+    assert 20 <= s["mount_pairs"] <= 31
+    yaw, pitch = s["camera"]["mount_yaw_deg"], s["camera"]["mount_pitch_deg"]
+    assert yaw == pytest.approx(4.0, abs=0.75) and pitch == pytest.approx(-3.0, abs=0.75)
+    assert upload(client, sid, turned_drive, 32, 48).status_code == 200
+    after = client.get(f"/v1/sessions/{sid}").json()
+    assert (after["camera"]["mount_yaw_deg"], after["mount_since_index"]) == (yaw, 16)  # made once
+
+    with services.sessions() as db:
+        rows = db.scalars(select(Keyframe).where(Keyframe.session_id == sid).order_by(Keyframe.id)).all()
+        got = {r.frame_index: np.frombuffer(r.embedding, np.float32) for r in rows}
+    frames = np.stack([decode_image(p, name="frame", max_pixels=1 << 20) for p in turned_drive.pngs])
+    encoder = services.pipeline.encoders.get(m["encoder_version"])
+    camera = Intrinsics(**turned_drive.camera)
+    early = [i for i in got if i < 16]
+    late = [i for i in got if i >= 16]
+    assert early and late
+    np.testing.assert_allclose(
+        np.stack([got[i] for i in early]), embed_images(encoder, frames[early], camera=camera), atol=1e-4
+    )
+    turned_back = embed_images(encoder, frames[late], camera=camera, mount=mount_rotation(yaw, pitch))
+    np.testing.assert_allclose(np.stack([got[i] for i in late]), turned_back, atol=1e-4)
+
+    # a query with no camera is turned back as the nearest keyframe's session was
+    index = late[len(late) // 2]
+    files = {"image": ("q.png", turned_drive.pngs[index], "image/png")}
+    found = client.post(f"/v1/maps/{m['id']}/relocalize", files=files).json()
+    assert found["distance"] < 1e-2 and found["session_id"] == sid
+
+    # a bundle carries where the turn came from, and its import keeps it
+    bundle = client.get(f"/v1/maps/{m['id']}/export").content
+    imported = client.post(
+        "/v1/maps/import", files={"bundle": ("b.zip", bundle, "application/zip")}, data={"name": "copy"}
+    )
+    assert imported.status_code == 201, imported.text
+    copy = client.get(f"/v1/maps/{imported.json()['id']}/sessions").json()["data"][0]
+    assert (copy["mount_source"], copy["mount_since_index"], copy["mount_pairs"]) == ("estimated", 16, s["mount_pairs"])
+    assert (copy["camera"]["mount_yaw_deg"], copy["camera"]["mount_pitch_deg"]) == (yaw, pitch)
+
+    declared_camera = {**turned_drive.camera, "mount_yaw_deg": 0.0}
+    declared = client.post(
+        f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "declared", "camera": declared_camera}
+    ).json()
+    assert declared["mount_source"] == "declared"  # declared straight ahead, and kept so
+    for start, stop in ((0, 16), (16, 32)):
+        assert upload(client, declared["id"], turned_drive, start, stop).status_code == 200
+    kept = client.get(f"/v1/sessions/{declared['id']}").json()
+    assert kept["mount_source"] == "declared" and kept["camera"]["mount_yaw_deg"] is None
+
+    off = make_client(mount_estimate_pairs=0)
+    plain = off.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "off", "camera": turned_drive.camera}).json()
+    for start, stop in ((0, 16), (16, 32)):
+        assert upload(off, plain["id"], turned_drive, start, stop).status_code == 200
+    assert off.get(f"/v1/sessions/{plain['id']}").json()["mount_source"] is None

@@ -562,6 +562,13 @@ def test_malformed_bundle_tables_are_422_not_500(client: TestClient, mapped: dic
                 ).encode()
             },
         ),
+        "a turn from nowhere": _resealed(
+            members, **{"sessions.json": json.dumps([{**sessions[0], "mount_source": "guessed"}]).encode()}
+        ),
+        "a turn from minus one pair": _resealed(
+            members,
+            **{"sessions.json": json.dumps([{**sessions[0], "mount_source": "estimated", "mount_pairs": -1}]).encode()},
+        ),
     }
     for what, data in cases.items():
         r = client.post("/v1/maps/import", files={"bundle": ("b.zip", data, "application/zip")})

@@ -101,3 +101,36 @@ def test_upgrade_needs_neither_the_repo_as_cwd_nor_an_ini_file(tmp_path: Path, m
     migrate.upgrade(url)
     assert migrate.current_revision(url) == migrate.head_revision()
     assert migrate.MIGRATIONS_DIR.is_absolute() and (migrate.MIGRATIONS_DIR / "env.py").is_file()
+
+
+def test_0007_takes_a_turn_declared_before_it_as_declared(db_url: str) -> None:
+    """Sessions that declared a turn before revision 0007 keep it as declared; those that declared
+    none are left to be estimated from their next batch; a source other than the two is refused."""
+    migrate.upgrade(db_url, "0006")
+    engine = make_engine(db_url)
+    identity = b"\x00" * 96
+    try:
+        with engine.begin() as conn:
+            map_id = conn.execute(
+                sa.text(
+                    "INSERT INTO maps (name, description, created_at, encoder_version) "
+                    "VALUES ('m', '', CURRENT_TIMESTAMP, 'v1') RETURNING id"
+                )
+            ).scalar_one()
+            for vehicle, yaw in (("turned", 4.0), ("plain", None)):
+                conn.execute(
+                    sa.text(
+                        "INSERT INTO sessions (map_id, vehicle_id, fx, fy, cx, cy, width, height, mount_yaw_deg, "
+                        "created_at, t_map_session, aligned, next_index, closed) VALUES (:m, :v, 1, 1, 0, 0, 8, 8, "
+                        ":yaw, CURRENT_TIMESTAMP, :t, true, 0, false)"
+                    ),
+                    {"m": map_id, "v": vehicle, "yaw": yaw, "t": identity},
+                )
+        migrate.upgrade(db_url)
+        with engine.connect() as conn:
+            rows = conn.execute(sa.text("SELECT vehicle_id, mount_source, mount_yaw_deg FROM sessions")).all()
+        assert sorted(rows) == [("plain", None, None), ("turned", "declared", 4.0)]
+        with pytest.raises(sa.exc.IntegrityError), engine.begin() as conn:
+            conn.execute(sa.text("UPDATE sessions SET mount_source = 'guessed'"))
+    finally:
+        engine.dispose()
