@@ -11,8 +11,10 @@ relocalized) on procedural streets, one world seed each, and reports each street
 and their mean. ``--settle-road both`` runs each street with the road plane settled and
 checked (the default) and picked once (``ATDN_VO_SETTLE_ROAD=false``), one after the other;
 ``--reject-moving both`` the same with the moving points rejected from VO's fit (the default)
-and kept (``ATDN_VO_REJECT_MOVING=false``), and ``--warp-refine both`` with VO's epipolar fit
-on the flow after the warp pass and on the plain flow (``ATDN_VO_WARP_REFINE``).
+and kept (``ATDN_VO_REJECT_MOVING=false``), ``--warp-refine both`` with VO's epipolar fit
+on the flow after the warp pass and on the plain flow (``ATDN_VO_WARP_REFINE``), and
+``--mount-estimate both`` with each session's camera turn estimated from its drive and not
+(``ATDN_MOUNT_ESTIMATE_PAIRS`` 100 and 0).
 Each street takes about 75 s on 2 cores.
 """
 
@@ -31,12 +33,14 @@ import numpy as np
 
 from bench._common import REPO, command_line, machine, write_json
 
-MODES = {"on": "true", "off": "false"}
-# the settings a run can vary: its option, the environment variable, the word in a row's label
+BOOLEAN = {"on": "true", "off": "false"}
+# the settings a run can vary: its option, the environment variable, the word in a row's label,
+# and the variable's value for on and off
 SWITCHES = (
-    ("settle_road", "ATDN_VO_SETTLE_ROAD", "road settled"),
-    ("reject_moving", "ATDN_VO_REJECT_MOVING", "moving rejected"),
-    ("warp_refine", "ATDN_VO_WARP_REFINE", "warp pass"),
+    ("settle_road", "ATDN_VO_SETTLE_ROAD", "road settled", BOOLEAN),
+    ("reject_moving", "ATDN_VO_REJECT_MOVING", "moving rejected", BOOLEAN),
+    ("warp_refine", "ATDN_VO_WARP_REFINE", "warp pass", BOOLEAN),
+    ("mount_estimate", "ATDN_MOUNT_ESTIMATE_PAIRS", "turn estimated", {"on": "100", "off": "0"}),
 )
 FIGURES = (
     ("odometry_a", "t_err_percent", "A's t_err %"),
@@ -60,11 +64,11 @@ def variants(choices: dict[str, str]) -> list[tuple[str, dict[str, str]]]:
     """Each combination of the switches' ``choices`` (option -> on, off or both): its label and
     its environment. A switch left ``on`` (each one's default), or not given, is not named in the label."""
     out: list[tuple[list[str], dict[str, str]]] = [([], {})]
-    for option, variable, words in SWITCHES:
+    for option, variable, words, values in SWITCHES:
         choice = choices.get(option, "on")
         modes = ["on", "off"] if choice == "both" else [choice]
         out = [
-            (names if choice == "on" else [*names, f"{words} {m}"], {**env, variable: MODES[m]})
+            (names if choice == "on" else [*names, f"{words} {m}"], {**env, variable: values[m]})
             for names, env in out
             for m in modes
         ]
@@ -93,6 +97,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--settle-road", choices=("on", "off", "both"), default="on")
     parser.add_argument("--reject-moving", choices=("on", "off", "both"), default="on")
     parser.add_argument("--warp-refine", choices=("on", "off", "both"), default="on")
+    parser.add_argument(
+        "--mount-estimate", choices=("on", "off", "both"), default="on", help="ATDN_MOUNT_ESTIMATE_PAIRS 100 or 0"
+    )
     parser.add_argument("--work", type=Path, default=None, help="where the demos write (default: a temp folder)")
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "demo_streets.json")
     args = parser.parse_args(argv)
@@ -101,7 +108,12 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError:
         parser.error(f"--seeds: comma-separated integers, got {args.seeds!r}")
     runs = variants(
-        {"settle_road": args.settle_road, "reject_moving": args.reject_moving, "warp_refine": args.warp_refine}
+        {
+            "settle_road": args.settle_road,
+            "reject_moving": args.reject_moving,
+            "warp_refine": args.warp_refine,
+            "mount_estimate": args.mount_estimate,
+        }
     )
     modes = [label for label, _ in runs]
     work = args.work or Path(tempfile.mkdtemp(prefix="atdn-bench-streets-"))

@@ -62,6 +62,7 @@ from bench._common import (
     stage_seconds,
     write_json,
 )
+from models.views import mount_rotation
 
 MODULE = "bench.reloc_latency"
 DEFAULT_JSON = REPO / "runs" / "bench" / "reloc_latency.json"
@@ -90,7 +91,15 @@ def parse_server_timing(header: str | None) -> dict[str, float]:
 class MapSource:
     """Real embeddings and JPEGs of the rendered source frames, and how to make N rows of them."""
 
-    def __init__(self, services: Any, drive: Drive, source_frames: list[int], noise: float, seed: int) -> None:
+    def __init__(
+        self,
+        services: Any,
+        drive: Drive,
+        source_frames: list[int],
+        noise: float,
+        seed: int,
+        turn: tuple[float, float] | None = None,
+    ) -> None:
         from app.services.images import decode_image, encode_jpeg
         from app.services.pipeline import resize_for_network
 
@@ -103,7 +112,9 @@ class MapSource:
         ]
         images = resize_for_network(rgb, net_size)
         t0 = time.perf_counter()
-        self.embeddings = pipeline.embed(images, self.version).astype(np.float32)
+        # embedded as ingest embeds a session's keyframes: turned back by its camera's turn
+        mount = None if turn is None else mount_rotation(*turn)
+        self.embeddings = pipeline.embed(images, self.version, mount=mount).astype(np.float32)
         self.embed_seconds = time.perf_counter() - t0
         self.jpegs = [encode_jpeg(im) for im in images]
         self.frames = source_frames
@@ -143,8 +154,17 @@ class MapSource:
         return src, emb, poses
 
 
-def build_map(services: Any, source: MapSource, drive: Drive, size: int, chunk: int, tag: str) -> dict[str, Any]:
-    """Insert ``size`` keyframe rows with the repositories, then rebuild the map's index."""
+def build_map(
+    services: Any,
+    source: MapSource,
+    drive: Drive,
+    size: int,
+    chunk: int,
+    tag: str,
+    turn: tuple[float, float] | None = None,
+) -> dict[str, Any]:
+    """Insert ``size`` keyframe rows with the repositories, then rebuild the map's index. With a
+    ``turn`` (yaw, pitch), the session's camera has it, as estimated from its drive."""
     from app.db import repositories as repo
     from app.db.engine import begin_write
 
@@ -153,8 +173,17 @@ def build_map(services: Any, source: MapSource, drive: Drive, size: int, chunk: 
     with services.sessions() as db:
         begin_write(db)
         row = repo.create_map(db, name=f"bench-reloc-{size}-{tag}", encoder_version=source.version, description=MODULE)
+        turned: dict[str, Any] = {} if turn is None else {"mount_yaw_deg": turn[0], "mount_pitch_deg": turn[1]}
         session = repo.create_session(
-            db, map_id=row.id, vehicle_id="bench", **drive.camera, closed=True, next_index=size
+            db,
+            map_id=row.id,
+            vehicle_id="bench",
+            **drive.camera,
+            **turned,
+            mount_source=None if turn is None else "estimated",
+            mount_since_index=None if turn is None else 0,
+            closed=True,
+            next_index=size,
         )
         db.commit()
         map_id, session_id = int(row.id), int(session.id)
@@ -308,6 +337,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--source-frames", type=int, default=None, help="rendered frames: even ones embed, odd ones query (default 512)"
     )
+    ap.add_argument(
+        "--session-turn",
+        default=None,
+        metavar="YAW,PITCH",
+        help="the map session's camera turned so (degrees), as the service estimates it for a session that "
+        "declares none: each query, sent without a camera, is embedded again turned back by it",
+    )
     ap.add_argument("--noise", type=float, default=0.5, help="noise norm / median NN distance of real embeddings")
     ap.add_argument("--chunk", type=int, default=2_000, help="keyframe rows per committed transaction")
     ap.add_argument("--index-flat-max", type=int, default=None, help="Settings.index_flat_max (default 20000)")
@@ -333,6 +369,13 @@ def main(argv: list[str] | None = None) -> None:
     for name, value in defaults.items():
         if getattr(args, name) is None:  # what is given explicitly wins over --quick
             setattr(args, name, value)
+    turn: tuple[float, float] | None = None
+    if args.session_turn:
+        try:
+            yaw, pitch = (float(v) for v in args.session_turn.split(","))
+        except ValueError:
+            ap.error(f"--session-turn: expected YAW,PITCH in degrees, got {args.session_turn!r}")
+        turn = (yaw, pitch)
     sizes = [int(s.replace("_", "")) for s in args.sizes.split(",") if s.strip()]
     if not sizes or min(sizes) < 2 or args.queries < 1 or args.warmup < 1 or args.source_frames < 4:
         ap.error("sizes must be >= 2, --queries and --warmup >= 1, --source-frames >= 4")
@@ -371,7 +414,7 @@ def main(argv: list[str] | None = None) -> None:
         )
         with live_server(settings) as server, httpx.Client(base_url=server.base_url, timeout=600.0) as http:
             services = server.services
-            source = MapSource(services, drive, list(range(0, len(drive), 2)), args.noise, args.seed)
+            source = MapSource(services, drive, list(range(0, len(drive), 2)), args.noise, args.seed, turn)
             queries = [(i, drive.pngs[i]) for i in range(1, len(drive), 2)]
             print(
                 f"{source.count} real embeddings (dim {source.dim}, unit norm: {source.unit}) in "
@@ -385,7 +428,7 @@ def main(argv: list[str] | None = None) -> None:
                 f"efSearch {settings.hnsw_ef_search}"
             )
             for size in sizes:
-                built = build_map(services, source, drive, size, args.chunk, tag)
+                built = build_map(services, source, drive, size, args.chunk, tag, turn)
                 print(
                     f"  {size:>7,} keyframes: inserted in {built['insert_s']:.1f} s, "
                     f"{built['index_kind']} index built in {built['index_build_s']:.2f} s"
@@ -426,6 +469,7 @@ def main(argv: list[str] | None = None) -> None:
             "benchmark": MODULE,
             "command": command,
             "method": args.method,
+            "session_turn": turn,
             "k": args.k,
             "queries": args.queries,
             "warmup": args.warmup,

@@ -53,8 +53,9 @@ def heading_of_motion(
 
     Shape: ``poses`` (N, 4, 4) or (N, 3, 4), camera-to-world, consecutive frames of one drive.
     Each pair's translation is turned back by half its rotation, which puts a curve's chord on
-    the car's heading; pairs turning more than ``max_turn_deg`` or moving less than
-    ``min_step_m`` are left out.
+    the car's heading; pairs turning more than ``max_turn_deg``, moving less than
+    ``min_step_m``, or moving backwards (more than 90° off the optical axis: a car reversing)
+    are left out.
     """
     from scipy.spatial.transform import Rotation
 
@@ -68,7 +69,7 @@ def heading_of_motion(
     step = np.einsum("nji,nj->ni", r[:-1], t[1:] - t[:-1])
     turn = Rotation.from_matrix(np.einsum("nji,njk->nik", r[:-1], r[1:])).as_rotvec()
     length = np.linalg.norm(step, axis=1)
-    keep = (length >= min_step_m) & (np.degrees(np.linalg.norm(turn, axis=1)) <= max_turn_deg)
+    keep = (length >= min_step_m) & (np.degrees(np.linalg.norm(turn, axis=1)) <= max_turn_deg) & (step[:, 2] > 0)
     if not keep.any():
         return None
     # the chord of a curve points along the heading half-way through it

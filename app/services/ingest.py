@@ -51,7 +51,7 @@ from models.geometry import to_homogeneous
 from models.keyframes import KeyframeSelector
 from models.mount import heading_of_motion, mount_from_heading
 from models.speed import SpeedTrack
-from models.views import mount_rotation
+from models.views import MAX_MOUNT_TURN_DEG, mount_rotation
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +89,10 @@ class TurnEstimate:
         heading = heading_of_motion(np.concatenate([to_homogeneous(self.prior), np.asarray(poses)]))
         if heading is None or heading.pairs < self.min_pairs:
             return None
-        self.yaw_deg, self.pitch_deg = mount_from_heading(heading)
+        yaw, pitch = mount_from_heading(heading)
+        if max(abs(yaw), abs(pitch)) >= MAX_MOUNT_TURN_DEG:  # not a camera looking ahead: left as it is
+            return None
+        self.yaw_deg, self.pitch_deg = yaw, pitch
         self.pairs = heading.pairs
         return mount_rotation(self.yaw_deg, self.pitch_deg)
 

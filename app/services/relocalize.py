@@ -124,6 +124,9 @@ class _MapPoses:
     # the sessions' cameras, each once, for the lens views (a fleet's map has a session a
     # drive and a handful of cameras); built on first use
     lenses: list[Intrinsics] | None = None
+    # the session with the most keyframes: a query that says nothing of its turn is embedded
+    # turned as that session's camera is first (most often the one it is turned as at the end)
+    usual_session: int | None = None
 
     def distinct_cameras(self) -> list[Intrinsics]:
         if self.lenses is None:
@@ -176,14 +179,17 @@ class KeyframePoseCache:
                     }
                     mounts = {s.id: r for s in sessions if (r := s.mount_rotation) is not None}
             if len(rows.ids) or aligned is not cur.aligned:
+                sessions_of = np.concatenate([cur.sessions, rows.session_ids])
+                held, counts = np.unique(sessions_of, return_counts=True)
                 cur = _MapPoses(
                     np.concatenate([cur.ids, rows.ids]),
                     np.concatenate([cur.poses, to_homogeneous(rows.poses)]),
-                    np.concatenate([cur.sessions, rows.session_ids]),
+                    sessions_of,
                     revision,
                     aligned,
                     cameras,
                     mounts,
+                    usual_session=int(held[np.argmax(counts)]) if len(held) else None,
                 )
             self._maps[map_id] = cur
             return cur
@@ -350,6 +356,17 @@ def heads_of(services: Services) -> RelocHeads:
     return RelocHeads(services.settings.data_dir / "heads")
 
 
+# turns closer than this (degrees) embed a query alike: a second embedding is not worth it
+_SAME_TURN_DEG = 0.5
+
+
+def _same_turn(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    """Whether two turns (R_car_camera; None: straight ahead) differ by under ``_SAME_TURN_DEG``."""
+    ra, rb = np.eye(3) if a is None else a, np.eye(3) if b is None else b
+    cos = (np.trace(ra.T @ rb) - 1.0) / 2.0
+    return bool(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) < _SAME_TURN_DEG)
+
+
 def relocalize(
     services: Services,
     *,
@@ -392,7 +409,14 @@ def relocalize(
     query = resize_for_network([rgb], net_size)[0]
     t_embed = time.perf_counter()
     given_camera = None if camera is None else camera.scaled(*net_size)
-    embedding = pipeline.embed(query[None], version, camera=given_camera, mount=mount)[0]
+    first_mount = mount
+    if mount is None and kf.usual_session is not None:
+        # turned as the map's usual session's camera is, where it may be the query's, so that the
+        # turn the nearest keyframe's session gives below most often needs no second embedding
+        usual = kf.cameras.get(kf.usual_session)
+        if given_camera is None or (usual is not None and same_camera(usual[0].scaled(*net_size), given_camera)):
+            first_mount = kf.mounts.get(kf.usual_session)
+    embedding = pipeline.embed(query[None], version, camera=given_camera, mount=first_mount)[0]
     t_embed = time.perf_counter() - t_embed
     index = _FaissAdapter(services, map_id, keyframes)
     vo_seconds = [0.0]
@@ -422,7 +446,7 @@ def relocalize(
         if mount is None:
             alike = [int(i) for i in known if camera is None or same_camera(session_camera(int(i))[0], query_camera)]
             mount = kf.mounts.get(session_of(alike[0])) if alike else None
-        if (camera is None and not is_canonical(query_camera)) or mount is not None:
+        if (camera is None and not is_canonical(query_camera)) or not _same_turn(mount, first_mount):
             # taken, as far as we know, with that session's camera or turn: seen through the encoder's
             t0 = time.perf_counter()
             embedding = pipeline.embed(query[None], version, camera=query_camera, mount=mount)[0]

@@ -32,7 +32,15 @@ def test_the_mean_is_over_streets_per_figure() -> None:
 
 def test_each_combination_of_the_switches_runs_with_its_environment() -> None:
     assert variants({"settle_road": "on", "reject_moving": "on"}) == [
-        ("default", {"ATDN_VO_SETTLE_ROAD": "true", "ATDN_VO_REJECT_MOVING": "true", "ATDN_VO_WARP_REFINE": "true"})
+        (
+            "default",
+            {
+                "ATDN_VO_SETTLE_ROAD": "true",
+                "ATDN_VO_REJECT_MOVING": "true",
+                "ATDN_VO_WARP_REFINE": "true",
+                "ATDN_MOUNT_ESTIMATE_PAIRS": "100",
+            },
+        )
     ]
     both = variants({"settle_road": "on", "reject_moving": "both"})
     assert [label for label, _ in both] == ["moving rejected on", "moving rejected off"]
@@ -40,6 +48,7 @@ def test_each_combination_of_the_switches_runs_with_its_environment() -> None:
         "ATDN_VO_SETTLE_ROAD": "true",
         "ATDN_VO_REJECT_MOVING": "false",
         "ATDN_VO_WARP_REFINE": "true",
+        "ATDN_MOUNT_ESTIMATE_PAIRS": "100",
     }
     four = variants({"settle_road": "both", "reject_moving": "both"})
     assert len(four) == 4 and four[3][0] == "road settled off, moving rejected off"
@@ -47,3 +56,6 @@ def test_each_combination_of_the_switches_runs_with_its_environment() -> None:
     plain = variants({"settle_road": "on", "reject_moving": "on", "warp_refine": "both"})
     assert [label for label, _ in plain] == ["warp pass on", "warp pass off"]
     assert plain[1][1]["ATDN_VO_WARP_REFINE"] == "false"
+    turn = variants({"mount_estimate": "both"})
+    assert [label for label, _ in turn] == ["turn estimated on", "turn estimated off"]
+    assert [env["ATDN_MOUNT_ESTIMATE_PAIRS"] for _, env in turn] == ["100", "0"]

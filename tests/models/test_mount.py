@@ -92,7 +92,7 @@ def test_a_curve_is_read_along_its_heading_not_its_chord() -> None:
     assert heading.pitch_deg == pytest.approx(0.0, abs=1e-6)
 
 
-def test_sharp_turns_and_a_stopped_car_are_left_out() -> None:
+def test_sharp_turns_a_stopped_car_and_reversing_are_left_out() -> None:
     straight = _arc(50, 0.0, 1.0, heading_deg=3.0)
     # a car standing still, its VO translation noise pointing anywhere
     stopped = np.tile(straight[-1], (20, 1, 1))
@@ -100,7 +100,10 @@ def test_sharp_turns_and_a_stopped_car_are_left_out() -> None:
     stopped[:, :3, 3] += rng.normal(0.0, 0.02, (20, 3))
     sharp = _arc(30, 5.0, 1.0)
     sharp[:, :3, 3] += stopped[-1, :3, 3] - sharp[0, :3, 3]
-    heading = heading_of_motion(np.concatenate([straight, stopped, sharp]))
+    # and the car backing out the way it came
+    back = straight[::-1].copy()
+    back[:, :3, 3] += sharp[-1, :3, 3] - back[0, :3, 3]
+    heading = heading_of_motion(np.concatenate([straight, stopped, sharp, back]))
     assert heading is not None and heading.pairs == 49
     assert heading.yaw_deg == pytest.approx(-3.0, abs=1e-6)
     assert heading_of_motion(stopped) is None

@@ -12,6 +12,7 @@ from app.db.models import Frame, IdempotencyRecord, Keyframe
 from models import geometry as G
 from models.data.kitti import read_kitti_poses
 from models.keyframes import select_keyframes
+from tests.utils.drives import tiny_drive
 from tests.utils.service import Drive, frames_form
 
 
@@ -482,3 +483,36 @@ def test_a_turn_declared_by_no_one_is_estimated_from_the_drive(make_client, turn
     for start, stop in ((0, 16), (16, 32)):
         assert upload(off, plain["id"], turned_drive, start, stop).status_code == 200
     assert off.get(f"/v1/sessions/{plain['id']}").json()["mount_source"] is None
+
+
+@pytest.fixture(scope="module")
+def other_street(tmp_path_factory: pytest.TempPathFactory) -> Drive:
+    """32 frames of another procedural street (another world seed) at 416x128."""
+    root = tmp_path_factory.mktemp("other street")
+    tiny_drive(root, "00", seed=11, frames=32, width=416, height=128)
+    return Drive.open(root, "00")
+
+
+def test_a_query_ends_turned_as_its_nearest_keyframes_session_not_as_the_maps_usual_one(
+    client: TestClient, drive: Drive, other_street: Drive
+) -> None:
+    """A query that says nothing of its turn is embedded first as the map's usual session (the
+    one with the most keyframes, here on another street) is turned, and again where its nearest
+    keyframe's session is turned otherwise: a frame of the smaller, straight session still
+    finds itself."""
+    m = client.post("/v1/maps", json={"name": "two turns"}).json()
+    turned_camera = {**other_street.camera, "mount_yaw_deg": 4.0, "mount_pitch_deg": -3.0}
+    big = client.post(f"/v1/maps/{m['id']}/sessions", json={"vehicle_id": "big", "camera": turned_camera}).json()
+    big_body = upload(client, big["id"], other_street, 0, 32).json()
+    small = client.post(
+        f"/v1/maps/{m['id']}/sessions",
+        json={"vehicle_id": "small", "camera": {**drive.camera, "mount_yaw_deg": 0.0}},
+    ).json()
+    body = upload(client, small["id"], drive, 0, 8).json()
+    kfs = [f for f in body["frames"] if f["keyframe_id"] is not None]
+    assert 0 < body["keyframes_added"] < big_body["keyframes_added"]  # the big session is the map's usual one
+    for kf in kfs:
+        for data in ({}, {"camera": json.dumps(drive.camera)}):
+            files = {"image": ("q.png", drive.pngs[kf["index"]], "image/png")}
+            found = client.post(f"/v1/maps/{m['id']}/relocalize", files=files, data=data).json()
+            assert found["keyframe_id"] == kf["keyframe_id"] and found["distance"] < 1e-2, (kf, data)
