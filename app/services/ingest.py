@@ -262,17 +262,17 @@ def _ingest(
         timestamps=np.array([f.timestamp for f in meta.frames]),
         speed_track=speed_track,
     )
-    is_keyframe = {int(k) for k in out.keyframes}
+    embedding_of = {int(k): out.embeddings[j] for j, k in enumerate(out.keyframes)}
     new_frames = [
         repo.NewFrame(
             index=f.index,
             timestamp=f.timestamp,
             pose=out.poses[k],
             keyframe=repo.NewKeyframe(
-                embedding=out.embeddings[k],
+                embedding=embedding_of[k],
                 image_jpeg=encode_jpeg(images[k]),
             )
-            if k in is_keyframe
+            if k in embedding_of
             else None,
         )
         for k, f in enumerate(meta.frames)
@@ -328,8 +328,7 @@ def _ingest(
     t_index = time.perf_counter()
     pipeline.times.add("database", t_index - t_db, len(new_frames))
     if len(kf_ids):
-        order = sorted(is_keyframe)
-        services.index.add(map_id, kf_ids, out.embeddings[order])
+        services.index.add(map_id, kf_ids, out.embeddings)  # the keyframes' in frame order, as their ids
         services.note_added(map_id, len(kf_ids))
         services.worker_wake.set()
     pipeline.times.add("index", time.perf_counter() - t_index, len(new_frames))

@@ -69,9 +69,9 @@ class StageTimes:
 class BatchOutput:
     """What one upload batch becomes.
 
-    Shape: ``poses`` (N, 4, 4) session-frame T_session_camera; ``embeddings`` (N, D);
-    ``keyframes`` (K,) indices into the batch; ``speed_track`` what the session keeps for
-    its next batch's VO scale.
+    Shape: ``poses`` (N, 4, 4) session-frame T_session_camera; ``keyframes`` (K,) indices into
+    the batch, ascending; ``embeddings`` (K, D), the keyframes' in that order; ``speed_track``
+    what the session keeps for its next batch's VO scale.
     """
 
     poses: np.ndarray
@@ -332,12 +332,17 @@ class Pipeline:
             poses = np.stack(chain)
             if mount is None and mount_of_poses is not None:
                 mount = mount_of_poses(poses)
+            encoder = self.encoders.get(encoder_version)
             # seen through the encoder's own camera: another vehicle's keyframes embed as ours
-            embeddings = embed_images(
-                self.encoders.get(encoder_version), images, self.device, camera=intrinsics, mount=mount
-            )
+            if selector.conf.max_embedding_distance is None:
+                # the poses alone choose the keyframes: only they are embedded
+                keyframes = selector.update(poses) - (selector.frames_seen - n)
+                embeddings = embed_images(encoder, images[keyframes], self.device, camera=intrinsics, mount=mount)
+            else:
+                every = embed_images(encoder, images, self.device, camera=intrinsics, mount=mount)
+                keyframes = selector.update(poses, every) - (selector.frames_seen - n)
+                embeddings = every[keyframes]
             t2 = time.perf_counter()
-            keyframes = selector.update(poses, embeddings) - (selector.frames_seen - n)
             self.times.add("vo", t1 - t0, n)
             self.times.add("encoder", t2 - t1, n)
         return BatchOutput(poses=poses, embeddings=embeddings, keyframes=keyframes, speed_track=track)
