@@ -10,7 +10,7 @@ One function, :func:`ingest_frames`, owns the whole operation and its transactio
    ``HEARTBEAT`` while the request runs, and a claim whose heartbeat stopped for
    ``STALE_CLAIM`` (its process was killed) is taken over, so a vehicle's retry after a crash
    succeeds within seconds.
-3. Flow, VO and the encoder run on the whole batch at once. VO continues across batches from
+3. Flow and VO run on the whole batch at once, the encoder on its keyframes. VO continues across batches from
    the session's tail frame and speed track, which the database keeps, so it also continues
    across restarts. A session that declared no camera turn has it read from its drive
    (``models.mount``) once enough of its frame pairs tell it: that batch's frames and every
