@@ -124,9 +124,15 @@ class _MapPoses:
     # the sessions' cameras, each once, for the lens views (a fleet's map has a session a
     # drive and a handful of cameras); built on first use
     lenses: list[Intrinsics] | None = None
-    # the session with the most keyframes: a query that says nothing of its turn is embedded
-    # turned as that session's camera is first (most often the one it is turned as at the end)
-    usual_session: int | None = None
+    # session id -> its keyframes here, counted as they come (a full count at a million
+    # keyframes would cost each refresh tens of ms)
+    keyframe_counts: dict[int, int] = field(default_factory=dict)
+
+    @property
+    def usual_session(self) -> int | None:
+        """The session with the most keyframes: a query that says nothing of its turn is
+        embedded turned as this session's camera is first, most often the turn it ends with."""
+        return max(self.keyframe_counts, key=self.keyframe_counts.__getitem__) if self.keyframe_counts else None
 
     def distinct_cameras(self) -> list[Intrinsics]:
         if self.lenses is None:
@@ -179,17 +185,18 @@ class KeyframePoseCache:
                     }
                     mounts = {s.id: r for s in sessions if (r := s.mount_rotation) is not None}
             if len(rows.ids) or aligned is not cur.aligned:
-                sessions_of = np.concatenate([cur.sessions, rows.session_ids])
-                held, counts = np.unique(sessions_of, return_counts=True)
+                counts = dict(cur.keyframe_counts)
+                for sid, n in zip(*np.unique(rows.session_ids, return_counts=True), strict=True):
+                    counts[int(sid)] = counts.get(int(sid), 0) + int(n)
                 cur = _MapPoses(
                     np.concatenate([cur.ids, rows.ids]),
                     np.concatenate([cur.poses, to_homogeneous(rows.poses)]),
-                    sessions_of,
+                    np.concatenate([cur.sessions, rows.session_ids]),
                     revision,
                     aligned,
                     cameras,
                     mounts,
-                    usual_session=int(held[np.argmax(counts)]) if len(held) else None,
+                    keyframe_counts=counts,
                 )
             self._maps[map_id] = cur
             return cur
