@@ -114,13 +114,14 @@ def estimated_turn(seq: Any, weights: Path, frames: int, start: int = 0) -> dict
 
     from app.services.container import build_pipeline
     from bench._common import service_settings
+    from models.data.kitti import load_image
     from models.mount import heading_of_motion, mount_from_heading
-    from models.train.vo import load_grey_images
 
     with tempfile.TemporaryDirectory() as tmp:
         vo = build_pipeline(service_settings(Path(tmp), weights=weights, database_url=None)).vo
         stop = min(start + frames, len(seq))
-        images = load_grey_images(seq, vo.image_size)[start:stop]
+        # only the frames it reads, not the whole route's 4541
+        images = np.stack([load_image(p, vo.image_size, grey=True) for p in seq.image_paths[start:stop]])
         times = np.asarray(seq.times, dtype=np.float64)[start:stop]
         t0 = time.perf_counter()
         traj = vo.run(images, seq.intrinsics.scaled(*vo.image_size), times=times)
