@@ -41,7 +41,7 @@ bench: $(STAMP)
 	$(PY) -m bench.vo_moving --shared $(SHARED)
 	$(PY) -m bench.vo_drift --shared $(SHARED)
 	$(PY) -m bench.reloc --shared $(SHARED)
-	$(PY) -m bench.reloc_conditions --shared $(SHARED)
+	$(PY) -m bench.reloc_conditions --shared $(SHARED) --estimate-mount 150 --answers
 	$(PY) -m bench.reloc_refine --shared $(SHARED)
 	$(PY) -m bench.index_places --shared $(SHARED)
 	$(PY) -m bench.speed

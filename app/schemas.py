@@ -187,6 +187,12 @@ class RelocResponse(BaseModel):
         "centre where two keyframes' directions meet (two-keyframes); the rotation alone, the keyframe's "
         "position kept (rotation); nothing (none: tight, or the pair told nothing)"
     )
+    places_verified: int = Field(
+        description="how many candidate places had their geometry measured against the query: 0 with no "
+        "refinement (tight), 1 the best match alone; up to 3 where the best's pair told nothing, or it failed "
+        "the outlier test and its pair was weak, and the place whose motion the most correspondences fit was "
+        "answered"
+    )
     view: Literal["encoder", "lens", "pending"] = Field(
         description="where the query was matched: through the encoder's camera (encoder); in the view that it "
         "and a lens narrower than the encoder's both see, the query's or some keyframes' (lens); or without a "

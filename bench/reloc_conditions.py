@@ -33,6 +33,16 @@ position. For the encoder, the Fig. 6 outlier test as the service runs it (``rel
 without the VO step): the share of wrong answers (the best keyframe farther than 10 m) that it
 flags, and the share of right ones (within 5 m) that it flags wrongly.
 
+``--answers`` also scores the service's whole answer against the truth: the loose method with
+its refinement (``models.loops.pair_motion`` on the service's flow, the query's camera, the
+road under the keyframe's), query by query in two settings: ``now``, the service's (the places
+of a flagged or unrefined match checked by their geometry, ``LooseRelocConfig.verify_places``,
+and the pair's images equalized, ``LoopConfig.equalize``), and ``before`` (the best match
+alone, its images as taken). For each: the answer's position error (median, p90, and the share
+within 1, 5 and 10 m), how it was refined, how many places were measured, whether the answer
+is the embedding's best, the time of the search and refinement, and the outlier flags of wrong
+and right answers.
+
 The renders are cached beside the held-out ones (``--work``): about a minute each here.
 """
 
@@ -183,6 +193,71 @@ def outlier_rates(keyframes: Any, index: Any, q_emb: np.ndarray, q_pos: np.ndarr
     }
 
 
+def answer_errors(
+    keyframes: Any,
+    index: Any,
+    q_emb: np.ndarray,
+    q_images: np.ndarray,
+    q_poses: np.ndarray,
+    kf_intrinsics: Any,
+    q_intrinsics: Any,
+    camera_height_m: float,
+) -> dict[str, Any]:
+    """The service's loose answers, refined, with and without the places checked by their
+    geometry, query by query (see the module docstring)."""
+    import dataclasses
+
+    from models.flow import flow_from_key
+    from models.loops import RELOC_PAIR_CONFIG, pair_motion
+    from models.reloc import LooseRelocConfig, relocalize_loose
+
+    flow = flow_from_key("dis-fine")  # the service's VO flow
+    settings = {
+        "now": (LooseRelocConfig(), RELOC_PAIR_CONFIG),
+        # before 24 December (a sixteenth session): the best match alone, its images as taken
+        "before": (LooseRelocConfig(verify_places=0), dataclasses.replace(RELOC_PAIR_CONFIG, equalize=False)),
+    }
+    found: dict[str, dict[str, list[Any]]] = {
+        name: {"error": [], "method": [], "places": [], "moved": [], "flagged": [], "ms": []} for name in settings
+    }
+    for e, image, T in zip(q_emb, q_images, q_poses, strict=True):
+        for name, (conf, pair_conf) in settings.items():
+
+            def motion(kf_id: int, a: np.ndarray, b: np.ndarray, pair_conf: Any = pair_conf) -> Any:
+                return pair_motion(flow, a, b, kf_intrinsics, camera_height_m, q_intrinsics, pair_conf)
+
+            t0 = time.perf_counter()
+            r = relocalize_loose(
+                keyframes, query_embedding=e, query_image=image, index=index, pair_motion_fn=motion, conf=conf
+            )
+            f = found[name]
+            f["ms"].append((time.perf_counter() - t0) * 1000)
+            f["error"].append(float(np.linalg.norm(r.pose[:3, 3] - T[:3, 3])))
+            f["method"].append(r.method)
+            f["places"].append(r.places_verified)
+            f["moved"].append(r.keyframe_id != r.candidates[0][0])
+            f["flagged"].append(r.is_outlier)
+    out: dict[str, Any] = {}
+    for name, f in found.items():
+        err, flagged = np.array(f["error"]), np.array(f["flagged"])
+        wrong, right = err > 10.0, err <= 5.0
+        methods, counts = np.unique(f["method"], return_counts=True)
+        out[name] = {
+            "median_m": round(float(np.median(err)), 3),
+            "p90_m": round(float(np.percentile(err, 90)), 3),
+            **{f"within_{r:g}m": round(float((err <= r).mean()), 3) for r in (1.0, 5.0, 10.0)},
+            "methods": {str(m): int(c) for m, c in zip(methods, counts, strict=True)},
+            "places_mean": round(float(np.mean(f["places"])), 3),
+            "moved": int(np.sum(f["moved"])),
+            "ms_p50": round(float(np.median(f["ms"])), 2),
+            "ms_mean": round(float(np.mean(f["ms"])), 2),
+            "wrong_answers": int(wrong.sum()),
+            "wrong_flagged": None if not wrong.any() else round(float(flagged[wrong].mean()), 3),
+            "right_flagged": None if not right.any() else round(float(flagged[right].mean()), 3),
+        }
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     heldout_arguments(parser)
@@ -210,6 +285,11 @@ def main(argv: list[str] | None = None) -> None:
         metavar="N",
         help="declare no turn: estimate every drive's (the map's too) from VO over its first N frames, as the "
         "service does for a session that declares none",
+    )
+    parser.add_argument(
+        "--answers",
+        action="store_true",
+        help="score the service's refined answers too, with and without the places checked by their geometry",
     )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "reloc_conditions.json")
     args = parser.parse_args(argv)
@@ -247,7 +327,12 @@ def main(argv: list[str] | None = None) -> None:
         turned_map = to_camera(map_images, CANONICAL_CAMERA, mount=map_mount)
         indexes["thumbnails_resampled"] = BruteForceIndex(thumbnail_descriptors(turned_map))
         indexes["hog_resampled"] = BruteForceIndex(hog_descriptors(turned_map))
-    keyframes = KeyframeSet(poses=poses[kf], ids=np.arange(len(kf)), embeddings=map_desc["encoder"])
+    keyframes = KeyframeSet(
+        poses=poses[kf],
+        ids=np.arange(len(kf)),
+        embeddings=map_desc["encoder"],
+        images=map_images if args.answers else None,
+    )
 
     results: dict[str, Any] = {}
     for variant in chosen:
@@ -335,6 +420,26 @@ def main(argv: list[str] | None = None) -> None:
             f"flags: wrong {o['wrong_flagged']} of {o['wrong_answers']}, right {o['right_flagged']}",
             flush=True,
         )
+        if args.answers:
+            t_answers = time.perf_counter()
+            row["answers"] = answer_errors(
+                keyframes,
+                view_index if view is not None else indexes["encoder"],
+                q_desc["encoder"],
+                q_images,
+                seq.require_poses()[q],
+                base.intrinsics.scaled(*SERVICE_IMAGE_SIZE),
+                seq.intrinsics.scaled(*SERVICE_IMAGE_SIZE),
+                1.65,  # the map's (KITTI's) camera height: the road is fitted under the keyframe's camera
+            )
+            a, b = row["answers"]["now"], row["answers"]["before"]
+            print(
+                f"   answers within 5 m: now {a['within_5m']:.3f} (median {a['median_m']:.2f} m, "
+                f"{a['places_mean']:.2f} places, {a['moved']} moved, {a['ms_mean']:.1f} ms), before "
+                f"{b['within_5m']:.3f} (median {b['median_m']:.2f} m, {b['ms_mean']:.1f} ms) "
+                f"({time.perf_counter() - t_answers:.0f} s)",
+                flush=True,
+            )
     write_json(
         args.json,
         {

@@ -480,6 +480,9 @@ class RelocResult:
     # lens, its own or some keyframes') or "pending" (such a view still being built); None
     # from an older service
     view: str | None = None
+    # how many candidate places had their geometry measured (1: the best alone); None from an
+    # older service
+    places_verified: int | None = None
 
     @classmethod
     def from_json(cls, data: object, what: str = "relocalize") -> RelocResult:
@@ -497,6 +500,7 @@ class RelocResult:
             session_id=f.opt_integer("session_id"),
             aligned=f.flag("aligned", None),
             view=f.text("view", None),
+            places_verified=f.opt_integer("places_verified"),
         )
 
 

@@ -76,6 +76,14 @@ class LoopConfig:
     # held-out route's revisit pairs the refined rotation was the same as from all of them, in
     # half the time (BENCHMARKS §12b); relocalization uses 500, the loop closer all of them
     essential_sample: int | None = None
+    # where fewer than min_points correspondences close the round trip, the flow again on each
+    # image's grey levels equalized (cv2.equalizeHist), so that two drives under other light
+    # still match: on the held-out route's dusk, 180 of 200 pairs at the right place found
+    # their motion equalized, against 20 as taken (BENCHMARKS §12i). Only then: equalized
+    # everywhere, more of the other lane's pairs took the road's scale for their sideways
+    # baseline, and its answers' median error went 0.51 -> 0.65 m. Relocalization does; the
+    # loop closer, whose pairs mostly share one drive's light, does not (not measured there)
+    equalize: bool = False
     # the points no static point could be (models.epipolar.moving_points) left out of the fit;
     # off: on relocalization's pairs, which start from MAGSAC, it changed nothing (BENCHMARKS §3)
     reject_moving: bool = False
@@ -252,19 +260,16 @@ def verify_relative_pose(
         image_a = to_camera(image_a[None], intrinsics, view)[0]
         image_b = to_camera(image_b[None], intrinsics_b, view)[0]
         intrinsics, intrinsics_b = view, None
-    if conf.fb_check:
-        fwd, bwd = (f[0] for f in forward_backward(flow, image_a[None], image_b[None]))
-    else:
-        fwd, bwd = flow(image_a[None], image_b[None])[0], None
-    p1, p2 = consistent_points(fwd, bwd, step=4, max_fb_px=conf.max_fb_px)
-    if bwd is not None and p1.shape[1] < conf.min_points and conf.fallback_fb_px > conf.max_fb_px:
-        p1, p2 = consistent_points(fwd, bwd, step=4, max_fb_px=conf.fallback_fb_px)
+    p1, p2 = _correspondences(flow, image_a, image_b, conf)
+    equalized = conf.equalize and p1.shape[1] < conf.min_points
+    if equalized:
+        p1, p2 = _correspondences(flow, equalized_grey(image_a), equalized_grey(image_b), conf)
     if intrinsics_b is not None and intrinsics_b != intrinsics:
         H = intrinsics.K @ np.linalg.inv(intrinsics_b.K)
         q = H @ np.vstack([p2, np.ones(p2.shape[1])])
         p2 = q[:2] / q[2]
     n = int(p1.shape[1])
-    stats: dict[str, float] = {"points": float(n)}
+    stats: dict[str, float] = {"points": float(n), "equalized": float(equalized)}
     if n < conf.min_points:
         return Verification(False, "too few consistent correspondences", None, stats)
     parallax = float(np.median(np.linalg.norm(p2 - p1, axis=0)))
@@ -306,13 +311,39 @@ def verify_relative_pose(
     return Verification(True, "ok", make_pose(R, t_unit * scale), stats, motion)
 
 
+def _correspondences(
+    flow: FlowFn, image_a: np.ndarray, image_b: np.ndarray, conf: LoopConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """The flow's correspondences (2, N) each way between two images that close its round
+    trip (or all of the forward flow's, without ``fb_check``)."""
+    if conf.fb_check:
+        fwd, bwd = (f[0] for f in forward_backward(flow, image_a[None], image_b[None]))
+    else:
+        fwd, bwd = flow(image_a[None], image_b[None])[0], None
+    p1, p2 = consistent_points(fwd, bwd, step=4, max_fb_px=conf.max_fb_px)
+    if bwd is not None and p1.shape[1] < conf.min_points and conf.fallback_fb_px > conf.max_fb_px:
+        p1, p2 = consistent_points(fwd, bwd, step=4, max_fb_px=conf.fallback_fb_px)
+    return p1, p2
+
+
 NO_ROAD = "no road plane for the metric scale"
+
+
+def equalized_grey(image: np.ndarray) -> np.ndarray:
+    """An RGB image (H, W, 3) uint8 as grey (H, W) with its histogram equalized: the flow then
+    compares the two images' ranks of brightness, which a change of light moves far less than
+    the levels themselves."""
+    import cv2
+
+    return cv2.equalizeHist(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))
+
 
 # relocalization's pairs: a keyframe and a query from anywhere near it, often another lane, so
 # the round trip may be looser than a loop's (0.15 px): at 0.5 px, 92 % of the held-out route's
-# other-lane pairs keep 250 points, against 58 % (BENCHMARKS §12b); and a query waits for its
-# answer, so MAGSAC works on 500 of the points
-RELOC_PAIR_CONFIG = LoopConfig(max_fb_px=0.5, essential_sample=500)
+# other-lane pairs keep 250 points, against 58 % (BENCHMARKS §12b); a query waits for its
+# answer, so MAGSAC works on 500 of the points; and it may come under other light than the
+# map's, so a pair that finds too few correspondences tries again on equalized images
+RELOC_PAIR_CONFIG = LoopConfig(max_fb_px=0.5, essential_sample=500, equalize=True)
 
 
 def session_neighbour(table: KeyframeTable, poses: np.ndarray, row: int, conf: LoopConfig) -> int | None:
@@ -377,14 +408,18 @@ def pair_motion(
     no guess of the motion, so that a query from another lane or another vehicle is measured
     as well as one from the same track. Metric where the verification accepts; the rotation
     and direction where only the scale or the baseline's plausibility failed; nothing else.
+    ``support`` counts the correspondences that fit the motion found.
     """
     v = verify_relative_pose(
         flow, kf_image, query_image, kf_intrinsics, kf_camera_height_m, conf, intrinsics_b=query_intrinsics
     )
+    # the consistent correspondences the fitted motion keeps: what ranks the places a query's
+    # candidates are (models.reloc, "Places checked by their geometry")
+    support = round(v.stats.get("points", 0.0) * v.stats.get("inlier_share", 0.0))
     if v.accepted:
-        return PairMotion(T=v.T_a_b, reason=v.reason)
+        return PairMotion(T=v.T_a_b, reason=v.reason, support=support)
     if v.motion is not None:
-        return PairMotion(R=v.motion[0], t_unit=v.motion[1], reason=v.reason)
+        return PairMotion(R=v.motion[0], t_unit=v.motion[1], reason=v.reason, support=support)
     return PairMotion(reason=v.reason)
 
 

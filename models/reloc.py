@@ -55,6 +55,25 @@ the query's show of their relative motion, as a :class:`PairMotion`:
 On the held-out route's other lane, 2.6 m to the left, the keyframe alone is 2.8 m off (the
 lane), and the old VO refinement, whose net and gates know only a drive's forward steps, made
 its rotation worse: 4.5 degrees against the keyframe's 1.0 (BENCHMARKS §12b).
+
+Places checked by their geometry
+--------------------------------
+The embedding's best match is sometimes another place, or the right place a few metres too
+far along the road, where the next candidates hold the right one: under a changed world the
+right place is among the first five more often than it is first (BENCHMARKS §12). A pair at
+the right place finds a motion that hundreds of correspondences fit; a pair between two
+places seldom closes the flow's round trip at all. So where the best match's pair tells
+nothing, or it fails the outlier test and its pair is weak, the pairs of up to
+``verify_places`` more places among the search's neighbours are measured too (each place the
+nearest candidate more than ``far_m / 2`` from those before it), and the place whose motion
+the most correspondences fit
+(:attr:`PairMotion.support`) is answered, its keyframe refined as above. The confidence is
+then that keyframe's own, so an answer the embedding did not rank first is still flagged as
+an outlier: the geometry chose among places, it does not vouch for the answer. A match that
+passes the test and whose pair finds a motion costs nothing more, and so does a flagged one
+whose pair rests on ``verify_below_support`` correspondences or more: of the flagged matches
+whose pair found a motion on the held-out route's changed drives, 96 % of the wrong ones rested
+on fewer than 500 and 79 % of the right ones on more.
 """
 
 from __future__ import annotations
@@ -91,6 +110,13 @@ class PairMotion:
     R: np.ndarray | None = None
     t_unit: np.ndarray | None = None
     reason: str = ""
+    # the correspondences the motion rests on (those that fit it); 0 where there is no motion
+    support: int = 0
+
+    @property
+    def found(self) -> bool:
+        """Whether the pair told a motion, metric or up to scale."""
+        return self.T is not None or self.R is not None
 
 
 # (keyframe id, keyframe image, query image) -> what the pair shows; the id names the
@@ -366,9 +392,17 @@ class LooseRelocConfig:
     two_view_min_angle_deg: float = 10.0
     two_view_max_gap_m: float = 0.5
     two_view_max_gap_frac: float = 0.1
+    # where the best match is flagged, or its pair tells nothing, the pairs of up to this many
+    # more places among the search's neighbours are measured too, and the place whose motion the most
+    # correspondences fit is answered (see "Places checked by their geometry"); 0 = off
+    verify_places: int = 2
+    # ... but a flagged match whose pair holds only where it rests on fewer correspondences than
+    # this, twice the pair's minimum (models.loops.LoopConfig.min_points): a pair at the right
+    # place mostly has more, one at another place fewer (BENCHMARKS §12i)
+    verify_below_support: int = 500
 
     def __post_init__(self) -> None:
-        if self.k < 1 or self.far_m <= 0 or self.min_far_keyframes < 1:
+        if self.k < 1 or self.far_m <= 0 or self.min_far_keyframes < 1 or self.verify_places < 0:
             raise ConfigError(f"invalid LooseRelocConfig {self}")
         if min(self.ratio_temperature, self.z_temperature, self.distance_temperature) <= 0:
             raise ConfigError("LooseRelocConfig temperatures must be positive")
@@ -396,6 +430,8 @@ class RelocResult:
     candidates: list[tuple[int, float, np.ndarray]] = field(default_factory=list)
     ratio: float | None = None
     z_score: float | None = None
+    # how many candidate places had their pair measured: 0 without a refinement, 1 the best alone
+    places_verified: int = 0
 
 
 def _sigmoid(x: float) -> float:
@@ -512,11 +548,23 @@ def relocalize_loose(
         best_d, T_world_kf[:3, 3], all_d, all_pos, conf, neighbours=(wide_d, wide_poses[:, :3, 3])
     )
 
-    pose, method = T_world_kf.copy(), "loose"
+    pose, method, places = T_world_kf.copy(), "loose", 0
     kf_image = keyframes.image(best_id) if pair_motion_fn is not None and query_image is not None else None
     if pair_motion_fn is not None and query_image is not None and kf_image is not None:
+        q_image = _service_size(query_image)
+        m1 = pair_motion_fn(best_id, _service_size(kf_image), q_image)
+        row, motion, places = 0, m1, 1
+        doubtful = not m1.found or (confidence < 0.5 and m1.support < conf.verify_below_support)
+        if conf.verify_places > 0 and doubtful:
+            row, motion, places = _check_places(keyframes, pair_motion_fn, q_image, wide_ids, wide_poses, m1, conf)
+        if row:
+            best_id, best_d, T_world_kf = int(wide_ids[row]), float(wide_d[row]), wide_poses[row]
+            confidence, ratio, z = match_statistics(
+                best_d, T_world_kf[:3, 3], all_d, all_pos, conf, neighbours=(wide_d, wide_poses[:, :3, 3])
+            )
+        others = np.arange(len(wide_ids)) != row
         pose, method = _refine_by_pairs(
-            keyframes, pair_motion_fn, best_id, kf_image, _service_size(query_image), wide_ids, wide_poses, conf
+            keyframes, pair_motion_fn, T_world_kf, motion, q_image, wide_ids[others], wide_poses[others], conf
         )
     candidates = [(int(i), float(d), p.copy()) for i, d, p in zip(top_ids, top_d, top_poses, strict=True)]
     return RelocResult(
@@ -529,7 +577,40 @@ def relocalize_loose(
         candidates=candidates,
         ratio=ratio,
         z_score=z,
+        places_verified=places,
     )
+
+
+def _check_places(
+    keyframes: KeyframeSet,
+    pair_motion_fn: PairMotionFn,
+    query_image: np.ndarray,
+    wide_ids: np.ndarray,
+    wide_poses: np.ndarray,
+    m1: PairMotion,
+    conf: LooseRelocConfig,
+) -> tuple[int, PairMotion, int]:
+    """The place whose pair the most correspondences fit, of the best and up to
+    ``conf.verify_places`` more among the search's neighbours (best first): (its row among
+    them, its pair, the places measured). Each further place is the nearest candidate in
+    embedding distance that lies more than ``far_m / 2`` from every place before it. The best
+    keeps its place on a tie, and where no place's pair finds a motion."""
+    rows = [0]
+    best_row, best_motion = 0, m1
+    best_support = m1.support if m1.found else -1
+    for r in range(1, len(wide_ids)):
+        if len(rows) > conf.verify_places:
+            break
+        if any(np.linalg.norm(wide_poses[r, :3, 3] - wide_poses[p, :3, 3]) <= conf.far_m / 2 for p in rows):
+            continue
+        image = keyframes.image(int(wide_ids[r]))
+        if image is None:
+            continue
+        rows.append(r)
+        m = pair_motion_fn(int(wide_ids[r]), _service_size(image), query_image)
+        if m.found and m.support > best_support:
+            best_row, best_motion, best_support = r, m, m.support
+    return best_row, best_motion, len(rows)
 
 
 def _plausible(T: np.ndarray | None, conf: LooseRelocConfig) -> bool:
@@ -544,9 +625,10 @@ def _plausible(T: np.ndarray | None, conf: LooseRelocConfig) -> bool:
 def _second_keyframe(
     best: np.ndarray, wide_ids: np.ndarray, wide_poses: np.ndarray, conf: LooseRelocConfig
 ) -> int | None:
-    """The first candidate after the best that sees the same place from elsewhere: 1-10 m
-    from it, its optical axis within ``two_view_max_axis_deg`` of the best's."""
-    for i, T in zip(wide_ids[1:], wide_poses[1:], strict=True):
+    """The first of the other candidates (``wide_ids``, best first, without the answered one)
+    that sees the same place from elsewhere: 1-10 m from it, its optical axis within
+    ``two_view_max_axis_deg`` of the best's."""
+    for i, T in zip(wide_ids, wide_poses, strict=True):
         gap = float(np.linalg.norm(T[:3, 3] - best[:3, 3]))
         cos_axis = float(np.clip(T[:3, 2] @ best[:3, 2], -1.0, 1.0))
         if (
@@ -560,16 +642,16 @@ def _second_keyframe(
 def _refine_by_pairs(
     keyframes: KeyframeSet,
     pair_motion_fn: PairMotionFn,
-    best_id: int,
-    kf_image: np.ndarray,
+    T_w1: np.ndarray,
+    m1: PairMotion,
     query_image: np.ndarray,
-    wide_ids: np.ndarray,
-    wide_poses: np.ndarray,
+    other_ids: np.ndarray,
+    other_poses: np.ndarray,
     conf: LooseRelocConfig,
 ) -> tuple[np.ndarray, str]:
-    """The best keyframe's pose refined as the module's "Refinement" says: (T_world_query, method)."""
-    T_w1 = wide_poses[0]
-    m1 = pair_motion_fn(best_id, _service_size(kf_image), query_image)
+    """The answered keyframe's pose (``T_w1``, whose pair is ``m1``) refined as the module's
+    "Refinement" says, a second keyframe taken from the other candidates (``other_ids``, best
+    first) where it needs one: (T_world_query, method)."""
     if _plausible(m1.T, conf):
         assert m1.T is not None
         return T_w1 @ m1.T, "loose+vo"
@@ -577,14 +659,14 @@ def _refine_by_pairs(
         return T_w1.copy(), "loose"
     pose = T_w1.copy()
     pose[:3, :3] = T_w1[:3, :3] @ m1.R
-    second = _second_keyframe(T_w1, wide_ids, wide_poses, conf) if m1.t_unit is not None else None
+    second = _second_keyframe(T_w1, other_ids, other_poses, conf) if m1.t_unit is not None else None
     image2 = keyframes.image(second) if second is not None else None
     if second is None or image2 is None or m1.t_unit is None:
         return pose, "loose+rotation"
     m2 = pair_motion_fn(second, _service_size(image2), query_image)
     if m2.t_unit is None or m2.R is None:
         return pose, "loose+rotation"
-    T_w2 = wide_poses[int(np.flatnonzero(wide_ids == second)[0])]
+    T_w2 = other_poses[int(np.flatnonzero(other_ids == second)[0])]
     T_1q = two_view_pose(
         (m1.R, m1.t_unit),
         m2.t_unit,

@@ -5,7 +5,8 @@
   request, counts it by method, route template and status, and logs one line for it.
 * ``/metrics`` renders one registry per app (tests build many apps in one process): the
   request metrics above, plus a collector that reads the service's own counters at scrape
-  time: frames ingested, keyframes added, relocalizations by outcome, seconds and frames per
+  time: frames ingested, keyframes added, relocalizations by outcome (and the candidate places
+  whose geometry they measured, and the answers it moved), seconds and frames per
   pipeline stage (decode, flow, VO net, essential refinement, encoder, database, index), the
   vectors each loaded index holds, and the map-building worker's lag per map.
 * ``JsonFormatter`` makes every log record one JSON object (``--log-format json``, the
@@ -103,6 +104,14 @@ class _ServiceCollector:
         for outcome in ("match", "outlier"):
             reloc.add_metric([outcome], c.relocalizations.get(outcome, 0))
         yield reloc
+        yield CounterMetricFamily(
+            "atdn_reloc_places_verified", "Candidate places whose geometry queries measured", value=c.places_verified
+        )
+        yield CounterMetricFamily(
+            "atdn_reloc_answers_moved",
+            "Relocalization answers the geometry moved off the embedding's best match",
+            value=c.answers_moved,
+        )
         seconds = CounterMetricFamily("atdn_stage_seconds", "Seconds spent per pipeline stage", labels=["stage"])
         frames = CounterMetricFamily("atdn_stage_frames", "Frames through each pipeline stage", labels=["stage"])
         stage_s, counts = self.services.pipeline.times.snapshot()

@@ -42,6 +42,14 @@ class Settings(BaseSettings):
         description="Relocalization's outlier test reads the distances to at most this many keyframes of a map "
         "(an even stride past it), so a query's cost stays flat as the map grows.",
     )
+    reloc_verify_places: int = Field(
+        default=2,
+        ge=0,
+        le=8,
+        description="Where a query's best match's pair tells nothing, or the match fails the outlier test and "
+        "its pair is weak, the pairs of up to this many more candidate places are measured, and the place whose "
+        "motion the most correspondences fit is answered (0: the best match alone).",
+    )
 
     keyframe_image_cache: int = Field(
         default=256,

@@ -31,6 +31,8 @@ class Counters:
     frames_ingested: int = 0
     keyframes_added: int = 0
     relocalizations: dict[str, int] = field(default_factory=dict)  # outcome -> count
+    places_verified: int = 0  # candidate places whose pair a query measured
+    answers_moved: int = 0  # answers the geometry moved off the embedding's best match
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def ingested(self, frames: int, keyframes: int) -> None:
@@ -38,9 +40,11 @@ class Counters:
             self.frames_ingested += frames
             self.keyframes_added += keyframes
 
-    def relocalized(self, outcome: str) -> None:
+    def relocalized(self, outcome: str, places_verified: int = 0, moved: bool = False) -> None:
         with self._lock:
             self.relocalizations[outcome] = self.relocalizations.get(outcome, 0) + 1
+            self.places_verified += places_verified
+            self.answers_moved += int(moved)
 
 
 @dataclass

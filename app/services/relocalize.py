@@ -520,7 +520,7 @@ def relocalize(
         query_image=query,
         index=index if in_view is None else in_view,
         pair_motion_fn=pair if method == "loose" else None,
-        conf=LooseRelocConfig(k=k),
+        conf=LooseRelocConfig(k=k, verify_places=services.settings.reloc_verify_places),
     )
     pose = result.pose
     if method == "tight":
@@ -532,7 +532,8 @@ def relocalize(
         "vo": vo_seconds[0] * 1000,
         "total": (time.perf_counter() - t_start) * 1000,
     }
-    services.counters.relocalized("outlier" if result.is_outlier else "match")
+    moved = bool(result.candidates) and result.keyframe_id != result.candidates[0][0]
+    services.counters.relocalized("outlier" if result.is_outlier else "match", result.places_verified, moved)
     matched_session = None
     if result.keyframe_id is not None:
         matched_session = session_of(result.keyframe_id)
@@ -548,6 +549,7 @@ def relocalize(
         "method": method,
         "refined": result.method in ("loose+vo", "loose+two-view"),
         "refinement": REFINEMENTS[result.method],
+        "places_verified": result.places_verified,
         "view": view_state,
         "candidates": [{"keyframe_id": i, "distance": d, "pose": pose12(p)} for i, d, p in result.candidates],
     }, timings

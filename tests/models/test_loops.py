@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,7 @@ from models.data.synth.generate import generate_sequence
 from models.geometry import make_pose, rotation_angle, se3_inverse, so3_exp
 from models.loops import (
     NO_ROAD,
+    RELOC_PAIR_CONFIG,
     KeyframeTable,
     LoopConfig,
     LoopHypothesis,
@@ -78,6 +81,50 @@ def test_verification_without_the_flow_back_computes_one_direction_and_keeps_mor
     assert one.stats["points"] > both.stats["points"]  # nothing is dropped for its round trip
     truth = se3_inverse(first.require_poses()[40]) @ second.require_poses()[42]
     assert np.linalg.norm(one.T_a_b[:3, 3] - truth[:3, 3]) < 0.5
+
+
+@pytest.fixture(scope="module")
+def dusk_pass(tmp_path_factory: pytest.TempPathFactory) -> KittiSequence:
+    """``two_passes``' street driven again at dusk: the light, not the place, changed."""
+    root = tmp_path_factory.mktemp("dusk")
+    generate_sequence(
+        root,
+        "02",
+        frames=80,
+        width=416,
+        height=128,
+        seed=12,
+        photometric=True,
+        photo_seed=5,
+        progress=False,
+        condition="dusk",
+    )
+    return KittiSequence.open(root, "02")
+
+
+def test_equalized_images_let_a_pair_under_other_light_find_its_motion(two_passes, dusk_pass, flow) -> None:  # type: ignore[no-untyped-def]
+    day, gt_day, gt_dusk = two_passes[0], two_passes[0].require_poses(), dusk_pass.require_poses()
+    pairs = ((20, 21), (40, 42), (55, 54), (30, 30), (10, 12), (65, 66))
+    found = {False: 0, True: 0}
+    for equalize in (False, True):
+        conf = dataclasses.replace(RELOC_PAIR_CONFIG, equalize=equalize)
+        for i, j in pairs:
+            v = verify_relative_pose(flow, _rgb(day, i), _rgb(dusk_pass, j), day.intrinsics, 1.65, conf)
+            found[equalize] += v.motion is not None
+            if v.accepted:
+                truth = se3_inverse(gt_day[i]) @ gt_dusk[j]
+                assert np.linalg.norm(v.T_a_b[:3, 3] - truth[:3, 3]) < 0.5, (equalize, i, j)
+                assert np.degrees(rotation_angle(v.T_a_b[:3, :3].T @ truth[:3, :3])) < 0.5, (equalize, i, j)
+    # as taken, the dark frames close almost no round trip with the day's
+    assert found[False] <= 1 and found[True] >= 4, found
+    # a pair whose correspondences close as taken is not asked again: the same answer
+    a, b = _rgb(day, 40), _rgb(two_passes[1], 42)
+    now = verify_relative_pose(flow, a, b, day.intrinsics, 1.65, RELOC_PAIR_CONFIG)
+    taken = verify_relative_pose(
+        flow, a, b, day.intrinsics, 1.65, dataclasses.replace(RELOC_PAIR_CONFIG, equalize=False)
+    )
+    assert now.accepted and now.stats["equalized"] == 0.0
+    np.testing.assert_array_equal(now.T_a_b, taken.T_a_b)
 
 
 def test_verification_rejects_look_alike_places(two_passes, flow) -> None:  # type: ignore[no-untyped-def]

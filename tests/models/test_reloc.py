@@ -291,6 +291,112 @@ def test_a_pair_that_tells_nothing_leaves_the_keyframe_pose(smooth_map):
     np.testing.assert_array_equal(res.pose, smooth_map.poses[12])
 
 
+class PlaceGeometry:
+    """Stands in for ``models.loops.pair_motion`` where only the keyframes near ``truth`` see
+    the query's place: their pairs find a metric motion that ``support`` correspondences fit,
+    every other pair finds nothing."""
+
+    def __init__(self, poses: np.ndarray, truth: int, support: int = 800, near_m: float = 3.0) -> None:
+        self.poses, self.truth, self.support, self.near_m = poses, truth, support, near_m
+        self.asked: list[int] = []
+        self.T_rel = G.make_pose(G.so3_exp(np.array([0.0, 0.01, 0.0])), [0.2, 0.0, 0.8])
+
+    def __call__(self, keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
+        assert kf_image[0, 0, 0] == keyframe_id
+        self.asked.append(keyframe_id)
+        gap = np.linalg.norm(self.poses[keyframe_id, :3, 3] - self.poses[self.truth, :3, 3])
+        if gap > self.near_m:
+            return PairMotion(reason="too few consistent correspondences")
+        return PairMotion(T=self.T_rel, reason="ok", support=self.support)
+
+
+def _aliased(smooth_map: SmoothMap) -> tuple[KeyframeSet, np.ndarray]:
+    """The smooth map with its images, and a query equally like keyframes 20 and 150 (195 m
+    apart), a little more like 20: the outlier test flags it."""
+    n = len(smooth_map.poses)
+    kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings, images=kf_images(n))
+    q = 1.02 * smooth_map.embeddings[20] + smooth_map.embeddings[150]
+    return kfs, q / np.linalg.norm(q)
+
+
+def test_a_flagged_match_whose_pair_fails_is_answered_by_the_place_whose_pair_holds(smooth_map):
+    kfs, q = _aliased(smooth_map)
+    geometry = PlaceGeometry(smooth_map.poses, truth=150)
+    res = relocalize_loose(kfs, query_embedding=q, query_image=kf_images(1)[0], pair_motion_fn=geometry)
+    first = geometry.asked[0]
+    assert abs(first - 20) <= 2  # the embedding's best is the look-alike place
+    # the next place is a keyframe near 150, not a neighbour of the best
+    assert abs(res.keyframe_id - 150) <= 2 and res.method == "loose+vo"
+    np.testing.assert_allclose(res.pose, smooth_map.poses[res.keyframe_id] @ geometry.T_rel, atol=1e-12)
+    assert res.places_verified == len(geometry.asked) >= 2
+    assert all(
+        np.linalg.norm(smooth_map.poses[a, :3, 3] - smooth_map.poses[b, :3, 3]) > 5.0
+        for i, a in enumerate(geometry.asked)
+        for b in geometry.asked[:i]
+    )
+    # the answer is not the embedding's first: still flagged, with its own distance
+    assert res.is_outlier and res.distance > float(np.linalg.norm(smooth_map.embeddings[first] - q)) - 1e-6
+    assert res.distance == pytest.approx(float(np.linalg.norm(smooth_map.embeddings[res.keyframe_id] - q)), rel=1e-5)
+    assert res.candidates[0][0] == first  # the candidates keep the embedding's order
+
+
+def test_a_flagged_match_whose_pair_holds_weakly_keeps_its_place_unless_another_holds_better(smooth_map):
+    kfs, q = _aliased(smooth_map)
+    T_rel = G.make_pose(np.eye(3), [0.1, 0.0, 0.5])
+    # every place's pair holds on 300 correspondences, under the 500 a flagged match needs; the
+    # best's on as many (a tie: it stays), on more, and on fewer (the next place wins)
+    for support_at_best, stays in ((300, True), (400, True), (250, False)):
+        asked: list[int] = []
+
+        def pairs(
+            i: int, a: np.ndarray, b: np.ndarray, s: int = support_at_best, asked: list[int] = asked
+        ) -> PairMotion:
+            asked.append(i)
+            return PairMotion(T=T_rel, reason="ok", support=s if len(asked) == 1 else 300)
+
+        res = relocalize_loose(kfs, query_embedding=q, query_image=kf_images(1)[0], pair_motion_fn=pairs)
+        assert res.is_outlier and res.places_verified == len(asked) == 3
+        assert (res.keyframe_id == asked[0]) == stays, (support_at_best, asked, res.keyframe_id)
+        np.testing.assert_allclose(res.pose, smooth_map.poses[res.keyframe_id] @ T_rel, atol=1e-12)
+
+
+def test_a_flagged_match_whose_pair_holds_strongly_asks_no_other_place(smooth_map):
+    kfs, q = _aliased(smooth_map)
+    geometry = PlaceGeometry(smooth_map.poses, truth=20, support=500)
+    res = relocalize_loose(kfs, query_embedding=q, query_image=kf_images(1)[0], pair_motion_fn=geometry)
+    assert res.is_outlier and len(geometry.asked) == 1 == res.places_verified
+    assert abs(res.keyframe_id - 20) <= 2 and res.method == "loose+vo"
+
+
+def test_a_match_that_passes_and_whose_pair_holds_asks_no_other_place(smooth_map):
+    n = len(smooth_map.poses)
+    kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings, images=kf_images(n))
+    geometry = PlaceGeometry(smooth_map.poses, truth=60)
+    res = relocalize_loose(
+        kfs, query_embedding=smooth_map.embeddings[60], query_image=kf_images(1)[0], pair_motion_fn=geometry
+    )
+    assert geometry.asked == [60] and res.places_verified == 1 and not res.is_outlier
+
+
+def test_a_passing_match_whose_pair_tells_nothing_is_checked_against_other_places(smooth_map):
+    n = len(smooth_map.poses)
+    kfs = KeyframeSet(poses=smooth_map.poses, embeddings=smooth_map.embeddings, images=kf_images(n))
+    geometry = PlaceGeometry(smooth_map.poses, truth=150)  # no place near 60 holds
+    res = relocalize_loose(
+        kfs, query_embedding=smooth_map.embeddings[60], query_image=kf_images(1)[0], pair_motion_fn=geometry
+    )
+    # the next places are asked; none near 150 is among them, so the best stays, unrefined
+    assert res.places_verified == 3 == len(geometry.asked) and res.keyframe_id == 60 and res.method == "loose"
+    off = relocalize_loose(
+        kfs,
+        query_embedding=smooth_map.embeddings[60],
+        query_image=kf_images(1)[0],
+        pair_motion_fn=PlaceGeometry(smooth_map.poses, truth=150),
+        conf=LooseRelocConfig(verify_places=0),
+    )
+    assert off.places_verified == 1 and off.keyframe_id == 60
+
+
 def test_rays_meet_where_they_should_and_not_when_parallel_or_behind():
     c1, c2 = np.zeros(3), np.array([2.0, 0.0, 0.0])
     target = np.array([1.0, 0.0, 5.0])

@@ -29,10 +29,14 @@ def test_metrics_count_uploads_relocalizations_and_requests(client: TestClient, 
     files, data = frames_form(drive, 0, 8)
     body = client.post(f"/v1/sessions/{session_id}/frames", files=files, data=data).json()
     map_id = client.get(f"/v1/sessions/{session_id}").json()["map_id"]
+    places = 0
     for _ in range(2):  # the same query twice: its keyframe's image is read once, then remembered
         r = client.post(f"/v1/maps/{map_id}/relocalize", files={"image": ("q.png", drive.pngs[3], "image/png")})
         assert r.status_code == 200
+        places += r.json()["places_verified"]
     m = _samples(client.get("/metrics").text)
+    assert places >= 2 and m[("atdn_reloc_places_verified_total", ())] == places
+    assert m[("atdn_reloc_answers_moved_total", ())] == 0  # a frame of the map's own drive
     assert m[("atdn_frames_ingested_total", ())] == 8
     assert m[("atdn_keyframes_added_total", ())] == body["keyframes_added"] > 0
     outcomes = {o: m[("atdn_relocalizations_total", (("outcome", o),))] for o in ("match", "outlier")}

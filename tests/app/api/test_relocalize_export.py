@@ -39,6 +39,7 @@ def test_a_keyframe_finds_itself(client: TestClient, mapped: dict, drive: Drive)
     assert [c["distance"] for c in ans["candidates"]] == sorted(c["distance"] for c in ans["candidates"])
     assert ans["method"] == "loose"
     assert ans["refined"] is True and ans["refinement"] == "pair"
+    assert ans["places_verified"] == 1  # a match that stands out, whose pair holds: no other place asked
     # a keyframe against itself is the same viewpoint: the answer is the keyframe's pose
     np.testing.assert_allclose(np.array(ans["pose"])[[3, 7, 11]], np.array(kf["pose"])[[3, 7, 11]], atol=0.15)
 
