@@ -122,8 +122,8 @@ def main(argv: list[str] | None = None) -> None:
     intr = seq.intrinsics.scaled(*size)
     keyframes = KeyframeSet(poses=poses[kf], ids=np.arange(len(kf)), embeddings=emb[kf], images=images[kf])
 
-    def motion(kf_id: int, a: np.ndarray, b: np.ndarray) -> PairMotion:
-        return pair_motion(flow, a, b, intr, 1.65)
+    def motion(kf_id: int, a: np.ndarray, b: np.ndarray, *, equalized: bool = False) -> PairMotion:
+        return pair_motion(flow, a, b, intr, 1.65, equalized=equalized)
 
     t0 = time.perf_counter()
     head = train_reloc_head(emb[kf], poses[kf])

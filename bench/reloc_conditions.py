@@ -223,8 +223,12 @@ def answer_errors(
     for e, image, T in zip(q_emb, q_images, q_poses, strict=True):
         for name, (conf, pair_conf) in settings.items():
 
-            def motion(kf_id: int, a: np.ndarray, b: np.ndarray, pair_conf: Any = pair_conf) -> Any:
-                return pair_motion(flow, a, b, kf_intrinsics, camera_height_m, q_intrinsics, pair_conf)
+            def motion(
+                kf_id: int, a: np.ndarray, b: np.ndarray, *, equalized: bool = False, pair_conf: Any = pair_conf
+            ) -> Any:
+                return pair_motion(
+                    flow, a, b, kf_intrinsics, camera_height_m, q_intrinsics, pair_conf, equalized=equalized
+                )
 
             t0 = time.perf_counter()
             r = relocalize_loose(

@@ -119,8 +119,8 @@ def main(argv: list[str] | None = None) -> None:
 
             pair_conf = dataclasses.replace(RELOC_PAIR_CONFIG, fb_check=o.fb_check, reject_moving=o.reject_moving)
 
-            def motion(kf_id: int, a: np.ndarray, b: np.ndarray) -> Any:
-                return pair_motion(flow, a, b, intr, 1.65, conf=pair_conf)
+            def motion(kf_id: int, a: np.ndarray, b: np.ndarray, *, equalized: bool = False) -> Any:
+                return pair_motion(flow, a, b, intr, 1.65, conf=pair_conf, equalized=equalized)
 
             def refined(k: int, q_image: np.ndarray, q_embedding: np.ndarray) -> np.ndarray:
                 r = relocalize_loose(

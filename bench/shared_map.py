@@ -21,7 +21,8 @@ truth, with no scale; relocalization errors are against the truth, under that sa
    ``--mount estimated`` declares only the heights, and the service estimates every session's
    turn from its drive (``ATDN_MOUNT_ESTIMATE_PAIRS``, its default since 24 December, a
    fifteenth session); ``--mount off`` switches the estimate off, as before that (the turn
-   declared, or with ``--no-mount`` not).
+   declared, or with ``--no-mount`` not). A condition of ``bench.reloc_conditions`` in
+   ``--parts`` (``dusk``, ``fog``, ...) has B drive under it: another light or weather than A's.
 3. **Cost**: worker seconds per keyframe; ingest frames/s with the worker thread on and off
    in the same run (in-process, batch 32).
 4. **The pose graph's design choices** on the one-drive graph: Pose3 against Sim3, the robust
@@ -67,6 +68,7 @@ class Harness:
         settle_road: bool = True,
         reject_moving: bool = True,
         mount_estimate: bool = True,
+        loop_equalize: bool = True,
     ) -> None:
         from app.core.config import Settings
         from app.services.container import build_services
@@ -81,6 +83,7 @@ class Harness:
             vo_warp_refine=warp_refine,
             vo_settle_road=settle_road,
             vo_reject_moving=reject_moving,
+            loop_equalize=loop_equalize,
             **({} if mount_estimate else {"mount_estimate_pairs": 0}),
         )
         self.services = build_services(settings)
@@ -527,7 +530,8 @@ def main(argv: list[str] | None = None) -> None:
         "lane (two vehicles, B 2.6 m to the left: bench.reloc_conditions' other-lane render; not in the default), "
         "vehicle and narrow (two vehicles, B with bench.reloc_conditions' other vehicle's camera, 95 degrees "
         "wide, or its narrow vehicle's, 60 degrees, each with its mount height; narrow-first: the van first, "
-        "B KITTI's camera; not in the default)",
+        "B KITTI's camera; not in the default), and any of bench.reloc_conditions' conditions (morning, dusk, fog, "
+        "winter, ...: two vehicles, B under that condition; not in the default)",
     )
     parser.add_argument(
         "--no-mount",
@@ -541,6 +545,12 @@ def main(argv: list[str] | None = None) -> None:
         help="declared: B declares its turn and the service estimates the rest (A's); estimated: only the heights "
         "are declared, the service estimates every turn; off: no estimate (as before 24 December, a fifteenth "
         "session), B's turn declared unless --no-mount",
+    )
+    parser.add_argument(
+        "--no-loop-equalize",
+        action="store_true",
+        help="the worker's loop pairs that find too few correspondences are not run again on equalized images "
+        "(ATDN_LOOP_EQUALIZE=false, as before 24 December, a seventeenth session)",
     )
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "shared_map.json")
     parser.add_argument("--plot", type=Path, default=REPO / "runs" / "bench" / "shared_map.png")
@@ -565,6 +575,7 @@ def main(argv: list[str] | None = None) -> None:
             settle_road=not args.road_once,
             reject_moving=not args.keep_moving,
             mount_estimate=args.mount != "off" and not args.no_mount,
+            loop_equalize=not args.no_loop_equalize,
         )
         parts = set(args.parts.split(","))
         if "choices" in parts and "one" not in parts:
@@ -620,6 +631,16 @@ def main(argv: list[str] | None = None) -> None:
                     h, base, rig_seq, third, args.query_stride // 2 or 1, name=f"two-{part}", second_mount=mount
                 )
             print(json.dumps(rigs[part], indent=1), flush=True)
+        from bench.reloc_conditions import CONDITION_VARIANTS, Variant, render_variant
+
+        lit = {}  # B under another light or weather (bench.reloc_conditions' renders of it)
+        for condition in (c for c in CONDITION_VARIANTS if c in parts):
+            seq = KittiSequence.open(
+                args.work, render_variant(args.shared, args.work, Variant(condition, {"condition": condition}))
+            )
+            print(f"2d. two vehicles, B at {condition}", flush=True)
+            lit[condition] = two_vehicles(h, base, seq, third, args.query_stride // 2 or 1, name=f"two-{condition}")
+            print(json.dumps(lit[condition], indent=1), flush=True)
         if "cost" in parts:
             print("3. ingest with the worker on and off", flush=True)
             cost = ingest_cost(h, base)
@@ -642,6 +663,7 @@ def main(argv: list[str] | None = None) -> None:
             "two_vehicles_other_camera": rigs.get("vehicle"),
             "two_vehicles_narrow_camera": rigs.get("narrow"),
             "two_vehicles_narrow_camera_first": rigs.get("narrow-first"),
+            "two_vehicles_b_under_another_condition": lit or None,
             "ingest_cost": cost,
             "graph_choices": choices,
         },

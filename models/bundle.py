@@ -163,10 +163,12 @@ class OfflineMap:
             flow, size = self.vo.flow, self.vo.image_size
             query_camera = camera.scaled(*size)
 
-            def motion(keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
+            def motion(
+                keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray, *, equalized: bool = False
+            ) -> PairMotion:
                 cam, height = self._session_camera(keyframe_id)
                 h = camera_height_m if height is None else height
-                return pair_motion(flow, kf_image, query_image, cam.scaled(*size), h, query_camera)
+                return pair_motion(flow, kf_image, query_image, cam.scaled(*size), h, query_camera, equalized=equalized)
 
         return relocalize_loose(
             self.keyframes,

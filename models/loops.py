@@ -25,6 +25,7 @@ leaves its drift, and the pose graph's robust kernel is the last line, not the f
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -81,9 +82,15 @@ class LoopConfig:
     # still match: on the held-out route's dusk, 180 of 200 pairs at the right place found
     # their motion equalized, against 20 as taken (BENCHMARKS §12i). Only then: equalized
     # everywhere, more of the other lane's pairs took the road's scale for their sideways
-    # baseline, and its answers' median error went 0.51 -> 0.65 m. Relocalization does; the
-    # loop closer, whose pairs mostly share one drive's light, does not (not measured there)
+    # baseline, and its answers' median error went 0.51 -> 0.65 m. Relocalization does, and
+    # the service's loop closer (ATDN_LOOP_EQUALIZE, on by default): without it a vehicle at
+    # dusk never joined the day map of the held-out route (113.6 m), with it at 1.20 m, and
+    # one drive's own loops lost nothing (BENCHMARKS §8.00000000000)
     equalize: bool = False
+    # ... and the round trip the equalized images' correspondences must close within (at least
+    # max_fb_px): their flow is noisier. Between a day frame and a dusk one of a small street,
+    # 136-211 correspondences closed within 0.15 px and 512-841 within 0.5 (of 250 needed)
+    equalized_fb_px: float = 0.5
     # the points no static point could be (models.epipolar.moving_points) left out of the fit;
     # off: on relocalization's pairs, which start from MAGSAC, it changed nothing (BENCHMARKS §3)
     reject_moving: bool = False
@@ -236,6 +243,7 @@ def verify_relative_pose(
     camera_height_m: float,
     conf: LoopConfig,
     intrinsics_b: Intrinsics | None = None,
+    equalized: bool = False,
 ) -> Verification:
     """The metric relative pose T_a_b between two keyframe images, or why there is none.
 
@@ -260,10 +268,15 @@ def verify_relative_pose(
         image_a = to_camera(image_a[None], intrinsics, view)[0]
         image_b = to_camera(image_b[None], intrinsics_b, view)[0]
         intrinsics, intrinsics_b = view, None
-    p1, p2 = _correspondences(flow, image_a, image_b, conf)
-    equalized = conf.equalize and p1.shape[1] < conf.min_points
+    # with conf.equalize, ``equalized`` goes straight to the equalized greys: a caller that saw
+    # an earlier pair of the same two drives need them (a query's next places)
+    equalized = conf.equalize and equalized
+    if not equalized:
+        p1, p2 = _correspondences(flow, image_a, image_b, conf)
+        equalized = conf.equalize and p1.shape[1] < conf.min_points
     if equalized:
-        p1, p2 = _correspondences(flow, equalized_grey(image_a), equalized_grey(image_b), conf)
+        loose = dataclasses.replace(conf, max_fb_px=max(conf.max_fb_px, conf.equalized_fb_px))
+        p1, p2 = _correspondences(flow, equalized_grey(image_a), equalized_grey(image_b), loose)
     if intrinsics_b is not None and intrinsics_b != intrinsics:
         H = intrinsics.K @ np.linalg.inv(intrinsics_b.K)
         q = H @ np.vstack([p2, np.ones(p2.shape[1])])
@@ -400,6 +413,7 @@ def pair_motion(
     kf_camera_height_m: float,
     query_intrinsics: Intrinsics | None = None,
     conf: LoopConfig = RELOC_PAIR_CONFIG,
+    equalized: bool = False,
 ) -> PairMotion:
     """What a keyframe and a query show of T_kf_query, for ``relocalize_loose``'s refinement.
 
@@ -408,19 +422,31 @@ def pair_motion(
     no guess of the motion, so that a query from another lane or another vehicle is measured
     as well as one from the same track. Metric where the verification accepts; the rotation
     and direction where only the scale or the baseline's plausibility failed; nothing else.
-    ``support`` counts the correspondences that fit the motion found.
+    ``support`` counts the correspondences that fit the motion found. ``equalized`` goes
+    straight to the equalized images (``conf.equalize``), and the answer's ``equalized`` says
+    that its correspondences came from them.
     """
     v = verify_relative_pose(
-        flow, kf_image, query_image, kf_intrinsics, kf_camera_height_m, conf, intrinsics_b=query_intrinsics
+        flow,
+        kf_image,
+        query_image,
+        kf_intrinsics,
+        kf_camera_height_m,
+        conf,
+        intrinsics_b=query_intrinsics,
+        equalized=equalized,
     )
     # the consistent correspondences the fitted motion keeps: what ranks the places a query's
     # candidates are (models.reloc, "Places checked by their geometry")
     support = round(v.stats.get("points", 0.0) * v.stats.get("inlier_share", 0.0))
+    # the equalized images found enough correspondences, where those as taken did not (or
+    # were not tried)
+    eq = bool(v.stats.get("equalized", 0.0)) and v.stats.get("points", 0.0) >= conf.min_points
     if v.accepted:
-        return PairMotion(T=v.T_a_b, reason=v.reason, support=support)
+        return PairMotion(T=v.T_a_b, reason=v.reason, support=support, equalized=eq)
     if v.motion is not None:
-        return PairMotion(R=v.motion[0], t_unit=v.motion[1], reason=v.reason, support=support)
-    return PairMotion(reason=v.reason)
+        return PairMotion(R=v.motion[0], t_unit=v.motion[1], reason=v.reason, support=support, equalized=eq)
+    return PairMotion(reason=v.reason, equalized=eq)
 
 
 def _metric_scale(

@@ -73,7 +73,9 @@ an outlier: the geometry chose among places, it does not vouch for the answer. A
 passes the test and whose pair finds a motion costs nothing more, and so does a flagged one
 whose pair rests on ``verify_below_support`` correspondences or more: of the flagged matches
 whose pair found a motion on the held-out route's changed drives, 96 % of the wrong ones rested
-on fewer than 500 and 79 % of the right ones on more.
+on fewer than 500 and 79 % of the right ones on more. A pair that found its correspondences
+only on the two images equalized (:attr:`PairMotion.equalized`: the query came under other
+light than the map) tells the query's later pairs to go straight to them.
 """
 
 from __future__ import annotations
@@ -112,6 +114,9 @@ class PairMotion:
     reason: str = ""
     # the correspondences the motion rests on (those that fit it); 0 where there is no motion
     support: int = 0
+    # its correspondences came from the two images equalized (models.loops.equalized_grey):
+    # the query's light differs from the map's, and its next pairs go straight to them
+    equalized: bool = False
 
     @property
     def found(self) -> bool:
@@ -119,9 +124,15 @@ class PairMotion:
         return self.T is not None or self.R is not None
 
 
-# (keyframe id, keyframe image, query image) -> what the pair shows; the id names the
-# keyframe's camera, which may be another vehicle's than the query's
-PairMotionFn = Callable[[int, np.ndarray, np.ndarray], PairMotion]
+class PairMotionFn(Protocol):
+    """(keyframe id, keyframe image, query image) -> what the pair shows; the id names the
+    keyframe's camera, which may be another vehicle's than the query's. ``equalized``: an
+    earlier pair of this query needed its images equalized (``PairMotion.equalized``), so this
+    one may go straight to them."""
+
+    def __call__(
+        self, keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray, *, equalized: bool = False
+    ) -> PairMotion: ...
 
 
 def intersect_rays(
@@ -553,10 +564,12 @@ def relocalize_loose(
     if pair_motion_fn is not None and query_image is not None and kf_image is not None:
         q_image = _service_size(query_image)
         m1 = pair_motion_fn(best_id, _service_size(kf_image), q_image)
-        row, motion, places = 0, m1, 1
+        row, motion, places, equalized = 0, m1, 1, m1.equalized
         doubtful = not m1.found or (confidence < 0.5 and m1.support < conf.verify_below_support)
         if conf.verify_places > 0 and doubtful:
-            row, motion, places = _check_places(keyframes, pair_motion_fn, q_image, wide_ids, wide_poses, m1, conf)
+            row, motion, places, equalized = _check_places(
+                keyframes, pair_motion_fn, q_image, wide_ids, wide_poses, m1, conf
+            )
         if row:
             best_id, best_d, T_world_kf = int(wide_ids[row]), float(wide_d[row]), wide_poses[row]
             confidence, ratio, z = match_statistics(
@@ -564,7 +577,15 @@ def relocalize_loose(
             )
         others = np.arange(len(wide_ids)) != row
         pose, method = _refine_by_pairs(
-            keyframes, pair_motion_fn, T_world_kf, motion, q_image, wide_ids[others], wide_poses[others], conf
+            keyframes,
+            pair_motion_fn,
+            T_world_kf,
+            motion,
+            q_image,
+            wide_ids[others],
+            wide_poses[others],
+            conf,
+            equalized=equalized,
         )
     candidates = [(int(i), float(d), p.copy()) for i, d, p in zip(top_ids, top_d, top_poses, strict=True)]
     return RelocResult(
@@ -589,14 +610,16 @@ def _check_places(
     wide_poses: np.ndarray,
     m1: PairMotion,
     conf: LooseRelocConfig,
-) -> tuple[int, PairMotion, int]:
+) -> tuple[int, PairMotion, int, bool]:
     """The place whose pair the most correspondences fit, of the best and up to
     ``conf.verify_places`` more among the search's neighbours (best first): (its row among
-    them, its pair, the places measured). Each further place is the nearest candidate in
-    embedding distance that lies more than ``far_m / 2`` from every place before it. The best
-    keeps its place on a tie, and where no place's pair finds a motion."""
+    them, its pair, the places measured, whether a pair needed the images equalized). Each
+    further place is the nearest candidate in embedding distance that lies more than
+    ``far_m / 2`` from every place before it. The best keeps its place on a tie, and where no
+    place's pair finds a motion. Once a pair needed its images equalized, the later ones go
+    straight to them."""
     rows = [0]
-    best_row, best_motion = 0, m1
+    best_row, best_motion, equalized = 0, m1, m1.equalized
     best_support = m1.support if m1.found else -1
     for r in range(1, len(wide_ids)):
         if len(rows) > conf.verify_places:
@@ -607,10 +630,11 @@ def _check_places(
         if image is None:
             continue
         rows.append(r)
-        m = pair_motion_fn(int(wide_ids[r]), _service_size(image), query_image)
+        m = pair_motion_fn(int(wide_ids[r]), _service_size(image), query_image, equalized=equalized)
+        equalized = equalized or m.equalized
         if m.found and m.support > best_support:
             best_row, best_motion, best_support = r, m, m.support
-    return best_row, best_motion, len(rows)
+    return best_row, best_motion, len(rows), equalized
 
 
 def _plausible(T: np.ndarray | None, conf: LooseRelocConfig) -> bool:
@@ -648,10 +672,12 @@ def _refine_by_pairs(
     other_ids: np.ndarray,
     other_poses: np.ndarray,
     conf: LooseRelocConfig,
+    equalized: bool = False,
 ) -> tuple[np.ndarray, str]:
     """The answered keyframe's pose (``T_w1``, whose pair is ``m1``) refined as the module's
     "Refinement" says, a second keyframe taken from the other candidates (``other_ids``, best
-    first) where it needs one: (T_world_query, method)."""
+    first) where it needs one: (T_world_query, method). ``equalized``: an earlier pair of the
+    query needed its images equalized, so the second keyframe's goes straight to them."""
     if _plausible(m1.T, conf):
         assert m1.T is not None
         return T_w1 @ m1.T, "loose+vo"
@@ -663,7 +689,7 @@ def _refine_by_pairs(
     image2 = keyframes.image(second) if second is not None else None
     if second is None or image2 is None or m1.t_unit is None:
         return pose, "loose+rotation"
-    m2 = pair_motion_fn(second, _service_size(image2), query_image)
+    m2 = pair_motion_fn(second, _service_size(image2), query_image, equalized=equalized)
     if m2.t_unit is None or m2.R is None:
         return pose, "loose+rotation"
     T_w2 = other_poses[int(np.flatnonzero(other_ids == second)[0])]

@@ -112,6 +112,11 @@ class _ServiceCollector:
             "Relocalization answers the geometry moved off the embedding's best match",
             value=c.answers_moved,
         )
+        yield CounterMetricFamily(
+            "atdn_reloc_pairs_equalized",
+            "Relocalization pairs that found their correspondences only on equalized images (other light)",
+            value=c.pairs_equalized,
+        )
         seconds = CounterMetricFamily("atdn_stage_seconds", "Seconds spent per pipeline stage", labels=["stage"])
         frames = CounterMetricFamily("atdn_stage_frames", "Frames through each pipeline stage", labels=["stage"])
         stage_s, counts = self.services.pipeline.times.snapshot()

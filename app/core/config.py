@@ -160,6 +160,12 @@ class Settings(BaseSettings):
         ge=0,
         description="The in-process worker trains tight heads only once uploads have paused this long (seconds).",
     )
+    loop_equalize: bool = Field(
+        default=True,
+        description="Where a loop candidate's pair finds too few correspondences, its flow runs again on both "
+        "images' equalized greys (on a round trip of 0.5 px), so that drives under other light than the map's "
+        "can join it.",
+    )
     pose_graph: Literal["pose3", "sim3"] = Field(
         default="pose3", description="Pose-graph nodes: rigid Pose3, or Sim3 with a scale per keyframe."
     )

@@ -33,6 +33,7 @@ class Counters:
     relocalizations: dict[str, int] = field(default_factory=dict)  # outcome -> count
     places_verified: int = 0  # candidate places whose pair a query measured
     answers_moved: int = 0  # answers the geometry moved off the embedding's best match
+    pairs_equalized: int = 0  # query pairs whose correspondences came from equalized images
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def ingested(self, frames: int, keyframes: int) -> None:
@@ -40,11 +41,14 @@ class Counters:
             self.frames_ingested += frames
             self.keyframes_added += keyframes
 
-    def relocalized(self, outcome: str, places_verified: int = 0, moved: bool = False) -> None:
+    def relocalized(
+        self, outcome: str, places_verified: int = 0, moved: bool = False, pairs_equalized: int = 0
+    ) -> None:
         with self._lock:
             self.relocalizations[outcome] = self.relocalizations.get(outcome, 0) + 1
             self.places_verified += places_verified
             self.answers_moved += int(moved)
+            self.pairs_equalized += pairs_equalized
 
 
 @dataclass

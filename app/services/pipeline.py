@@ -265,13 +265,23 @@ class Pipeline:
         kf_intrinsics: Intrinsics,
         kf_camera_height_m: float,
         query_intrinsics: Intrinsics,
+        equalized: bool = False,
     ) -> PairMotion:
         """What a keyframe and a query (RGB at :attr:`image_size`, intrinsics at that size) show
-        of T_kf_query: ``models.loops.pair_motion`` on VO's flow, in the query lane."""
+        of T_kf_query: ``models.loops.pair_motion`` on VO's flow, in the query lane; ``equalized``
+        goes straight to the equalized images."""
         flow = self.query_flow
         with self._query_lane:
             t0 = time.perf_counter()
-            out = pair_motion(flow, kf_image, query_image, kf_intrinsics, kf_camera_height_m, query_intrinsics)
+            out = pair_motion(
+                flow,
+                kf_image,
+                query_image,
+                kf_intrinsics,
+                kf_camera_height_m,
+                query_intrinsics,
+                equalized=equalized,
+            )
             self.times.add("reloc_pair", time.perf_counter() - t0, 1)
             return out
 

@@ -427,6 +427,7 @@ def relocalize(
     t_embed = time.perf_counter() - t_embed
     index = _FaissAdapter(services, map_id, keyframes)
     vo_seconds = [0.0]
+    equalized_pairs = [0]  # the pairs that found their correspondences only on equalized images
 
     def session_of(keyframe_id: int) -> int:
         return int(kf.sessions[int(np.searchsorted(kf.ids, keyframe_id))])
@@ -505,12 +506,14 @@ def relocalize(
             if name == "lens":
                 in_view, view_state = chosen, "lens"
 
-    def pair(keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
+    def pair(keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray, *, equalized: bool = False) -> PairMotion:
         t0 = time.perf_counter()
         try:
             # the road plane is fitted under the keyframe's camera: its intrinsics and height
             kf_camera, kf_height = session_camera(keyframe_id)
-            return pipeline.pair_motion(kf_image, query_image, kf_camera, kf_height, query_camera)
+            m = pipeline.pair_motion(kf_image, query_image, kf_camera, kf_height, query_camera, equalized=equalized)
+            equalized_pairs[0] += int(m.equalized)
+            return m
         finally:
             vo_seconds[0] += time.perf_counter() - t0
 
@@ -533,7 +536,9 @@ def relocalize(
         "total": (time.perf_counter() - t_start) * 1000,
     }
     moved = bool(result.candidates) and result.keyframe_id != result.candidates[0][0]
-    services.counters.relocalized("outlier" if result.is_outlier else "match", result.places_verified, moved)
+    services.counters.relocalized(
+        "outlier" if result.is_outlier else "match", result.places_verified, moved, equalized_pairs[0]
+    )
     matched_session = None
     if result.keyframe_id is not None:
         matched_session = session_of(result.keyframe_id)

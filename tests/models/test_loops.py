@@ -127,14 +127,57 @@ def test_equalized_images_let_a_pair_under_other_light_find_its_motion(two_passe
     np.testing.assert_array_equal(now.T_a_b, taken.T_a_b)
 
 
+class CountedFlow:
+    """The service's flow, counting the image pairs it is asked for."""
+
+    def __init__(self, flow) -> None:  # type: ignore[no-untyped-def]
+        self.flow, self.pairs = flow, 0
+
+    def __call__(self, images1: np.ndarray, images2: np.ndarray) -> np.ndarray:
+        self.pairs += len(images1)
+        return self.flow(images1, images2)
+
+    def forward_backward(self, images1: np.ndarray, images2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        self.pairs += 2 * len(images1)
+        return self.flow.forward_backward(images1, images2)
+
+
+def test_a_pair_told_its_query_needed_equalized_images_goes_straight_to_them(two_passes, dusk_pass, flow) -> None:  # type: ignore[no-untyped-def]
+    day = two_passes[0]
+    counted = CountedFlow(flow)
+    fallback = pair_motion(counted, _rgb(day, 40), _rgb(dusk_pass, 42), day.intrinsics, 1.65)
+    # as taken too few correspondences closed: the flow both ways, then both ways equalized
+    assert fallback.found and fallback.equalized and counted.pairs == 4, (fallback, counted.pairs)
+    counted.pairs = 0
+    straight = pair_motion(counted, _rgb(day, 40), _rgb(dusk_pass, 42), day.intrinsics, 1.65, equalized=True)
+    assert counted.pairs == 2 and straight.equalized and straight.support == fallback.support
+    for a, b in ((straight.T, fallback.T), (straight.R, fallback.R)):
+        assert (a is None) == (b is None)
+        if a is not None:
+            np.testing.assert_array_equal(a, b)
+    # a pair under one light closes as taken: it does not claim the equalized images
+    same = pair_motion(counted, _rgb(day, 40), _rgb(two_passes[1], 42), day.intrinsics, 1.65)
+    assert same.found and not same.equalized
+    # and the loop closer, which never equalizes, ignores the hint
+    counted.pairs = 0
+    verify_relative_pose(
+        counted, _rgb(day, 40), _rgb(dusk_pass, 42), day.intrinsics, 1.65, LoopConfig(), equalized=True
+    )
+    assert counted.pairs == 2
+
+
 def test_verification_rejects_look_alike_places(two_passes, flow) -> None:  # type: ignore[no-untyped-def]
     first, second = two_passes
     gt = first.require_poses()
-    for i, j in ((5, 45), (10, 70), (25, 60)):
-        assert np.linalg.norm(gt[i][:3, 3] - gt[j][:3, 3]) > 25  # different places of one procedural street
-        v = verify_relative_pose(flow, _rgb(first, i), _rgb(second, j), first.intrinsics, 1.65, LoopConfig())
-        assert not v.accepted, (i, j, v.stats)
-        assert v.reason != "ok" and v.T_a_b is None
+    # equalized too (the service's worker): a look-alike pair that fails as taken runs again,
+    # on a looser round trip, and must still fail
+    for conf in (LoopConfig(), LoopConfig(equalize=True)):
+        for i, j in ((5, 45), (10, 70), (25, 60)):
+            assert np.linalg.norm(gt[i][:3, 3] - gt[j][:3, 3]) > 25  # different places of one procedural street
+            v = verify_relative_pose(flow, _rgb(first, i), _rgb(second, j), first.intrinsics, 1.65, conf)
+            assert not v.accepted, (conf.equalize, i, j, v.stats)
+            assert v.stats["equalized"] == float(conf.equalize), v.stats  # the pair closed too few as taken
+            assert v.reason != "ok" and v.T_a_b is None
 
 
 @pytest.fixture(scope="module")
@@ -163,7 +206,7 @@ def test_relocalization_from_another_lane_finds_the_lane(two_passes, other_lane,
             keyframes,
             query_embedding=truth[j, :3, 3].astype(np.float32),
             query_image=_rgb(other_lane, j),
-            pair_motion_fn=lambda i, a, b: pair_motion(flow, a, b, intr, 1.65),
+            pair_motion_fn=lambda i, a, b, equalized=False: pair_motion(flow, a, b, intr, 1.65),
         )
         alone = float(np.linalg.norm(keyframes.pose(res.keyframe_id)[:3, 3] - truth[j, :3, 3]))
         err = float(np.linalg.norm(res.pose[:3, 3] - truth[j, :3, 3]))

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -78,7 +79,9 @@ class FixedPair:
         self.T_rel = T_rel
         self.calls: list[tuple[int, np.ndarray, np.ndarray]] = []
 
-    def __call__(self, keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
+    def __call__(
+        self, keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray, *, equalized: bool = False
+    ) -> PairMotion:
         self.calls.append((keyframe_id, kf_image, query_image))
         return PairMotion(T=self.T_rel, reason="ok")
 
@@ -217,7 +220,9 @@ class TrueGeometry:
         self.poses, self.query, self.metric = poses, query, metric
         self.asked: list[int] = []
 
-    def __call__(self, keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
+    def __call__(
+        self, keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray, *, equalized: bool = False
+    ) -> PairMotion:
         assert kf_image.shape == query_image.shape == (128, 416, 3)
         assert kf_image[0, 0, 0] == keyframe_id  # each keyframe's own image
         self.asked.append(keyframe_id)
@@ -285,7 +290,7 @@ def test_a_pair_that_tells_nothing_leaves_the_keyframe_pose(smooth_map):
         kfs,
         query_embedding=smooth_map.embeddings[12],
         query_image=kf_images(1)[0],
-        pair_motion_fn=lambda i, a, b: PairMotion(reason="too few consistent correspondences"),
+        pair_motion_fn=lambda i, a, b, equalized=False: PairMotion(reason="too few consistent correspondences"),
     )
     assert res.method == "loose"
     np.testing.assert_array_equal(res.pose, smooth_map.poses[12])
@@ -301,7 +306,9 @@ class PlaceGeometry:
         self.asked: list[int] = []
         self.T_rel = G.make_pose(G.so3_exp(np.array([0.0, 0.01, 0.0])), [0.2, 0.0, 0.8])
 
-    def __call__(self, keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray) -> PairMotion:
+    def __call__(
+        self, keyframe_id: int, kf_image: np.ndarray, query_image: np.ndarray, *, equalized: bool = False
+    ) -> PairMotion:
         assert kf_image[0, 0, 0] == keyframe_id
         self.asked.append(keyframe_id)
         gap = np.linalg.norm(self.poses[keyframe_id, :3, 3] - self.poses[self.truth, :3, 3])
@@ -349,7 +356,13 @@ def test_a_flagged_match_whose_pair_holds_weakly_keeps_its_place_unless_another_
         asked: list[int] = []
 
         def pairs(
-            i: int, a: np.ndarray, b: np.ndarray, s: int = support_at_best, asked: list[int] = asked
+            i: int,
+            a: np.ndarray,
+            b: np.ndarray,
+            s: int = support_at_best,
+            asked: list[int] = asked,
+            *,
+            equalized: bool = False,
         ) -> PairMotion:
             asked.append(i)
             return PairMotion(T=T_rel, reason="ok", support=s if len(asked) == 1 else 300)
@@ -657,3 +670,41 @@ def test_head_training_stops_when_asked(smooth_map):
     with pytest.raises(StoppedError, match="stopped at step 50 of 2000"):
         train_reloc_head(smooth_map.embeddings[idx], smooth_map.poses[idx], conf, should_stop=stop_after_two_looks)
     assert len(asked) == 2
+
+
+def test_a_query_whose_pair_needed_equalized_images_sends_its_later_pairs_straight_to_them(smooth_map):
+    """Each pair after one that found its correspondences only on equalized images (a query
+    under other light than the map's) is told so, on both paths that ask more pairs: the
+    second keyframe's and the other places'; where none needed them, none is told."""
+    straight, line = _straight_road(smooth_map)
+    lane = _beside(straight[20], -2.6, 0.3, yaw=0.02)
+    aliased, q = _aliased(smooth_map)
+    cases = (
+        (line, smooth_map.embeddings[20], lambda: TrueGeometry(straight, lane, metric=False), "loose+two-view"),
+        (aliased, q, lambda: PlaceGeometry(smooth_map.poses, truth=150), "loose+vo"),
+    )
+    for kfs, embedding, make, method in cases:
+        for dark in (False, True):
+            geometry, hints, found = make(), [], []
+
+            def pair(
+                i: int,
+                a: np.ndarray,
+                b: np.ndarray,
+                *,
+                equalized: bool = False,
+                geometry=geometry,
+                hints=hints,
+                found=found,
+                dark=dark,
+            ) -> PairMotion:
+                hints.append(equalized)
+                m = geometry(i, a, b)
+                found.append(m.found)
+                # in the dark, a pair at the right place finds its correspondences equalized
+                return dataclasses.replace(m, equalized=dark and m.found)
+
+            res = relocalize_loose(kfs, query_embedding=embedding, query_image=kf_images(1)[0], pair_motion_fn=pair)
+            assert res.method == method and len(hints) >= 2, (method, hints)
+            assert hints == [dark and any(found[:k]) for k in range(len(hints))], (method, dark, hints, found)
+            assert any(hints) == dark, (method, dark, hints, found)

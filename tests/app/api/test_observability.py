@@ -7,6 +7,8 @@ import logging
 import threading
 import time
 
+import cv2
+import numpy as np
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -37,10 +39,18 @@ def test_metrics_count_uploads_relocalizations_and_requests(client: TestClient, 
     m = _samples(client.get("/metrics").text)
     assert places >= 2 and m[("atdn_reloc_places_verified_total", ())] == places
     assert m[("atdn_reloc_answers_moved_total", ())] == 0  # a frame of the map's own drive
+    assert m[("atdn_reloc_pairs_equalized_total", ())] == 0  # ... under the map's own light
+    # the same frame, dark, as if taken at night: its pair closes only on the equalized images
+    frame = cv2.imdecode(np.frombuffer(drive.pngs[3], np.uint8), cv2.IMREAD_COLOR)
+    dark = cv2.imencode(".png", (frame.astype(np.float32) * 0.1).round().astype(np.uint8))[1].tobytes()
+    r = client.post(f"/v1/maps/{map_id}/relocalize", files={"image": ("dark.png", dark, "image/png")})
+    assert r.status_code == 200
+    m = _samples(client.get("/metrics").text)
+    assert m[("atdn_reloc_pairs_equalized_total", ())] >= 1
     assert m[("atdn_frames_ingested_total", ())] == 8
     assert m[("atdn_keyframes_added_total", ())] == body["keyframes_added"] > 0
     outcomes = {o: m[("atdn_relocalizations_total", (("outcome", o),))] for o in ("match", "outlier")}
-    assert sum(outcomes.values()) == 2
+    assert sum(outcomes.values()) == 3
     reads = {o: m[("atdn_keyframe_image_reads_total", (("outcome", o),))] for o in ("hit", "miss")}
     assert reads["miss"] >= 1 and reads["hit"] >= 1, reads
     route = (("method", "POST"), ("route", "/v1/sessions/{session_id}/frames"), ("status", "200"))

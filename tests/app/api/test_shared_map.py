@@ -183,6 +183,46 @@ def test_a_second_vehicle_with_a_narrow_lens_on_a_higher_mount_is_aligned(  # ty
     assert _map_ate_sessions(services, m["id"], truth, {a, b}) < 1.5
 
 
+@pytest.fixture(scope="module")
+def dusk_street(tmp_path_factory: pytest.TempPathFactory) -> Drive:
+    """The street of ``street`` driven once more at dusk, with its own exposure and noise."""
+    root = tmp_path_factory.mktemp("dusk")
+    generate_sequence(
+        root,
+        "00",
+        frames=FRAMES,
+        width=416,
+        height=128,
+        seed=31,
+        photometric=True,
+        photo_seed=56,
+        progress=False,
+        condition="dusk",
+    )
+    return Drive.open(root, "00")
+
+
+def test_a_vehicle_driving_at_dusk_joins_the_day_map(make_client, street, dusk_street) -> None:  # type: ignore[no-untyped-def]
+    """Between a day frame and a dusk one the flow closes too few round trips as taken; the
+    worker's pairs run again on equalized images (ATDN_LOOP_EQUALIZE), and B joins A's map.
+    Without them it never does."""
+    a_drive, _ = street
+    for equalize in (True, False):
+        client = make_client(loop_equalize=equalize)
+        services = client.app.state.services
+        m = client.post("/v1/maps", json={"name": f"dusk-{equalize}"}).json()
+        a = _upload(client, m["id"], a_drive, A_FRAMES, "A")
+        b = _upload(client, m["id"], dusk_street, B_FRAMES, "B")
+        MapBuilder(services).run_until_idle()
+        aligned = client.get(f"/v1/sessions/{b}").json()["aligned"]
+        if not equalize:
+            assert aligned is False
+            continue
+        assert aligned is True
+        truth = {a: (a_drive, A_FRAMES[0]), b: (dusk_street, B_FRAMES[0])}
+        assert _map_ate_sessions(services, m["id"], truth, {a, b}) < 1.5
+
+
 def _map_ate_sessions(services, map_id: int, truth: dict[int, tuple[Drive, int]], only: set[int]) -> float:
     with services.sessions() as db:
         kfs = repo.graph_keyframes(db, map_id=map_id)
