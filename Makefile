@@ -50,6 +50,7 @@ bench: $(STAMP)
 	$(PY) -m bench.cost_curves
 	$(PY) -m bench.shared_map --shared $(SHARED)
 	$(PY) -m bench.shared_map --shared $(SHARED) --parts lane --json runs/bench/shared_map_lane.json
+	$(PY) -m bench.shared_map --shared $(SHARED) --parts evening,dusk,fog,winter --json runs/bench/shared_map_conditions.json
 	$(PY) -m bench.demo_streets --reject-moving both
 	$(PY) -m bench.drift_sources --shared $(SHARED)
 	$(PY) -m bench.speed_smoothing
