@@ -204,8 +204,8 @@ def dusk_street(tmp_path_factory: pytest.TempPathFactory) -> Drive:
 
 def test_a_vehicle_driving_at_dusk_joins_the_day_map(make_client, street, dusk_street) -> None:  # type: ignore[no-untyped-def]
     """Between a day frame and a dusk one the flow closes too few round trips as taken; the
-    worker's pairs run again on equalized images (ATDN_LOOP_EQUALIZE), and B joins A's map.
-    Without them it never does."""
+    worker's pairs run again on equalized images (ATDN_LOOP_EQUALIZE), and B joins A's map, and
+    a map of the dusk drive merges into one of the day's. Without them neither does."""
     a_drive, _ = street
     for equalize in (True, False):
         client = make_client(loop_equalize=equalize)
@@ -213,14 +213,24 @@ def test_a_vehicle_driving_at_dusk_joins_the_day_map(make_client, street, dusk_s
         m = client.post("/v1/maps", json={"name": f"dusk-{equalize}"}).json()
         a = _upload(client, m["id"], a_drive, A_FRAMES, "A")
         b = _upload(client, m["id"], dusk_street, B_FRAMES, "B")
+        day = client.post("/v1/maps", json={"name": f"day-{equalize}"}).json()
+        night = client.post("/v1/maps", json={"name": f"night-{equalize}"}).json()
+        a2 = _upload(client, day["id"], a_drive, A_FRAMES, "A")
+        b2 = _upload(client, night["id"], dusk_street, B_FRAMES, "B")
         MapBuilder(services).run_until_idle()
         aligned = client.get(f"/v1/sessions/{b}").json()["aligned"]
+        merged = client.post(f"/v1/maps/{day['id']}/merge", json={"source_map_id": night["id"]})
         if not equalize:
             assert aligned is False
+            assert merged.status_code == 409 and merged.json()["code"] == "no_overlap", merged.text
             continue
         assert aligned is True
         truth = {a: (a_drive, A_FRAMES[0]), b: (dusk_street, B_FRAMES[0])}
         assert _map_ate_sessions(services, m["id"], truth, {a, b}) < 1.5
+        assert merged.status_code == 200, merged.text
+        assert client.get(f"/v1/sessions/{b2}").json()["aligned"] is True
+        truth = {a2: (a_drive, A_FRAMES[0]), b2: (dusk_street, B_FRAMES[0])}
+        assert _map_ate_sessions(services, day["id"], truth, {a2, b2}) < 1.5
 
 
 def _map_ate_sessions(services, map_id: int, truth: dict[int, tuple[Drive, int]], only: set[int]) -> float:
