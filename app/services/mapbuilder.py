@@ -134,7 +134,7 @@ class MapBuilder:
         self.services = services
         settings = services.settings
         self.owner = owner or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
-        self.loops = loops or LoopConfig(equalize=services.settings.loop_equalize)
+        self.loops = loops or LoopConfig(equalize=settings.loop_equalize)
         # GNC (truncated least squares) on Pose3 by default: the most robust to a false loop of
         # the kernels measured, and Sim3 measured worse on our metric-scale VO (BENCHMARKS §8);
         # GTSAM's GNC cannot copy the Sim3 loop factor, so Sim3 runs graduated Cauchy
