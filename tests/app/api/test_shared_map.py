@@ -10,6 +10,8 @@ import subprocess
 import sys
 import time
 from datetime import datetime
+from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -122,11 +124,9 @@ def test_two_overlapping_vehicles_end_up_in_one_frame(make_client, street, islan
     assert moved
 
 
-@pytest.fixture(scope="module")
-def narrow_street(tmp_path_factory: pytest.TempPathFactory) -> Drive:
-    """The street of ``street`` driven once more by a van: a 60-degree lens 2.3 m up, turned a
-    little, with its own exposure and noise."""
-    root = tmp_path_factory.mktemp("narrow")
+def _street_again(root: Path, photo_seed: int, **options: Any) -> Drive:
+    """The street of ``street`` (its world, its frames) driven once more with its own exposure
+    and noise and the given ``generate_sequence`` options: another camera, another light."""
     generate_sequence(
         root,
         "00",
@@ -135,14 +135,25 @@ def narrow_street(tmp_path_factory: pytest.TempPathFactory) -> Drive:
         height=128,
         seed=31,
         photometric=True,
-        photo_seed=55,
+        photo_seed=photo_seed,
         progress=False,
+        **options,
+    )
+    return Drive.open(root, "00")
+
+
+@pytest.fixture(scope="module")
+def narrow_street(tmp_path_factory: pytest.TempPathFactory) -> Drive:
+    """The street of ``street`` driven once more by a van: a 60-degree lens 2.3 m up, turned a
+    little, with its own exposure and noise."""
+    return _street_again(
+        tmp_path_factory.mktemp("narrow"),
+        photo_seed=55,
         camera_yaw_deg=2.0,
         camera_pitch_deg=-1.0,
         mount_height_m=2.3,
         fov_deg=60.0,
     )
-    return Drive.open(root, "00")
 
 
 def test_a_second_vehicle_with_a_narrow_lens_on_a_higher_mount_is_aligned(  # type: ignore[no-untyped-def]
@@ -186,20 +197,7 @@ def test_a_second_vehicle_with_a_narrow_lens_on_a_higher_mount_is_aligned(  # ty
 @pytest.fixture(scope="module")
 def dusk_street(tmp_path_factory: pytest.TempPathFactory) -> Drive:
     """The street of ``street`` driven once more at dusk, with its own exposure and noise."""
-    root = tmp_path_factory.mktemp("dusk")
-    generate_sequence(
-        root,
-        "00",
-        frames=FRAMES,
-        width=416,
-        height=128,
-        seed=31,
-        photometric=True,
-        photo_seed=56,
-        progress=False,
-        condition="dusk",
-    )
-    return Drive.open(root, "00")
+    return _street_again(tmp_path_factory.mktemp("dusk"), photo_seed=56, condition="dusk")
 
 
 def test_a_vehicle_driving_at_dusk_joins_the_day_map(make_client, street, dusk_street) -> None:  # type: ignore[no-untyped-def]
