@@ -2,6 +2,7 @@
 
     python -m bench.demo_streets [--seeds 501,502,503,504,505,506] [--settle-road on|off|both]
                                  [--reject-moving on|off|both] [--warp-refine on|off|both]
+                                 [--mount-estimate on|off|both] [--loop-equalize on|off|both]
 
 The held-out KITTI-00 route is one world. A change to VO or the loop closer that helps there
 can cost elsewhere (BENCHMARKS §3: the road plane settled everywhere was better on the route
@@ -14,7 +15,9 @@ checked (the default) and picked once (``ATDN_VO_SETTLE_ROAD=false``), one after
 and kept (``ATDN_VO_REJECT_MOVING=false``), ``--warp-refine both`` with VO's epipolar fit
 on the flow after the warp pass and on the plain flow (``ATDN_VO_WARP_REFINE``), and
 ``--mount-estimate both`` with each session's camera turn estimated from its drive and not
-(``ATDN_MOUNT_ESTIMATE_PAIRS`` 100 and 0).
+(``ATDN_MOUNT_ESTIMATE_PAIRS`` 100 and 0), and ``--loop-equalize both`` with the loop closer's
+pairs that close too few correspondences run again on equalized images and not
+(``ATDN_LOOP_EQUALIZE``).
 Each street takes about 75 s on 2 cores.
 """
 
@@ -41,6 +44,7 @@ SWITCHES = (
     ("reject_moving", "ATDN_VO_REJECT_MOVING", "moving rejected", BOOLEAN),
     ("warp_refine", "ATDN_VO_WARP_REFINE", "warp pass", BOOLEAN),
     ("mount_estimate", "ATDN_MOUNT_ESTIMATE_PAIRS", "turn estimated", {"on": "100", "off": "0"}),
+    ("loop_equalize", "ATDN_LOOP_EQUALIZE", "loop pairs equalized", BOOLEAN),
 )
 FIGURES = (
     ("odometry_a", "t_err_percent", "A's t_err %"),
@@ -100,6 +104,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--mount-estimate", choices=("on", "off", "both"), default="on", help="ATDN_MOUNT_ESTIMATE_PAIRS 100 or 0"
     )
+    parser.add_argument(
+        "--loop-equalize", choices=("on", "off", "both"), default="on", help="ATDN_LOOP_EQUALIZE true or false"
+    )
     parser.add_argument("--work", type=Path, default=None, help="where the demos write (default: a temp folder)")
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "demo_streets.json")
     args = parser.parse_args(argv)
@@ -113,6 +120,7 @@ def main(argv: list[str] | None = None) -> None:
             "reject_moving": args.reject_moving,
             "warp_refine": args.warp_refine,
             "mount_estimate": args.mount_estimate,
+            "loop_equalize": args.loop_equalize,
         }
     )
     modes = [label for label, _ in runs]

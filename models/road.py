@@ -190,7 +190,12 @@ class UnderCar:
 
     along_m: float = 1.0  # road points within this far ahead of or behind the camera ...
     across_m: float = 1.5  # ... and this far to either side are under it
-    reach_m: float = 12.0  # a step's road points farther ahead than this are not kept
+    # a step's road points farther ahead than this are not kept. A camera sees the road from
+    # where its lower field of view meets it: KITTI's 81-degree camera 1.65 m up from about 6 m,
+    # a 60-degree lens 2.3 m up from 12 m. At 12 m the van's steps kept no road and none was
+    # measured under the car; at 25 m its drive came out 5.4 -> 4.1 % long (frames 0-1199 of
+    # the held-out route, BENCHMARKS §3), KITTI's camera the same
+    reach_m: float = 25.0
     min_points: int = 5  # under one camera, for it to measure
     max_points: int = 200  # kept per step (evenly along its road)
     min_length_m: float = 0.1  # a shorter step has no baseline to triangulate its road with
@@ -210,7 +215,8 @@ class UnderCar:
         if road is None or not length_m >= self.min_length_m:
             return None
         # a later camera stands over a point only if the car drives there: on a bend of 50 m
-        # radius the path is 1.4 m to the side 12 m ahead, so 2 m beyond the band is kept
+        # radius the path is 1.4 m to the side 12 m ahead, so 2 m beyond the band is kept (on
+        # such a bend the road farther ahead leaves the band, and is not kept)
         near = road[:, (road[2] * length_m < self.reach_m) & (np.abs(road[0]) * length_m < self.across_m + 2.0)]
         if near.shape[1] > self.max_points:
             order = np.argsort(near[2], kind="stable")

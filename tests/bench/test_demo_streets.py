@@ -39,6 +39,7 @@ def test_each_combination_of_the_switches_runs_with_its_environment() -> None:
                 "ATDN_VO_REJECT_MOVING": "true",
                 "ATDN_VO_WARP_REFINE": "true",
                 "ATDN_MOUNT_ESTIMATE_PAIRS": "100",
+                "ATDN_LOOP_EQUALIZE": "true",
             },
         )
     ]
@@ -49,6 +50,7 @@ def test_each_combination_of_the_switches_runs_with_its_environment() -> None:
         "ATDN_VO_REJECT_MOVING": "false",
         "ATDN_VO_WARP_REFINE": "true",
         "ATDN_MOUNT_ESTIMATE_PAIRS": "100",
+        "ATDN_LOOP_EQUALIZE": "true",
     }
     four = variants({"settle_road": "both", "reject_moving": "both"})
     assert len(four) == 4 and four[3][0] == "road settled off, moving rejected off"
@@ -59,3 +61,6 @@ def test_each_combination_of_the_switches_runs_with_its_environment() -> None:
     turn = variants({"mount_estimate": "both"})
     assert [label for label, _ in turn] == ["turn estimated on", "turn estimated off"]
     assert [env["ATDN_MOUNT_ESTIMATE_PAIRS"] for _, env in turn] == ["100", "0"]
+    equalized = variants({"loop_equalize": "both"})
+    assert [label for label, _ in equalized] == ["loop pairs equalized on", "loop pairs equalized off"]
+    assert [env["ATDN_LOOP_EQUALIZE"] for _, env in equalized] == ["true", "false"]
