@@ -18,11 +18,18 @@ def _rot_x(a: float) -> np.ndarray:
     return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
 
 
-def _drive(n: int = 60, step_m: float = 1.0, mount_pitch_deg: float = 1.0):
-    """Cameras 1.65 m above the road, pitched with its grade plus a mounting pitch, and each
-    step's road points 6-12 m ahead in its first camera, in baseline units."""
+def _drive(
+    n: int = 60,
+    step_m: float = 1.0,
+    mount_pitch_deg: float = 1.0,
+    height: float = HEIGHT,
+    seen_m: tuple[float, float] = (6.0, 12.0),
+):
+    """Cameras ``height`` above the road, pitched with its grade plus a mounting pitch, and each
+    step's road points ``seen_m`` ahead in its first camera (a camera 1.65 m up sees the road
+    from about 6 m), in baseline units."""
     z = 10.0 + step_m * np.arange(n + 1) * (1 + 0.1 * np.sin(np.arange(n + 1) / 5))  # speed varies
-    c = np.stack([np.zeros(n + 1), _road_y(z) - HEIGHT, z], 1)
+    c = np.stack([np.zeros(n + 1), _road_y(z) - height, z], 1)
     grade = np.gradient(_road_y(z), z)
     R = np.array([_rot_x(-np.arctan(g) - np.radians(mount_pitch_deg)) for g in grade])  # nose down a little
     rng = np.random.default_rng(0)
@@ -33,7 +40,7 @@ def _drive(n: int = 60, step_m: float = 1.0, mount_pitch_deg: float = 1.0):
         rotations.append(R[i].T @ R[i + 1])
         directions.append(R[i].T @ d / L)
         lengths.append(L)
-        pz = rng.uniform(z[i] + 6, z[i] + 12, 150)  # a camera 1.65 m up sees the road from about 6 m
+        pz = rng.uniform(z[i] + seen_m[0], z[i] + seen_m[1], 150)
         world = np.stack([rng.uniform(-2, 2, 150), _road_y(pz), pz], 1)
         points.append(((world - c[i]) @ R[i]).T / L)  # camera i, baseline units
     return np.array(rotations), np.array(directions), np.array(lengths), points
@@ -54,6 +61,33 @@ def test_the_road_under_the_car_measures_each_step_on_a_changing_grade():
     assert np.max(err[refined.refined]) < 0.01, err[refined.refined]
     np.testing.assert_array_equal(refined.lengths[~refined.refined], plane[~refined.refined])
     assert np.median(np.abs(plane / true - 1)[refined.refined]) > 0.04  # what it started from
+
+
+def test_a_narrow_lens_high_up_has_its_far_road_measured_under_the_car():
+    """A 60-degree lens 2.3 m up sees no road nearer than about 12 m: its steps keep the road
+    12-22 m ahead (``keep_points``, as VO keeps them), and it is measured once driven over."""
+    height = 2.3
+    rotations, directions, true, points = _drive(n=80, height=height, seen_m=(12.0, 22.0))
+    n = len(true)
+    plane = true * 1.06  # the road plane's length, 6 % long, as the van's ran
+    times = 0.1 * np.arange(n) + 0.05
+
+    def refined(under_car: UnderCar) -> RoadMemory:
+        kept = [under_car.keep_points(p, float(L)) for p, L in zip(points, plane, strict=True)]
+        memory = RoadMemory.empty().extend(
+            rotations, directions, plane, times, np.full(n, 0.1), kept, np.zeros(n, dtype=bool)
+        )
+        return under_car.refine(memory, height)
+
+    now = refined(UnderCar())
+    # every step with a baseline to triangulate its road (this drive slows almost to a stop
+    # around step 47), but those the car has not yet driven 22 m past
+    baseline = (plane >= UnderCar().min_length_m)[: n - 25]
+    assert now.refined[: n - 25][baseline].all() and now.refined.sum() >= 50
+    err = np.abs(now.lengths / true - 1)[now.refined]
+    assert np.max(err) < 0.01, err
+    # kept only to 12 m ahead (before 25 December), no step of this camera is ever measured
+    assert not refined(UnderCar(reach_m=12.0)).refined.any()
 
 
 def test_the_chain_between_the_cameras_is_what_corrects_the_mounting_pitch():
